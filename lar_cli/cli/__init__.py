@@ -1,0 +1,1 @@
+"""The command line: a thin layer of click commands over importable library functions."""

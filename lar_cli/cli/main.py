@@ -1,0 +1,24 @@
+"""The ``lar`` entry point: one group, one module per command."""
+
+from __future__ import annotations
+
+import click
+
+from lar_cli import __version__
+from lar_cli.cli import info, prepare
+from lar_cli.cli.common import LarGroup
+
+
+@click.group(cls=LarGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="lar")
+def cli() -> None:
+    """lar: active visual recognition on view grids (Jayaraman & Grauman, ECCV 2016)."""
+
+
+cli.add_command(info.command)
+cli.add_command(prepare.group)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    cli()

@@ -1,0 +1,329 @@
+"""The view-grid HDF5 format shared by every dataset (documented in docs/format.md).
+
+A view grid holds, for every instance (a panorama, a turntable video), one feature vector per
+camera pose on an (n_elev, n_azim) grid. The key layout ``/{split}/feats`` and
+``/{split}/labs`` is the one later public code by the paper's authors reads; we add ``/classes``,
+``/{split}/ids``, optional thumbnails and validity masks, and root attributes that say how the
+grid was made.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import h5py
+import numpy as np
+
+from lar_cli.errors import LarError, file_error
+from lar_cli.provenance import atomic_path
+
+FORMAT_NAME = "lar-viewgrid"
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+PROPRIO_AXES = ("elevation", "azimuth", "none")
+_STR = h5py.string_dtype(encoding="utf-8")
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The pose grid: how many elevations and azimuths, their angles, and which axes wrap."""
+
+    elevations_deg: tuple[float, ...]
+    azimuths_deg: tuple[float, ...]
+    wrap_elev: bool
+    wrap_azim: bool
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self.elevations_deg), len(self.azimuths_deg)
+
+
+@dataclass
+class ViewGridMeta:
+    """Everything in a view-grid file except the per-instance arrays."""
+
+    dataset: str
+    grid: GridSpec
+    classes: list[str]
+    feature_dim: int
+    motions: np.ndarray  # (M, 2) int: (d_elev, d_azim) of every default move
+    default_T: int
+    proprio_axis: str = "elevation"
+    backbone: str = "none"
+    weights_sha256: str = ""
+    fov_deg: float = 0.0
+    view_size: tuple[int, int] = (0, 0)
+    provenance: dict[str, str] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def root_attrs(self) -> dict[str, Any]:
+        """The root attributes this metadata is stored as."""
+        attrs: dict[str, Any] = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "dataset": self.dataset,
+            "grid_shape": np.asarray(self.grid.shape, dtype=np.int64),
+            "elevations_deg": np.asarray(self.grid.elevations_deg, dtype=np.float64),
+            "azimuths_deg": np.asarray(self.grid.azimuths_deg, dtype=np.float64),
+            "wrap": np.asarray([self.grid.wrap_elev, self.grid.wrap_azim], dtype=bool),
+            "fov_deg": float(self.fov_deg),
+            "view_size": np.asarray(self.view_size, dtype=np.int64),
+            "backbone": self.backbone,
+            "weights_sha256": self.weights_sha256,
+            "feature_dim": int(self.feature_dim),
+            "proprio_axis": self.proprio_axis,
+            "motions": np.asarray(self.motions, dtype=np.int64).reshape(-1, 2),
+            "default_T": int(self.default_T),
+            "extra": json.dumps(self.extra, sort_keys=True, default=str),
+        }
+        attrs.update(self.provenance)
+        return attrs
+
+
+@dataclass
+class SplitData:
+    """One split loaded into memory: float16 features, int64 labels, ids, optional masks."""
+
+    feats: np.ndarray  # (N, n_elev, n_azim, F) float16
+    labs: np.ndarray  # (N,) int64
+    ids: list[str]
+    valid: np.ndarray | None = None  # (N, n_elev, n_azim) bool, None when every view exists
+    views: np.ndarray | None = None  # (N, n_elev, n_azim, h, w, 3) uint8 thumbnails
+
+    def __len__(self) -> int:
+        return int(self.labs.shape[0])
+
+
+# ----------------------------------------------------------------------------------------- write
+
+
+def create_viewgrid(
+    path: str | Path,
+    meta: ViewGridMeta,
+    sizes: dict[str, int],
+    thumbnail_size: tuple[int, int] | None = None,
+    with_valid: bool = False,
+) -> h5py.File:
+    """Create an empty view-grid file with datasets sized for ``sizes`` and return it open.
+
+    Features are stored float16, one instance per chunk and uncompressed, so an instance can be
+    written (and re-written when a job resumes) on its own and a split reads at disk speed.
+    """
+    n_elev, n_azim = meta.grid.shape
+    handle = h5py.File(path, "w")
+    for key, value in meta.root_attrs().items():
+        handle.attrs[key] = value
+    handle.create_dataset("classes", data=np.asarray(meta.classes, dtype=object), dtype=_STR)
+    for split in SPLITS:
+        n = int(sizes.get(split, 0))
+        group = handle.create_group(split)
+        shape = (n, n_elev, n_azim, meta.feature_dim)
+        chunks = (1, n_elev, n_azim, meta.feature_dim) if n else None
+        group.create_dataset("feats", shape=shape, dtype=np.float16, chunks=chunks)
+        group.create_dataset("labs", shape=(n,), dtype=np.int64)
+        group.create_dataset("ids", shape=(n,), dtype=_STR)
+        if with_valid:
+            group.create_dataset("valid", shape=(n, n_elev, n_azim), dtype=bool)
+        if thumbnail_size is not None:
+            h, w = thumbnail_size
+            vchunks = (1, n_elev, n_azim, h, w, 3) if n else None
+            group.create_dataset(
+                "views", shape=(n, n_elev, n_azim, h, w, 3), dtype=np.uint8, chunks=vchunks
+            )
+    return handle
+
+
+def write_viewgrid(path: str | Path, meta: ViewGridMeta, splits: dict[str, SplitData]) -> None:
+    """Write a whole view-grid file from in-memory splits, atomically (temp name, then rename)."""
+    first = next(iter(splits.values()))
+    thumb = None if first.views is None else tuple(first.views.shape[3:5])
+    with_valid = any(s.valid is not None for s in splits.values())
+    with atomic_path(path) as tmp:
+        sizes = {name: len(data) for name, data in splits.items()}
+        with create_viewgrid(tmp, meta, sizes, thumb, with_valid) as handle:
+            for name, data in splits.items():
+                group = handle[name]
+                if len(data) == 0:
+                    continue
+                group["feats"][...] = data.feats.astype(np.float16, copy=False)
+                group["labs"][...] = data.labs
+                group["ids"][...] = np.asarray(data.ids, dtype=object)
+                if with_valid:
+                    valid = data.valid
+                    if valid is None:
+                        valid = np.ones(data.feats.shape[:3], dtype=bool)
+                    group["valid"][...] = valid
+                if thumb is not None and data.views is not None:
+                    group["views"][...] = data.views
+
+
+# ------------------------------------------------------------------------------------------ read
+
+
+def _decode(value: Any) -> Any:
+    return value.decode("utf-8") if isinstance(value, bytes) else value
+
+
+class ViewGrid:
+    """A validated view-grid file. Opening checks the structure; splits load on request."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise file_error(self.path, "no such file")
+        try:
+            with h5py.File(self.path, "r") as handle:
+                self.meta = self._read_meta(handle)
+                self.sizes = self._validate_splits(handle)
+                self.has_views = all("views" in handle[s] for s in SPLITS)
+                self.has_valid = all("valid" in handle[s] for s in SPLITS)
+        except OSError as exc:
+            raise file_error(self.path, f"not a readable HDF5 file ({exc.__class__.__name__})")
+
+    # -- validation -----------------------------------------------------------------------------
+    def _fail(self, key: str, problem: str) -> LarError:
+        return file_error(self.path, f"{key}: {problem}")
+
+    def _attr(self, handle: h5py.File, key: str) -> Any:
+        if key not in handle.attrs:
+            raise self._fail(f"attribute '{key}'", "missing (not a lar view-grid file?)")
+        return _decode(handle.attrs[key])
+
+    def _read_meta(self, handle: h5py.File) -> ViewGridMeta:
+        if _decode(handle.attrs.get("format", "")) != FORMAT_NAME:
+            raise self._fail("attribute 'format'", f"is not '{FORMAT_NAME}' (not a lar view-grid file)")
+        version = int(self._attr(handle, "format_version"))
+        if version != FORMAT_VERSION:
+            raise self._fail(
+                "attribute 'format_version'",
+                f"is {version}; this lar reads version {FORMAT_VERSION}",
+            )
+        elevs = tuple(float(x) for x in self._attr(handle, "elevations_deg"))
+        azims = tuple(float(x) for x in self._attr(handle, "azimuths_deg"))
+        shape = tuple(int(x) for x in self._attr(handle, "grid_shape"))
+        if shape != (len(elevs), len(azims)):
+            raise self._fail("attribute 'grid_shape'", f"{shape} disagrees with the listed angles")
+        wrap = [bool(x) for x in self._attr(handle, "wrap")]
+        proprio = str(self._attr(handle, "proprio_axis"))
+        if proprio not in PROPRIO_AXES:
+            raise self._fail("attribute 'proprio_axis'", f"'{proprio}' is not one of {PROPRIO_AXES}")
+        if "classes" not in handle:
+            raise self._fail("/classes", "missing")
+        classes = [_decode(c) for c in handle["classes"][()]]
+        motions = np.asarray(self._attr(handle, "motions"), dtype=np.int64).reshape(-1, 2)
+        prov_keys = ("lar_version", "created", "config", "inputs_sha256")
+        return ViewGridMeta(
+            dataset=str(self._attr(handle, "dataset")),
+            grid=GridSpec(elevs, azims, wrap[0], wrap[1]),
+            classes=classes,
+            feature_dim=int(self._attr(handle, "feature_dim")),
+            motions=motions,
+            default_T=int(self._attr(handle, "default_T")),
+            proprio_axis=proprio,
+            backbone=str(self._attr(handle, "backbone")),
+            weights_sha256=str(self._attr(handle, "weights_sha256")),
+            fov_deg=float(self._attr(handle, "fov_deg")),
+            view_size=tuple(int(x) for x in self._attr(handle, "view_size")),
+            provenance={k: str(_decode(handle.attrs[k])) for k in prov_keys if k in handle.attrs},
+            extra=json.loads(_decode(handle.attrs.get("extra", "{}"))),
+        )
+
+    def _validate_splits(self, handle: h5py.File) -> dict[str, int]:
+        n_elev, n_azim = self.meta.grid.shape
+        n_classes = len(self.meta.classes)
+        sizes: dict[str, int] = {}
+        for split in SPLITS:
+            for key in ("feats", "labs", "ids"):
+                if f"{split}/{key}" not in handle:
+                    raise self._fail(f"/{split}/{key}", "missing")
+            feats, labs, ids = handle[f"{split}/feats"], handle[f"{split}/labs"], handle[f"{split}/ids"]
+            n = feats.shape[0]
+            expected = (n, n_elev, n_azim, self.meta.feature_dim)
+            if feats.shape != expected:
+                raise self._fail(f"/{split}/feats", f"shape {feats.shape}, expected {expected}")
+            if labs.shape != (n,) or ids.shape != (n,):
+                raise self._fail(
+                    f"/{split}/labs", f"{labs.shape[0]} labels and {ids.shape[0]} ids for {n} instances"
+                )
+            if n:
+                labels = labs[()]
+                if labels.min() < 0 or labels.max() >= n_classes:
+                    raise self._fail(
+                        f"/{split}/labs",
+                        f"label {int(labels.max() if labels.max() >= n_classes else labels.min())}"
+                        f" outside 0..{n_classes - 1}",
+                    )
+                for i in sorted({0, n // 2, n - 1}):
+                    if not np.isfinite(feats[i]).all():
+                        raise self._fail(f"/{split}/feats", f"instance {i} holds NaN or inf")
+            for key, tail in (("valid", (n, n_elev, n_azim)), ("views", None)):
+                if key in handle[split]:
+                    got = handle[f"{split}/{key}"].shape
+                    if (tail is not None and got != tail) or (tail is None and got[:3] != (n, n_elev, n_azim)):
+                        raise self._fail(f"/{split}/{key}", f"shape {got} disagrees with /{split}/feats")
+            sizes[split] = n
+        return sizes
+
+    # -- loading --------------------------------------------------------------------------------
+    def load_split(self, split: str, with_views: bool = False) -> SplitData:
+        """Read one split into memory: features straight into a preallocated float16 array."""
+        if split not in SPLITS:
+            raise LarError(f"unknown split '{split}' (choose from {', '.join(SPLITS)})")
+        with h5py.File(self.path, "r") as handle:
+            group = handle[split]
+            dset = group["feats"]
+            feats = np.empty(dset.shape, dtype=np.float16)
+            if feats.size:
+                dset.read_direct(feats)
+            labs = group["labs"][()].astype(np.int64)
+            ids = [_decode(x) for x in group["ids"][()]]
+            valid = group["valid"][()].astype(bool) if "valid" in group else None
+            views = group["views"][()] if with_views and "views" in group else None
+        if with_views and views is None:
+            raise file_error(self.path, f"/{split}/views: this file stores no thumbnails")
+        return SplitData(feats=feats, labs=labs, ids=ids, valid=valid, views=views)
+
+    def load_views(self, split: str, indices: Iterable[int]) -> np.ndarray:
+        """Thumbnails of a few instances (for pictures), without loading the whole split."""
+        if not self.has_views:
+            raise file_error(self.path, f"/{split}/views: this file stores no thumbnails")
+        with h5py.File(self.path, "r") as handle:
+            dset = handle[f"{split}/views"]
+            return np.stack([dset[int(i)] for i in indices])
+
+
+def open_viewgrid(path: str | Path) -> ViewGrid:
+    """Open and validate a view-grid file; raise a one-line :class:`LarError` when it is bad."""
+    return ViewGrid(path)
+
+
+def describe(grid: ViewGrid) -> str:
+    """A human-readable summary for ``lar info``: shapes, classes, counts per split, provenance."""
+    meta = grid.meta
+    n_elev, n_azim = meta.grid.shape
+    lines = [
+        f"file:        {grid.path}",
+        f"dataset:     {meta.dataset}  (format {FORMAT_NAME} v{FORMAT_VERSION})",
+        f"grid:        {n_elev} elevations x {n_azim} azimuths"
+        f"  (wrap: elevation={meta.grid.wrap_elev}, azimuth={meta.grid.wrap_azim})",
+        f"elevations:  {', '.join(f'{e:g}' for e in meta.grid.elevations_deg)} deg",
+        f"azimuths:    {', '.join(f'{a:g}' for a in meta.grid.azimuths_deg)} deg",
+        f"features:    {meta.feature_dim}-d float16 from '{meta.backbone}'"
+        + (f" (weights sha256 {meta.weights_sha256[:12]})" if meta.weights_sha256 else ""),
+        f"views:       fov {meta.fov_deg:g} deg, size {meta.view_size[0]}x{meta.view_size[1]},"
+        f" thumbnails {'yes' if grid.has_views else 'no'}",
+        f"episodes:    {len(meta.motions)} default moves, T={meta.default_T},"
+        f" proprioception: {meta.proprio_axis}",
+        f"classes:     {len(meta.classes)}: {', '.join(meta.classes[:12])}"
+        + (" ..." if len(meta.classes) > 12 else ""),
+        "splits:      " + ", ".join(f"{s} {grid.sizes[s]}" for s in SPLITS),
+    ]
+    for key in ("lar_version", "created", "config"):
+        if key in meta.provenance:
+            lines.append(f"{key + ':':<13}{meta.provenance[key]}")
+    for key, value in sorted(meta.extra.items()):
+        lines.append(f"{key + ':':<13}{value}")
+    return "\n".join(lines)

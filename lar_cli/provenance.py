@@ -1,0 +1,72 @@
+"""How every output file records how it was made, and how it is written safely.
+
+Each file lar writes carries ``lar_version``, ``created`` (UTC, ISO 8601), the resolved config
+as JSON and the sha256 of its inputs, so a result can always be traced back to its recipe.
+Files are written under a temporary name and renamed into place, so an interrupted job never
+leaves a half-written file where a finished one is expected.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterator
+
+from lar_cli import __version__
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes, read in chunks so large HDF5 files do not fill memory."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def utc_now() -> str:
+    """The current time as an ISO 8601 UTC string (seconds precision)."""
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def provenance(config: dict[str, Any], inputs: dict[str, str] | None = None) -> dict[str, str]:
+    """The attributes every output records: version, creation time, config, input hashes."""
+    return {
+        "lar_version": __version__,
+        "created": utc_now(),
+        "config": json.dumps(config, sort_keys=True, default=str),
+        "inputs_sha256": json.dumps(inputs or {}, sort_keys=True),
+    }
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling path; rename it onto ``path`` only if the block succeeds.
+
+    A crash or Ctrl-C inside the block leaves any existing ``path`` untouched and removes the
+    partial temporary file.
+    """
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write a small text file (JSON, Markdown, LaTeX) via a temporary name and a rename."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented JSON, atomically."""
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")

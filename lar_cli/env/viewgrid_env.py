@@ -1,0 +1,133 @@
+"""Batched episodes on an in-memory view grid.
+
+An episode is an instance (which scene or video) and a pose (elevation index, azimuth index).
+Every operation here takes a whole batch of episodes as tensors, so a training step never loops
+over episodes in Python. Features stay float16 in memory (the grid of a SUN360-scale split is
+gigabytes); only the gathered views of a batch are converted to float32.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from lar_cli.data.viewgrid import SplitData, ViewGridMeta
+from lar_cli.errors import LarError
+
+
+def block_motions(max_d_elev: int, max_d_azim: int) -> np.ndarray:
+    """All moves (d_elev, d_azim) in a centred block; SUN360's 5x7 block is ``(2, 3)``."""
+    elev, azim = np.meshgrid(
+        np.arange(-max_d_elev, max_d_elev + 1), np.arange(-max_d_azim, max_d_azim + 1), indexing="ij"
+    )
+    return np.stack([elev.ravel(), azim.ravel()], axis=1).astype(np.int64)
+
+
+def axis_motions(max_step: int) -> np.ndarray:
+    """Moves along the azimuth axis only (a one-axis turntable such as GERMS), stay included."""
+    return block_motions(0, max_step)
+
+
+class ViewGridEnv:
+    """Moves, observations and proprioception for batches of episodes on one split."""
+
+    def __init__(
+        self,
+        split: SplitData,
+        meta: ViewGridMeta,
+        motions: np.ndarray | None = None,
+        wrap: tuple[bool, bool] | None = None,
+        device: str | torch.device = "cpu",
+    ):
+        self.device = torch.device(device)
+        self.feats = torch.from_numpy(split.feats).to(self.device)  # (N, E, A, F) float16
+        self.labels = torch.from_numpy(split.labs).to(self.device)
+        self.valid = None if split.valid is None else torch.from_numpy(split.valid).to(self.device)
+        self.n_elev, self.n_azim = meta.grid.shape
+        self.wrap_elev, self.wrap_azim = wrap if wrap is not None else (meta.grid.wrap_elev, meta.grid.wrap_azim)
+        moves = meta.motions if motions is None else np.asarray(motions, dtype=np.int64).reshape(-1, 2)
+        if len(moves) == 0:
+            raise LarError("the motion set is empty")
+        self.motions = torch.as_tensor(moves, dtype=torch.long, device=self.device)  # (M, 2)
+        self.proprio_axis = meta.proprio_axis
+        self.n_classes = len(meta.classes)
+
+    # -- sizes ----------------------------------------------------------------------------------
+    @property
+    def n_instances(self) -> int:
+        return int(self.labels.shape[0])
+
+    @property
+    def n_moves(self) -> int:
+        return int(self.motions.shape[0])
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.feats.shape[-1])
+
+    @property
+    def proprio_dim(self) -> int:
+        return 0 if self.proprio_axis == "none" else 1
+
+    # -- poses ----------------------------------------------------------------------------------
+    def random_starts(self, instances: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """A uniformly random valid pose for each episode, (B, 2) long."""
+        scores = torch.rand(
+            (len(instances), self.n_elev * self.n_azim), generator=generator, device=self.device
+        )
+        if self.valid is not None:
+            scores = scores.masked_fill(~self.valid[instances].reshape(len(instances), -1), -1.0)
+        flat = scores.argmax(dim=1)
+        return torch.stack([flat // self.n_azim, flat % self.n_azim], dim=1)
+
+    def spread_starts(self, stride: int) -> torch.Tensor:
+        """Every ``stride``-th elevation and azimuth, (S, 2): the fixed start set for evaluation."""
+        elev = torch.arange(0, self.n_elev, stride, device=self.device)
+        azim = torch.arange(0, self.n_azim, stride, device=self.device)
+        grid = torch.cartesian_prod(elev, azim)
+        return grid.reshape(-1, 2)
+
+    def move(self, poses: torch.Tensor, move_idx: torch.Tensor) -> torch.Tensor:
+        """Apply moves; each axis wraps or clamps at its edges as the grid says."""
+        target = poses + self.motions[move_idx]
+        elev, azim = target[:, 0], target[:, 1]
+        elev = elev % self.n_elev if self.wrap_elev else elev.clamp(0, self.n_elev - 1)
+        azim = azim % self.n_azim if self.wrap_azim else azim.clamp(0, self.n_azim - 1)
+        return torch.stack([elev, azim], dim=1)
+
+    def move_mask(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """(B, M) bool: which moves land on a view that exists (all of them without a mask)."""
+        batch = len(instances)
+        if self.valid is None:
+            return torch.ones((batch, self.n_moves), dtype=torch.bool, device=self.device)
+        every = self.move(
+            poses.repeat_interleave(self.n_moves, dim=0),
+            torch.arange(self.n_moves, device=self.device).repeat(batch),
+        ).reshape(batch, self.n_moves, 2)
+        return self.valid[instances[:, None], every[..., 0], every[..., 1]]
+
+    def random_moves(
+        self, instances: torch.Tensor, poses: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """A uniformly random allowed move for each episode, (B,) long."""
+        scores = torch.rand((len(instances), self.n_moves), generator=generator, device=self.device)
+        scores = scores.masked_fill(~self.move_mask(instances, poses), -1.0)
+        return scores.argmax(dim=1)
+
+    # -- what the agent senses ------------------------------------------------------------------
+    def observe(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """The feature vectors seen at ``poses``, (B, F) float32."""
+        return self.feats[instances, poses[:, 0], poses[:, 1]].float()
+
+    def proprio(self, poses: torch.Tensor) -> torch.Tensor:
+        """The agent's knowledge of its own pose along the proprioceptive axis, scaled to [-1, 1]."""
+        if self.proprio_axis == "none":
+            return poses.new_zeros((len(poses), 0), dtype=torch.float32)
+        axis, size = (0, self.n_elev) if self.proprio_axis == "elevation" else (1, self.n_azim)
+        return (poses[:, axis : axis + 1].float() / max(size - 1, 1)) * 2.0 - 1.0
+
+    def motion_vectors(self, move_idx: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """The (d_elev, d_azim) of the chosen moves as floats; zeros for the first view."""
+        if move_idx is None:
+            return torch.zeros((batch, 2), dtype=torch.float32, device=self.device)
+        return self.motions[move_idx].float()

@@ -1,0 +1,35 @@
+"""The methods of Table 1, one small module each, looked up by name."""
+
+from __future__ import annotations
+
+
+from lar_cli.errors import LarError
+from lar_cli.methods.base import Agent, Method, Rollout
+
+_REGISTRY: dict[str, type[Method]] = {}
+
+
+def register(cls: type[Method]) -> type[Method]:
+    """Class decorator: make a method available to ``lar train --method NAME``."""
+    if cls.name in _REGISTRY:
+        raise ValueError(f"method '{cls.name}' registered twice")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def method_names() -> list[str]:
+    """Every registered method, in registration (table) order."""
+    return list(_REGISTRY)
+
+
+def get_method(name: str) -> Method:
+    """An instance of the named method, or a one-line error listing the ones that exist."""
+    if name not in _REGISTRY:
+        raise LarError(f"unknown method '{name}' (choose from: {', '.join(method_names())})")
+    return _REGISTRY[name]()
+
+
+# Importing the modules registers them; the order here is the order of the table's rows.
+from lar_cli.methods import chance  # noqa: E402,F401
+
+__all__ = ["Agent", "Method", "Rollout", "get_method", "method_names", "register"]

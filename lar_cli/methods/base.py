@@ -1,0 +1,62 @@
+"""What every method provides: training into a run directory, and an agent that acts.
+
+A *method* (a row of the paper's Table 1) is a small module registered by name. Training writes
+a run directory (see :mod:`lar_cli.runs`); evaluation loads the run's :class:`Agent` and asks it
+for rollouts. Every agent answers the same question — the class log-posterior after each of the
+T views and the poses it visited — so one evaluation serves learned policies, random baselines
+and the prior information-theoretic methods alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import torch
+
+from lar_cli.env import ViewGridEnv
+
+
+@dataclass
+class Rollout:
+    """The outcome of a batch of episodes."""
+
+    log_probs: torch.Tensor  # (B, T, C): the class log-posterior believed after each step
+    poses: torch.Tensor  # (B, T, 2): the (elevation, azimuth) index visited at each step
+
+
+class Agent(Protocol):
+    """Something that looks around a view grid and names what it sees."""
+
+    def rollout(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        starts: torch.Tensor,
+        T: int,
+        greedy: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> Rollout:
+        """Run one episode per (instance, start pose) for T steps."""
+        ...
+
+
+class Method:
+    """Base class of a registered method. Subclasses set the class attributes and override."""
+
+    name: ClassVar[str]
+    label: ClassVar[str]  # the row name in the results table
+    group: ClassVar[str]  # "passive", "random", "prior" or "ours": the table's row groups
+    readout_of: ClassVar[str | None] = None  # evaluated from another method's trained run
+
+    def default_config(self, dataset_kind: str) -> dict[str, Any]:
+        """Hyper-parameters for a dataset kind ("sun360", "germs", ...), overridable by --set."""
+        return {}
+
+    def train(self, context: Any) -> None:
+        """Train into ``context.run`` (a :class:`lar_cli.runs.RunDir`)."""
+        raise NotImplementedError
+
+    def load_agent(self, run: Any, device: str = "cpu") -> Agent:
+        """The trained agent of ``run`` (checkpoints are loaded with ``weights_only=True``)."""
+        raise NotImplementedError

@@ -1,0 +1,57 @@
+"""Chance: always answer the training set's most frequent class (the paper's "Chance" row).
+
+On SUN360 the paper's 14.08% is the majority-class rate, so this is what we report too.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from lar_cli.env import ViewGridEnv
+from lar_cli.methods import register
+from lar_cli.methods.base import Method, Rollout
+
+
+class PriorAgent:
+    """Ignores every view and answers with fixed class log-probabilities."""
+
+    def __init__(self, log_prior: torch.Tensor):
+        self.log_prior = log_prior
+
+    def rollout(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        starts: torch.Tensor,
+        T: int,
+        greedy: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> Rollout:
+        batch = len(instances)
+        log_probs = self.log_prior.to(env.device).expand(batch, T, -1).clone()
+        return Rollout(log_probs=log_probs, poses=starts[:, None, :].expand(batch, T, 2).clone())
+
+
+def class_prior(labels: torch.Tensor, n_classes: int) -> torch.Tensor:
+    """Class frequencies of a label vector, (C,)."""
+    return torch.bincount(labels, minlength=n_classes).float() / max(len(labels), 1)
+
+
+@register
+class Chance(Method):
+    name = "chance"
+    label = "Chance"
+    group = "passive"
+
+    def train(self, context: Any) -> None:
+        prior = class_prior(torch.from_numpy(context.train.labs), len(context.meta.classes))
+        context.run.save_checkpoint("best", {"prior": prior})
+        context.run.save_checkpoint("last", {"prior": prior})
+
+    def load_agent(self, run: Any, device: str = "cpu") -> PriorAgent:
+        prior = run.load_checkpoint("best")["prior"]
+        majority = torch.full_like(prior, -1e9)
+        majority[prior.argmax()] = 0.0  # all mass on the majority class
+        return PriorAgent(torch.log_softmax(majority, dim=0))

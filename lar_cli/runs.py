@@ -1,0 +1,99 @@
+"""The run directory: everything one training run leaves behind, in one documented place.
+
+::
+
+    RUN_DIR/
+      config.json      resolved config: method, data file and its sha256, seed, T, hyper-parameters
+      metrics.jsonl    one JSON record per epoch (losses, accuracies, seconds)
+      best.pt / last.pt checkpoints (tensors and plain containers only: loaded weights_only)
+      finished.json    written last; its presence means the run is complete
+      eval.json        cached evaluation (written by ``lar eval``)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from lar_cli.errors import file_error
+from lar_cli.provenance import atomic_path, write_json_atomic
+
+
+class RunDir:
+    """Paths and safe reads/writes of one run directory."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / "metrics.jsonl"
+
+    @property
+    def finished_path(self) -> Path:
+        return self.path / "finished.json"
+
+    def checkpoint_path(self, name: str) -> Path:
+        return self.path / f"{name}.pt"
+
+    # -- config and status ----------------------------------------------------------------------
+    def write_config(self, config: dict[str, Any]) -> None:
+        write_json_atomic(self.config_path, config)
+
+    def read_config(self) -> dict[str, Any]:
+        if not self.config_path.is_file():
+            raise file_error(self.path, "not a lar run directory (no config.json)")
+        try:
+            return json.loads(self.config_path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise file_error(self.config_path, f"not valid JSON ({exc.msg}, line {exc.lineno})")
+
+    def is_finished(self) -> bool:
+        return self.finished_path.is_file()
+
+    def mark_finished(self, summary: dict[str, Any]) -> None:
+        write_json_atomic(self.finished_path, summary)
+
+    # -- metrics --------------------------------------------------------------------------------
+    def append_metrics(self, record: dict[str, Any]) -> None:
+        """Append one epoch's record; one line per write so a kill loses at most that line."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        with open(self.metrics_path, "a", encoding="utf-8") as handle:
+            handle.write(json.dumps(record, sort_keys=True) + "\n")
+
+    def read_metrics(self) -> list[dict[str, Any]]:
+        if not self.metrics_path.is_file():
+            return []
+        lines = self.metrics_path.read_text(encoding="utf-8").splitlines()
+        return [json.loads(line) for line in lines if line.strip()]
+
+    def truncate_metrics(self, n_records: int) -> None:
+        """Keep the first ``n_records`` records (resuming from a checkpoint older than the log)."""
+        kept = self.read_metrics()[:n_records]
+        with atomic_path(self.metrics_path) as tmp:
+            tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in kept), encoding="utf-8")
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def has_checkpoint(self, name: str) -> bool:
+        return self.checkpoint_path(name).is_file()
+
+    def save_checkpoint(self, name: str, state: dict[str, Any]) -> None:
+        """Save atomically, so a kill mid-write never corrupts the previous checkpoint."""
+        with atomic_path(self.checkpoint_path(name)) as tmp:
+            torch.save(state, tmp)
+
+    def load_checkpoint(self, name: str, device: str = "cpu") -> dict[str, Any]:
+        path = self.checkpoint_path(name)
+        if not path.is_file():
+            raise file_error(path, "checkpoint missing (was the run trained?)")
+        try:
+            return torch.load(path, map_location=device, weights_only=True)
+        except Exception as exc:  # torch raises several types for corrupt or unsafe files
+            raise file_error(path, f"cannot load checkpoint ({exc.__class__.__name__})")

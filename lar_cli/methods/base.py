@@ -14,7 +14,9 @@ from typing import Any, ClassVar, Protocol
 
 import torch
 
+from lar_cli.data.viewgrid import SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
+from lar_cli.runs import RunDir
 
 
 @dataclass
@@ -41,6 +43,21 @@ class Agent(Protocol):
         ...
 
 
+@dataclass
+class TrainContext:
+    """Everything a method's ``train`` needs, resolved by the training driver."""
+
+    run: RunDir
+    meta: ViewGridMeta
+    train: SplitData
+    val: SplitData
+    config: dict[str, Any]  # the method's resolved hyper-parameters (defaults + --config + --set)
+    seed: int
+    T: int
+    device: str = "cpu"
+    quiet: bool = False
+
+
 class Method:
     """Base class of a registered method. Subclasses set the class attributes and override."""
 
@@ -53,10 +70,10 @@ class Method:
         """Hyper-parameters for a dataset kind ("sun360", "germs", ...), overridable by --set."""
         return {}
 
-    def train(self, context: Any) -> None:
-        """Train into ``context.run`` (a :class:`lar_cli.runs.RunDir`)."""
+    def train(self, context: TrainContext) -> None:
+        """Train into ``context.run``, resumable from its last checkpoint."""
         raise NotImplementedError
 
-    def load_agent(self, run: Any, device: str = "cpu") -> Agent:
+    def load_agent(self, run: RunDir, device: str = "cpu") -> Agent:
         """The trained agent of ``run`` (checkpoints are loaded with ``weights_only=True``)."""
         raise NotImplementedError

@@ -5,13 +5,12 @@ On SUN360 the paper's 14.08% is the majority-class rate, so this is what we repo
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import register
-from lar_cli.methods.base import Method, Rollout
+from lar_cli.methods.base import Method, Rollout, TrainContext
+from lar_cli.runs import RunDir
 
 
 class PriorAgent:
@@ -45,12 +44,12 @@ class Chance(Method):
     label = "Chance"
     group = "passive"
 
-    def train(self, context: Any) -> None:
+    def train(self, context: TrainContext) -> None:
         prior = class_prior(torch.from_numpy(context.train.labs), len(context.meta.classes))
         context.run.save_checkpoint("best", {"prior": prior})
         context.run.save_checkpoint("last", {"prior": prior})
 
-    def load_agent(self, run: Any, device: str = "cpu") -> PriorAgent:
+    def load_agent(self, run: RunDir, device: str = "cpu") -> PriorAgent:
         prior = run.load_checkpoint("best")["prior"]
         majority = torch.full_like(prior, -1e9)
         majority[prior.argmax()] = 0.0  # all mass on the majority class

@@ -32,3 +32,11 @@ class UserError(click.ClickException):
 quiet_option = click.option(
     "--quiet", is_flag=True, help="No progress bars or chatter (bars are off anyway when not a terminal)."
 )
+
+
+def parse_size(text: str, option: str) -> tuple[int, int]:
+    """Parse ``AxB`` (e.g. ``12x12`` or ``512x256``) into two positive ints, or fail in one line."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise click.BadParameter(f"'{text}' is not of the form AxB with positive integers", param_hint=option)
+    return int(parts[0]), int(parts[1])

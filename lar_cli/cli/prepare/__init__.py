@@ -11,3 +11,8 @@ from lar_cli.cli.common import LarGroup
 def group() -> None:
     """Turn raw data into view-grid HDF5 files."""
 
+
+
+from lar_cli.cli.prepare import germs  # noqa: E402 - the group must exist before its commands
+
+group.add_command(germs.command)

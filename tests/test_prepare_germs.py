@@ -260,6 +260,8 @@ def test_a_val_source_forms_the_val_split(tmp_path, splits):
     out = tmp_path / "g.h5"
     run_cli("prepare", "germs", folder, out, "--quiet")
     assert open_viewgrid(out).sizes == {"train": 9, "val": 9, "test": 9}
+    run_cli("prepare", "germs", *(folder / s for s in ("train", "validation", "test")), out, "--quiet")
+    assert open_viewgrid(out).sizes == {"train": 9, "val": 9, "test": 9}
     result = run_cli("prepare", "germs", folder, tmp_path / "h.h5", "--val-videos", "1", expect=2)
     assert "val source" in result.output
 
@@ -354,16 +356,19 @@ def test_bin_video_wraps_angles_on_a_full_circle():
     np.testing.assert_array_equal(bin_video(angles, bins), [1, 2, -1, 0])
 
 
-def test_split_words_come_from_the_file_name_then_its_folders(tmp_path):
-    root = tmp_path
-    assert split_of(root / "train-left.pickle", root) == "train"
-    assert split_of(root / "GERMS_Testing.mat", root) == "test"
+def test_split_words_come_from_the_file_name_then_its_folders_inside_src(tmp_path):
+    root = tmp_path / "release"
+    assert split_of(root / "train-left.pickle") == "train"
+    assert split_of(root / "GERMS_Testing.mat") == "test"
     assert split_of(root / "val" / "part1.mat", root) == "val"
+    assert split_of(root / "test" / "part1.mat", root / "test") == "test"  # SRC itself counts
     assert split_of(root / "test" / "train.mat", root) == "train"  # the file's own name wins
     with pytest.raises(LarError, match="several splits"):
-        split_of(root / "train_test.mat", root)
+        split_of(root / "train_test.mat")
     with pytest.raises(LarError, match="cannot tell its split"):
-        split_of(root / "trainset.mat", root)
+        split_of(root / "trainset.mat")
+    with pytest.raises(LarError, match="cannot tell its split"):
+        split_of(tmp_path / "test" / "part1.mat")  # a folder is only consulted inside SRC
 
 
 def test_angle_bins_call_a_circle_full_only_within_one_bin_of_360(tmp_path, splits):

@@ -110,10 +110,19 @@ class GermsSummary:
 # -------------------------------------------------------------------------------- finding files
 
 
-def split_of(path: Path, root: Path) -> str:
-    """The split a file belongs to, told by a word in its name or, failing that, in a folder
-    between it and ``root`` (nearest first): ``train-left.pickle``, ``test.mat``, ``val/a.mat``."""
-    folders = [p.name for p in path.relative_to(root).parents if p.name]
+def split_of(path: Path, root: Path | None = None) -> str:
+    """The split a file belongs to, told by a word in its own name or, failing that, in the
+    name of a folder between it and ``root`` (a SRC folder, itself included), nearest first:
+    ``train-left.pickle``, ``test.mat``, ``SRC/val/a.mat``. Folders above SRC never count, so a
+    path such as ``/home/test/...`` cannot decide a split."""
+    folders = []
+    if root is not None:
+        folder = path.parent
+        while True:
+            folders.append(folder.name)
+            if folder == root or folder == folder.parent:
+                break
+            folder = folder.parent
     for part in [path.stem, *folders]:
         words = set(re.split(r"[^a-z0-9]+", part.lower()))
         found = [split for split, names in SPLIT_WORDS.items() if words & set(names)]
@@ -122,7 +131,7 @@ def split_of(path: Path, root: Path) -> str:
         if found:
             return found[0]
     raise file_error(
-        path, "cannot tell its split: put train, val or test in the file name or a folder name"
+        path, "cannot tell its split: put train, val or test in the file name or a SRC folder's name"
     )
 
 
@@ -138,7 +147,7 @@ def find_sources(sources: Iterable[str | Path]) -> list[tuple[Path, str]]:
         elif source.is_file():
             if source.suffix.lower() not in SUFFIX_KIND:
                 raise file_error(source, "not a .mat, .pickle or .pkl file")
-            found.append((source, split_of(source, source.parent)))
+            found.append((source, split_of(source)))
         else:
             raise file_error(source, "no such file or folder")
     splits = {split for _, split in found}
@@ -172,8 +181,11 @@ def _read_rows(open_matrix: Callable[[], Any], rows_first: bool, feature_dim: in
         for b in np.unique(rows // block):
             lo, hi = int(b) * block, (int(b) + 1) * block
             mask = (rows >= lo) & (rows < hi)
-            chunk = matrix[lo:hi] if rows_first else np.asarray(matrix[:, lo:hi]).T
-            out[mask] = np.asarray(chunk)[rows[mask] - lo]
+            wanted = rows[mask] - lo
+            if rows_first:
+                out[mask] = np.asarray(matrix[lo:hi])[wanted]
+            else:
+                out[mask] = np.asarray(matrix[:, lo:hi])[:, wanted].T
     return out
 
 
@@ -461,7 +473,10 @@ def _videos_of(f: FrameFile, classes: np.ndarray, bins: AngleBins) -> list[_Vide
         chosen.append(np.where(local >= 0, frames[local], -1))
     needed = np.unique(np.concatenate(chosen))
     needed = needed[needed >= 0]
-    feats = f.read_rows(needed)
+    try:
+        feats = f.read_rows(needed)
+    except (TypeError, ValueError) as exc:  # a cell, struct or string array where numbers belong
+        raise file_error(f.path, f"data: not a numeric matrix ({exc})") from None
     bad = ~np.isfinite(feats).all(axis=1)
     if bad.any():
         raise file_error(f.path, f"data: frame {needed[np.argmax(bad)]} holds NaN or inf")

@@ -377,3 +377,18 @@ def test_angle_bins_call_a_circle_full_only_within_one_bin_of_360(tmp_path, spli
     f.joints_deg = np.array([0.0, 300.0])
     assert not angle_bins([f], GermsConfig(bins=12)).full_circle  # 60-degree gap > 30
     assert angle_bins([f], GermsConfig(bins=4)).full_circle  # 60-degree gap < 90
+
+
+def test_files_must_agree_on_the_feature_size(tmp_path, splits):
+    train = write_mat_v5(tmp_path / "train.mat", splits["train"])
+    test = write_mat_v5(tmp_path / "test.mat", make_split("test", dim=6))
+    result = run_cli("prepare", "germs", train, test, tmp_path / "o.h5", expect=2)
+    assert f"{test}: features are 6-d but {train} has 4-d" in result.output
+
+
+def test_lar_info_shows_the_binning(tmp_path, lead_layout):
+    out = tmp_path / "g.h5"
+    prepare_germs([lead_layout], out, quiet=True)
+    text = run_cli("info", out).output
+    assert "1 elevations x 12 azimuths" in text and "azimuth=True" in text
+    assert "bin_width_deg: 30.0" in text and "proprioception: azimuth" in text

@@ -20,7 +20,7 @@ import pickle
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, ContextManager, Iterable, NamedTuple
 
 import h5py
 import numpy as np
@@ -43,6 +43,16 @@ FLOAT16_MAX = float(np.finfo(np.float16).max)
 _READ_BLOCK_BYTES = 64 << 20  # how much of a v7.3 feature matrix one read may pull in
 
 RowReader = Callable[[np.ndarray], np.ndarray]
+
+
+class _Raw(NamedTuple):
+    """What a format reader hands back before any checking."""
+
+    small: dict[str, np.ndarray]  # joints, labels, track as stored
+    names: list[str | None] | None
+    data_shape: tuple[int, ...]
+    prefer_rows: bool  # the format's own layout, used when N == F leaves it open
+    open_matrix: Callable[[], ContextManager[Any]]
 
 
 @dataclass(frozen=True)
@@ -172,7 +182,9 @@ def _rows_first(shape: tuple[int, ...], n: int, prefer_rows: bool, path: Path) -
     return (0 if prefer_rows else 1) in candidates if len(candidates) > 1 else candidates[0] == 0
 
 
-def _read_rows(open_matrix: Callable[[], Any], rows_first: bool, feature_dim: int, rows: np.ndarray) -> np.ndarray:
+def _read_rows(
+    open_matrix: Callable[[], ContextManager[Any]], rows_first: bool, feature_dim: int, rows: np.ndarray
+) -> np.ndarray:
     """The feature vectors of frames ``rows`` (sorted, unique) as float32, read in blocks of
     neighbouring frames so an HDF5 matrix is read sequentially rather than frame by frame."""
     out = np.empty((len(rows), feature_dim), dtype=np.float32)
@@ -233,7 +245,7 @@ def _h5_strings(handle: h5py.File, dset: h5py.Dataset) -> list[str]:
     return ["".join(chr(int(c)) for c in column).rstrip() for column in chars.T]
 
 
-def _read_mat(path: Path) -> tuple[dict[str, np.ndarray], list[str] | None, tuple, bool, Callable]:
+def _read_mat(path: Path) -> _Raw:
     """The small arrays, names, data shape, preferred layout and matrix opener of a MAT file."""
     if h5py.is_hdf5(path):
         try:
@@ -241,11 +253,11 @@ def _read_mat(path: Path) -> tuple[dict[str, np.ndarray], list[str] | None, tupl
         except OSError as exc:
             raise file_error(path, f"not a readable MATLAB v7.3 file ({exc})") from None
         with handle:
-            _require_keys(path, set(handle.keys()))
+            _require_keys(path, {k for k in handle.keys() if isinstance(handle[k], h5py.Dataset)})
             small = {key: np.asarray(handle[key][()]) for key in MAT_KEYS[1:]}
             names = _h5_strings(handle, handle["names"]) if "names" in handle else None
             shape = tuple(handle["data"].shape)
-        return small, names, shape, False, lambda: _v73_matrix(path)
+        return _Raw(small, names, shape, False, lambda: _v73_matrix(path))
     try:
         listing = {name: shape for name, shape, _ in scipy.io.whosmat(path)}
     except Exception as exc:
@@ -254,7 +266,7 @@ def _read_mat(path: Path) -> tuple[dict[str, np.ndarray], list[str] | None, tupl
     loaded = _loadmat(path, [*MAT_KEYS[1:], "names"])
     small = {key: np.asarray(loaded[key]) for key in MAT_KEYS[1:]}
     names = _mat_strings(loaded["names"]) if "names" in loaded else None
-    return small, names, tuple(listing["data"]), True, lambda: _v5_matrix(path)
+    return _Raw(small, names, tuple(listing["data"]), True, lambda: _v5_matrix(path))
 
 
 def _require_keys(path: Path, present: set[str]) -> None:
@@ -275,17 +287,21 @@ def _pickle_names(value: Any, base: int, path: Path) -> list[str | None]:
         if not by_label:
             return []
         if min(by_label) < 0:
-            raise file_error(path, f"object-name dict maps to label {min(by_label) + base}, below the label base {base}")
+            raise file_error(
+                path, f"object-name dict maps to label {min(by_label) + base}, below the label base {base}"
+            )
         return [by_label.get(k) for k in range(max(by_label) + 1)]
     if isinstance(value, (list, tuple, np.ndarray)):
         return [str(v) for v in np.asarray(value, dtype=object).ravel()]
     raise file_error(path, f"5th element is a {type(value).__name__}, expected object names (dict or list)")
 
 
-def _read_pickle(path: Path, allow: bool, base: int) -> tuple[dict[str, np.ndarray], list | None, tuple, bool, Callable]:
+def _read_pickle(path: Path, allow: bool, base: int) -> _Raw:
     """The pickle layout of the GERMS authors' code: (features, joints, labels, tracks[, names])."""
     if not allow:
-        raise file_error(path, "is a pickle, and unpickling can run arbitrary code; pass --allow-pickle if you trust it")
+        raise file_error(
+            path, "is a pickle, and unpickling can run arbitrary code; pass --allow-pickle if you trust it"
+        )
     try:
         with open(path, "rb") as handle:
             obj = pickle.load(handle, encoding="latin1")  # the authors' pickles come from Python 2
@@ -299,7 +315,7 @@ def _read_pickle(path: Path, allow: bool, base: int) -> tuple[dict[str, np.ndarr
         raise file_error(path, "features (1st element) are not a numeric matrix") from None
     small = dict(zip(MAT_KEYS[1:], (np.asarray(v) for v in obj[1:4])))
     names = _pickle_names(obj[4], base, path) if len(obj) == 5 else None
-    return small, names, data.shape, True, lambda: contextlib.nullcontext(data)
+    return _Raw(small, names, data.shape, True, lambda: contextlib.nullcontext(data))
 
 
 # --------------------------------------------------------------------------------- validation
@@ -307,6 +323,7 @@ def _read_pickle(path: Path, allow: bool, base: int) -> tuple[dict[str, np.ndarr
 
 def _vector(path: Path, key: str, value: np.ndarray) -> np.ndarray:
     """A per-frame array as 1-D; (N,), (N,1) and (1,N) all count as one value per frame."""
+    value = np.atleast_1d(value)
     if value.size and value.size != max(value.shape):
         raise file_error(path, f"{key}: shape {value.shape}, expected one value per frame")
     if not np.issubdtype(value.dtype, np.number) or np.iscomplexobj(value):
@@ -355,10 +372,8 @@ def read_frames(path: Path, split: str, config: GermsConfig) -> FrameFile:
     """First pass over one source: read and check everything but the feature matrix."""
     kind = SUFFIX_KIND[path.suffix.lower()]
     base = DEFAULT_LABEL_BASE[kind] if config.label_base == "auto" else int(config.label_base)
-    if kind == "mat":
-        small, names, shape, prefer_rows, opener = _read_mat(path)
-    else:
-        small, names, shape, prefer_rows, opener = _read_pickle(path, config.allow_pickle, base)
+    raw = _read_mat(path) if kind == "mat" else _read_pickle(path, config.allow_pickle, base)
+    small, names = raw.small, raw.names
     joints, labels, track = (_vector(path, key, small[key]) for key in MAT_KEYS[1:])
     lengths = {"joints": joints.size, "labels": labels.size, "track": track.size}
     if len(set(lengths.values())) > 1:
@@ -368,10 +383,10 @@ def read_frames(path: Path, split: str, config: GermsConfig) -> FrameFile:
     if not np.isfinite(joints).all():
         raise file_error(path, f"joints: frame {np.argmax(~np.isfinite(joints))} is NaN or inf")
     labels, track = _integers(path, "labels", labels), _integers(path, "track", track)
-    rows_first = _rows_first(shape, labels.size, prefer_rows, path)
+    rows_first = _rows_first(raw.data_shape, labels.size, raw.prefer_rows, path)
     _check_labels(path, labels, base, names)
     _check_tracks(path, labels, track)
-    feature_dim = int(shape[1] if rows_first else shape[0])
+    feature_dim = int(raw.data_shape[1] if rows_first else raw.data_shape[0])
     return FrameFile(
         path=path,
         split=split,
@@ -382,7 +397,7 @@ def read_frames(path: Path, split: str, config: GermsConfig) -> FrameFile:
         names=names,
         label_base=base,
         feature_dim=feature_dim,
-        read_rows=functools.partial(_read_rows, opener, rows_first, feature_dim),
+        read_rows=functools.partial(_read_rows, raw.open_matrix, rows_first, feature_dim),
     )
 
 
@@ -414,7 +429,7 @@ def class_table(files: list[FrameFile]) -> tuple[list[str], list[np.ndarray]]:
             if name is not None and name not in index:
                 index[name] = len(classes)
                 classes.append(name)
-        mapping = np.array([index.get(name, -1) if name is not None else -1 for name in f.names], dtype=np.int64)
+        mapping = np.array([-1 if name is None else index[name] for name in f.names], dtype=np.int64)
         per_file.append(mapping[f.labels - f.label_base])
     return classes, per_file
 
@@ -555,26 +570,56 @@ def default_motions(max_step: int) -> np.ndarray:
     return np.stack([np.zeros_like(steps), steps], axis=1)
 
 
+def read_sources(sources: list[str | Path], config: GermsConfig) -> list[FrameFile]:
+    """First pass over every source, train files first, each checked and of one feature size."""
+    order = ("train", "val", "test")
+    located = sorted(find_sources(sources), key=lambda item: (order.index(item[1]), str(item[0])))
+    files = [read_frames(path, split, config) for path, split in located]
+    odd = [f for f in files if f.feature_dim != files[0].feature_dim]
+    if odd:
+        raise file_error(
+            odd[0].path, f"features are {odd[0].feature_dim}-d but {files[0].path} has {files[0].feature_dim}-d"
+        )
+    return files
+
+
+def _meta(files: list[FrameFile], classes: list[str], bins: AngleBins, config: GermsConfig,
+          sources: list[str | Path], extra: dict[str, Any]) -> ViewGridMeta:
+    return ViewGridMeta(
+        dataset="germs",
+        grid=GridSpec((0.0,), tuple(float(c) for c in bins.centers_deg), False, bins.wrap),
+        classes=classes,
+        feature_dim=files[0].feature_dim,
+        motions=default_motions(config.max_step),
+        default_T=config.default_T,
+        proprio_axis="azimuth",
+        backbone="supplied",
+        provenance=provenance(
+            {**asdict(config), "sources": [str(s) for s in sources]},
+            {str(f.path): sha256_file(f.path) for f in files},
+        ),
+        extra=extra,
+    )
+
+
 def prepare_germs(
-    sources: Iterable[str | Path], out_path: str | Path, config: GermsConfig = GermsConfig(), quiet: bool = False
+    sources: Iterable[str | Path],
+    out_path: str | Path,
+    config: GermsConfig = GermsConfig(),
+    quiet: bool = False,
 ) -> GermsSummary:
     """Build a GERMS view-grid file from release files or folders (see docs/germs.md)."""
     check_config(config)
     sources = list(sources)
-    located = sorted(find_sources(sources), key=lambda item: (("train", "val", "test").index(item[1]), str(item[0])))
-    val_per_object = _val_per_object(config, any(split == "val" for _, split in located))
-    files = [read_frames(path, split, config) for path, split in located]
-    dims = {f.feature_dim for f in files}
-    if len(dims) > 1:
-        raise file_error(files[-1].path, f"features are {files[-1].feature_dim}-d but {files[0].path} has {files[0].feature_dim}-d")
+    files = read_sources(sources, config)
+    val_per_object = _val_per_object(config, any(f.split == "val" for f in files))
     classes, per_file = class_table(files)
     bins = angle_bins(files, config)
     videos: list[_Video] = []
     for f, labels in progress(list(zip(files, per_file)), total=len(files), desc="germs files", quiet=quiet):
         videos += _videos_of(f, labels, bins)
     assign_val(videos, val_per_object, config.seed)
-    feature_dim = dims.pop()
-    splits = {s: _split_data(videos, s, bins.bins, feature_dim) for s in ("train", "val", "test")}
+    splits = {s: _split_data(videos, s, bins.bins, files[0].feature_dim) for s in ("train", "val", "test")}
     filled = float(np.mean([v.valid.mean() for v in videos]))
     extra = {
         "angle_origin_deg": bins.origin_deg,
@@ -586,20 +631,6 @@ def prepare_germs(
         "filled_fraction": round(filled, 4),
         "sources": {str(f.path): f"{f.split} ({f.kind}, label base {f.label_base})" for f in files},
     }
-    meta = ViewGridMeta(
-        dataset="germs",
-        grid=GridSpec((0.0,), tuple(float(c) for c in bins.centers_deg), False, bins.wrap),
-        classes=classes,
-        feature_dim=feature_dim,
-        motions=default_motions(config.max_step),
-        default_T=config.default_T,
-        proprio_axis="azimuth",
-        backbone="supplied",
-        provenance=provenance(
-            {**asdict(config), "sources": [str(s) for s in sources]},
-            {str(f.path): sha256_file(f.path) for f in files},
-        ),
-        extra=extra,
-    )
-    write_viewgrid(out_path, meta, splits)
-    return GermsSummary(Path(out_path), {s: len(d) for s, d in splits.items()}, len(classes), bins, filled, extra)
+    write_viewgrid(out_path, _meta(files, classes, bins, config, sources, extra), splits)
+    sizes = {split: len(data) for split, data in splits.items()}
+    return GermsSummary(Path(out_path), sizes, len(classes), bins, filled, extra)

@@ -323,7 +323,7 @@ def describe(grid: ViewGrid) -> str:
     ]
     for key in ("lar_version", "created", "config"):
         if key in meta.provenance:
-            lines.append(f"{key + ':':<13}{meta.provenance[key]}")
+            lines.append(f"{key + ':':<12} {meta.provenance[key]}")
     for key, value in sorted(meta.extra.items()):
-        lines.append(f"{key + ':':<13}{value}")
+        lines.append(f"{key + ':':<12} {value}")
     return "\n".join(lines)

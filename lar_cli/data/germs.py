@@ -458,7 +458,7 @@ def bin_video(angles_deg: np.ndarray, bins: AngleBins) -> np.ndarray:
         rel = np.mod(rel, 360.0)
     which = np.clip(np.floor(rel / bins.width_deg).astype(np.int64), 0, bins.bins - 1)
     distance = np.abs(rel - (which + 0.5) * bins.width_deg)
-    order = np.lexsort((distance, which))  # by bin, then nearest first; ties keep frame order
+    order = np.lexsort((np.arange(rel.size), distance, which))  # by bin, nearest, earliest
     present, first = np.unique(which[order], return_index=True)
     rows = np.full(bins.bins, -1, dtype=np.int64)
     rows[present] = order[first]

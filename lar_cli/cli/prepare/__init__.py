@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from lar_cli.cli.common import LarGroup
-from lar_cli.cli.prepare import synthetic
+from lar_cli.cli.prepare import germs, synthetic
 
 
 @click.group("prepare", cls=LarGroup)
@@ -14,3 +14,4 @@ def group() -> None:
 
 
 group.add_command(synthetic.command)
+group.add_command(germs.command)

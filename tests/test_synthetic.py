@@ -146,3 +146,38 @@ def test_bad_arguments_are_one_line_errors(tmp_path, args, message):
     out = tmp_path / ("x.h5" if "--features-only" in args else "raw")
     result = run_cli("prepare", "synthetic", out, *args, expect=2)
     assert message in result.output and "Traceback" not in result.output
+
+
+def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
+    """Synthetic turntable -> `lar prepare germs` end to end; its facets reward looking around."""
+    run_cli("prepare", "synthetic", tmp_path, "--categories", 2, "--per-category", 1,
+            "--pano-size", "64x32", "--objects", 12, "--quiet")  # fmt: skip
+    out = tmp_path / "germs.h5"
+    run_cli("prepare", "germs", tmp_path / "germs", out, "--bins", 12, "--quiet")
+    grid = open_viewgrid(out)
+    assert grid.meta.grid.shape == (1, 12) and len(grid.meta.classes) == 12
+    assert grid.sizes["test"] == 12 * 3  # 3 test videos per object
+    assert grid.meta.proprio_axis == "azimuth"
+    train, test = grid.load_split("train"), grid.load_split("test")
+    assert train.valid is not None and not train.valid.all() and train.valid.mean() > 0.5
+
+    def fit(x, y):
+        x = np.c_[x, np.ones(len(x))]
+        return np.linalg.solve(x.T @ x + np.eye(x.shape[1]), x.T @ np.eye(12)[y])
+
+    def acc(w, x, y):
+        return float(((np.c_[x, np.ones(len(x))] @ w).argmax(1) == y).mean())
+
+    def masked_mean(split):
+        v = split.valid[:, 0, :, None]
+        return (split.feats[:, 0].astype(np.float32) * v).sum(1) / v.sum(1)
+
+    def one_valid_view(split, rng):
+        idx = [rng.choice(np.flatnonzero(row)) for row in split.valid[:, 0]]
+        return split.feats[np.arange(len(split)), 0, idx].astype(np.float32)
+
+    rng = np.random.default_rng(0)
+    acc_all = acc(fit(masked_mean(train), train.labs), masked_mean(test), test.labs)
+    single = fit(np.concatenate([one_valid_view(train, rng) for _ in range(10)]), np.tile(train.labs, 10))
+    acc_one = acc(single, one_valid_view(test, rng), test.labs)
+    assert acc_all > acc_one + 0.15

@@ -27,6 +27,7 @@ import numpy as np
 import scipy.io
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta, write_viewgrid
+from lar_cli.env import axis_motions
 from lar_cli.errors import LarError, file_error
 from lar_cli.progress import progress
 from lar_cli.provenance import provenance, sha256_file
@@ -563,13 +564,6 @@ def _val_per_object(config: GermsConfig, has_val_source: bool) -> int:
     return 0
 
 
-def default_motions(max_step: int) -> np.ndarray:
-    """Moves along the one axis: every step from -max_step to +max_step, "stay" included as on
-    SUN360's 5 x 7 block; d_elev is always 0."""
-    steps = np.arange(-max_step, max_step + 1)
-    return np.stack([np.zeros_like(steps), steps], axis=1)
-
-
 def read_sources(sources: list[str | Path], config: GermsConfig) -> list[FrameFile]:
     """First pass over every source, train files first, each checked and of one feature size."""
     order = ("train", "val", "test")
@@ -590,7 +584,7 @@ def _meta(files: list[FrameFile], classes: list[str], bins: AngleBins, config: G
         grid=GridSpec((0.0,), tuple(float(c) for c in bins.centers_deg), False, bins.wrap),
         classes=classes,
         feature_dim=files[0].feature_dim,
-        motions=default_motions(config.max_step),
+        motions=axis_motions(config.max_step),
         default_T=config.default_T,
         proprio_axis="azimuth",
         backbone="supplied",

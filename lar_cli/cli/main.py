@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from lar_cli import __version__
-from lar_cli.cli import info, prepare
+from lar_cli.cli import eval as eval_cmd, info, prepare, reproduce, show
 from lar_cli.cli.common import LarGroup
 
 
@@ -17,6 +17,9 @@ def cli() -> None:
 
 cli.add_command(info.command)
 cli.add_command(prepare.group)
+cli.add_command(eval_cmd.command)
+cli.add_command(show.command)
+cli.add_command(reproduce.command)
 
 
 def main() -> None:

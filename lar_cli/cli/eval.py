@@ -1,0 +1,53 @@
+"""``lar eval RUN_DIR...``: score finished runs on their test split and print Table 1."""
+
+from __future__ import annotations
+
+import click
+
+from lar_cli.cli.common import quiet_option
+from lar_cli.errors import LarError
+from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render
+from lar_cli.provenance import write_text_atomic
+
+
+def parse_steps(text: str) -> tuple[int, ...]:
+    """``--steps 2,3,5`` as a tuple of positive ints."""
+    try:
+        steps = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise LarError(f"--steps must be comma-separated numbers such as 2,3,5, not '{text}'") from None
+    if not steps or min(steps) < 1:
+        raise LarError(f"--steps needs step numbers >= 1, not '{text}'")
+    return steps
+
+
+@click.command("eval")
+@click.argument("run_dirs", nargs=-1, required=True, type=click.Path())
+@click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
+@click.option("--starts", default="all", show_default=True,
+              help="Start poses per test instance: all, spread (every 2nd elevation and azimuth) or a number K of seeded random starts.")
+@click.option("--sample", is_flag=True, help="Sample moves from learned policies instead of taking the arg-max.")
+@click.option("--seed", default=0, show_default=True, help="Seed of random starts and of random or sampled moves.")
+@click.option("--table", "fmt", type=click.Choice(["md", "latex"]), default="md", show_default=True)
+@click.option("--plot", type=click.Path(dir_okay=False), help="Also write accuracy against step to this PNG.")
+@click.option("--out", type=click.Path(dir_okay=False), help="Write the table to this file instead of printing it.")
+@click.option("--device", default="cpu", show_default=True, help="Torch device for the rollouts.")
+@quiet_option
+def command(run_dirs: tuple[str, ...], steps: str, starts: str, sample: bool, seed: int, fmt: str,
+            plot: str | None, out: str | None, device: str, quiet: bool) -> None:
+    """Evaluate RUN_DIRS (run directories, or folders holding them) and print the results table.
+
+    Results are cached in each run directory and reused until the protocol or checkpoint changes.
+    Rows of readout methods (e.g. random-average) come with the runs they read.
+    """
+    columns = parse_steps(steps)
+    records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet)
+    text = render(build_table(records, columns), fmt)
+    if out:
+        write_text_atomic(out, text)
+    else:
+        click.echo(text, nl=False)
+    if plot:
+        from lar_cli.evaluation.plots import plot_accuracy
+
+        plot_accuracy(records, plot)

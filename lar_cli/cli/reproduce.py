@@ -1,0 +1,41 @@
+"""``lar reproduce [DATA.h5 ...]``: every method over the seeds, evaluated, tabulated and plotted."""
+
+from __future__ import annotations
+
+import click
+
+from lar_cli.cli.common import quiet_option
+from lar_cli.cli.eval import parse_steps
+from lar_cli.evaluation import parse_starts
+from lar_cli.reproduce import SlurmOptions, reproduce
+
+
+@click.command("reproduce")
+@click.argument("data", nargs=-1, type=click.Path(dir_okay=False))
+@click.option("--seeds", default=5, show_default=True, help="Training seeds per method (0..N-1).")
+@click.option("--methods", default="all", show_default=True,
+              help="'all' or a comma-separated list of methods (a readout trains the method it reads).")
+@click.option("--out", default="lar-out", show_default=True, type=click.Path(file_okay=False),
+              help="Runs go to OUT/runs, tables and plot to OUT.")
+@click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs trained at once (local launcher).")
+@click.option("--launcher", type=click.Choice(["local", "slurm"]), default="local", show_default=True)
+@click.option("--slurm-partition", default=None, help="SLURM partition for --launcher slurm.")
+@click.option("--slurm-time", default=240, show_default=True, help="Minutes each SLURM job may run.")
+@click.option("--slurm-cpus", default=2, show_default=True, help="CPUs per SLURM job (= its torch threads).")
+@click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
+@click.option("--starts", default="all", show_default=True, help="Evaluation start poses: all, spread or K.")
+@quiet_option
+def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: int, launcher: str,
+            slurm_partition: str | None, slurm_time: int, slurm_cpus: int, steps: str, starts: str,
+            quiet: bool) -> None:
+    """Reproduce Table 1 on the view-grid files DATA (the built-in benchmark without DATA).
+
+    Finished runs are skipped, so an interrupted reproduction resumes when rerun.
+    """
+    slurm = SlurmOptions(partition=slurm_partition, time_min=slurm_time, cpus=slurm_cpus)
+    outcome, paths = reproduce(data, out, seeds, methods, n_jobs, launcher, slurm, parse_steps(steps),
+                               parse_starts(starts), quiet=quiet)
+    if not quiet:
+        click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)
+    click.echo(paths[0].read_text(encoding="utf-8"), nl=False)
+    click.echo("wrote " + ", ".join(str(p) for p in paths), err=True)

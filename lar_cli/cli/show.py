@@ -1,0 +1,19 @@
+"""``lar show RUN_DIR``: a picture of the views a trained policy chose, step by step."""
+
+from __future__ import annotations
+
+import click
+
+from lar_cli.evaluation.pictures import show_run
+
+
+@click.command("show")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--instances", default=4, show_default=True, help="How many test instances to draw.")
+@click.option("--seed", default=0, show_default=True, help="Picks the instances and their start poses.")
+@click.option("--out", default="views.png", show_default=True, type=click.Path(dir_okay=False))
+@click.option("--device", default="cpu", show_default=True)
+def command(run_dir: str, instances: int, seed: int, out: str, device: str) -> None:
+    """Draw, for a few test instances, the view chosen at each step, its place on the pose grid
+    and the label believed after it (green when right, red when wrong)."""
+    click.echo(f"wrote {show_run(run_dir, out, instances, seed, device)}")

@@ -1,0 +1,205 @@
+"""Evaluating finished runs on their test split, with results cached in the run directory.
+
+A result is cached as ``RUN_DIR/eval.json`` (the run's own method) or ``RUN_DIR/eval-NAME.json``
+(a readout method NAME that reads this run's model differently). The cache is keyed by the
+protocol, the sha256 of the checkpoint and of the data file the run was trained on, so a
+retrained run or a changed protocol is evaluated afresh, while rerunning a table costs nothing.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from lar_cli import __version__
+from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
+from lar_cli.env import ViewGridEnv
+from lar_cli.errors import LarError, file_error
+from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
+from lar_cli.methods import get_method, method_names
+from lar_cli.progress import progress
+from lar_cli.provenance import sha256_file, utc_now, write_json_atomic
+from lar_cli.runs import RunDir
+
+EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
+REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
+
+
+@functools.lru_cache(maxsize=64)
+def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
+    return sha256_file(path)
+
+
+def data_sha256(path: Path) -> str:
+    """sha256 of a data file, hashed once per process while its size and mtime stay the same."""
+    stat = path.stat()
+    return _sha256_cached(str(path), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=1)
+def _test_split(path: str, size: int, mtime_ns: int) -> tuple[ViewGridMeta, SplitData]:
+    grid = open_viewgrid(path)
+    return grid.meta, grid.load_split("test")
+
+
+def load_test(path: Path) -> tuple[ViewGridMeta, SplitData]:
+    """The test split of a data file, kept in memory while consecutive runs share the file."""
+    stat = path.stat()
+    return _test_split(str(path), stat.st_size, stat.st_mtime_ns)
+
+
+def checkpoint_fingerprint(run: RunDir) -> str:
+    """sha256 of what evaluation loads: ``best.pt``, else every checkpoint, else finished.json."""
+    if run.has_checkpoint("best"):
+        return sha256_file(run.checkpoint_path("best"))
+    files = sorted(run.path.glob("*.pt")) or [run.finished_path]
+    return "+".join(sha256_file(f) for f in files)
+
+
+def run_config(run: RunDir) -> dict[str, Any]:
+    """The config of a finished run, with the keys evaluation relies on checked."""
+    config = run.read_config()
+    missing = [k for k in REQUIRED_CONFIG if k not in config]
+    if missing:
+        raise file_error(run.config_path, f"missing key(s) {', '.join(missing)}")
+    if not run.is_finished():
+        raise file_error(run.path, "run is not finished (train it to the end, or resume it, first)")
+    return config
+
+
+def readouts_of(method: str) -> list[str]:
+    """Registered readout methods that read a trained run of ``method`` (table order)."""
+    return [name for name in method_names() if get_method(name).readout_of == method]
+
+
+def cache_path(run: RunDir, method: str, config: dict[str, Any]) -> Path:
+    return run.path / ("eval.json" if method == config["method"] else f"eval-{method}.json")
+
+
+def _cache_key(config: dict[str, Any], method: str, protocol: Protocol, fingerprint: str) -> dict[str, Any]:
+    return {
+        "eval_format": EVAL_FORMAT,
+        "method": method,
+        "protocol": protocol.as_dict(),
+        "checkpoint_sha256": fingerprint,
+        "data_sha256": config["data_sha256"],
+        "T": int(config["T"]),
+    }
+
+
+def _read_cache(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None  # absent or damaged: evaluate again and overwrite
+
+
+def run_data_path(run: RunDir, config: dict[str, Any]) -> Path:
+    """The run's data file, checked to be the very file it was trained on."""
+    path = Path(config["data"])
+    if not path.is_file():
+        raise file_error(path, f"data file of run {run.path} not found (moved or deleted?)")
+    if data_sha256(path) != config["data_sha256"]:
+        raise file_error(path, f"changed since run {run.path} was trained (sha256 differs); retrain the run")
+    return path
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    steps: Sequence[int] = (2, 3, 5),
+    starts: str | int = "all",
+    greedy: bool = True,
+    method: str | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    quiet: bool = False,
+) -> dict[str, Any]:
+    """Accuracy of a finished run at every step 1..T under the protocol, cached in the run dir.
+
+    ``method`` names the method to evaluate the run as: the run's own (None) or a readout method
+    whose ``readout_of`` is the run's method. The returned record holds ``per_step`` (percent
+    after each step) and ``at_steps`` (the requested ``steps`` that are <= T).
+    """
+    run = RunDir(run_dir)
+    config = run_config(run)
+    name = method or config["method"]
+    evaluated = get_method(name)
+    if name != config["method"] and evaluated.readout_of != config["method"]:
+        raise LarError(f"method '{name}' cannot read run {run.path} (a '{config['method']}' run)")
+    protocol = Protocol(starts=starts, greedy=greedy, seed=seed)
+    key = _cache_key(config, name, protocol, checkpoint_fingerprint(run))
+    path = cache_path(run, name, config)
+    record = _read_cache(path)
+    if record is None or record.get("key") != key:
+        record = _evaluate(run, config, evaluated, protocol, key, device, quiet)
+        write_json_atomic(path, record)
+    T = int(config["T"])
+    record["at_steps"] = {str(t): record["per_step"][t - 1] for t in steps if 1 <= t <= T}
+    record["run"] = str(run.path)
+    return record
+
+
+def _evaluate(run: RunDir, config: dict[str, Any], method: Any, protocol: Protocol, key: dict[str, Any],
+              device: str, quiet: bool) -> dict[str, Any]:
+    began = time.perf_counter()
+    meta, test = load_test(run_data_path(run, config))
+    env = ViewGridEnv(test, meta, device=device)
+    agent = method.load_agent(run, device=device)
+    per_step, n_episodes = accuracy_per_step(agent, env, int(config["T"]), protocol, method.name, quiet)
+    return {
+        "key": key,
+        "method": method.name,
+        "label": method.label,
+        "group": method.group,
+        "run_method": config["method"],
+        "dataset": config["dataset"],
+        "seed": int(config["seed"]),
+        "T": int(config["T"]),
+        "per_step": per_step,
+        "n_episodes": n_episodes,
+        "n_instances": len(test),
+        "lar_version": __version__,
+        "created": utc_now(),
+        "seconds": round(time.perf_counter() - began, 3),
+    }
+
+
+def find_runs(paths: Iterable[str | Path]) -> list[Path]:
+    """Run directories given directly, or found below a folder (any folder holding config.json)."""
+    found: list[Path] = []
+    for given in map(Path, paths):
+        if (given / "config.json").is_file():
+            found.append(given)
+            continue
+        if not given.exists():
+            raise file_error(given, "no such run directory")
+        if not given.is_dir():
+            raise file_error(given, "not a run directory (a file; give the folder holding config.json)")
+        below = sorted(p.parent for p in given.rglob("config.json"))
+        if not below:
+            raise file_error(given, "not a run directory and holds none (no config.json below it)")
+        found.extend(below)
+    return list(dict.fromkeys(found))
+
+
+def evaluate_runs(
+    run_dirs: Iterable[str | Path],
+    steps: Sequence[int] = (2, 3, 5),
+    starts: str | int = "all",
+    greedy: bool = True,
+    seed: int = 0,
+    device: str = "cpu",
+    quiet: bool = False,
+) -> list[dict[str, Any]]:
+    """Evaluate every run as its own method and as each readout of it: one record per row and run."""
+    runs = find_runs(run_dirs)
+    records = []
+    for path in progress(runs, total=len(runs), desc="runs", quiet=quiet):
+        own = run_config(RunDir(path))["method"]
+        for name in [own, *readouts_of(own)]:
+            records.append(evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True))
+    return records
+

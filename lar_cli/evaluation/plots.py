@@ -1,0 +1,69 @@
+"""Accuracy against time step, one panel per dataset, like the paper's plot (PNG via Agg)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display on servers, CI or SLURM nodes
+import matplotlib.pyplot as plt  # noqa: E402
+
+from lar_cli import __version__  # noqa: E402
+from lar_cli.evaluation.tables import GROUPS, Curve, curves  # noqa: E402
+from lar_cli.provenance import atomic_path, utc_now  # noqa: E402
+
+# One line style per group, so the paper's four families read apart even in grey print.
+_STYLE = {"passive": ("s", ":"), "random": ("^", "--"), "prior": ("D", "-."), "ours": ("o", "-")}
+
+
+def _panel(ax: Any, dataset: str, dataset_curves: list[Curve]) -> None:
+    colours = plt.get_cmap("tab10")
+    for k, curve in enumerate(dataset_curves):
+        marker, line = _STYLE.get(curve.group, ("x", "-"))
+        steps = list(range(1, len(curve.cells) + 1))
+        ax.errorbar(
+            steps,
+            [c.mean for c in curve.cells],
+            yerr=[c.se or 0.0 for c in curve.cells],
+            label=curve.label,
+            marker=marker,
+            linestyle=line,
+            color=colours(k % 10),
+            capsize=3,
+            linewidth=1.6 if curve.group == "ours" else 1.1,
+            markersize=5,
+        )
+    longest = max(len(c.cells) for c in dataset_curves)
+    ax.set_xticks(range(1, longest + 1))
+    ax.set_xlim(0.7, longest + 0.3)
+    ax.set_title(dataset)
+    ax.set_xlabel("time step t (views seen)")
+    ax.grid(alpha=0.3)
+
+
+def plot_accuracy(records: Sequence[dict[str, Any]], out: str | Path) -> Path:
+    """Write the PNG of accuracy (mean +- s.e. over seeds) against step for every method."""
+    per_dataset = curves(records)
+    fig, axes = plt.subplots(1, len(per_dataset), figsize=(5.2 * len(per_dataset), 4.4), squeeze=False)
+    for ax, (dataset, dataset_curves) in zip(axes[0], per_dataset.items()):
+        _panel(ax, dataset, dataset_curves)
+    axes[0][0].set_ylabel("accuracy (%)")
+    handles: dict[str, Any] = {}  # one legend entry per method across all panels
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=min(len(handles), 4),
+               frameon=False, fontsize=9)
+    rows = -(-len(handles) // 4)
+    fig.tight_layout(rect=(0, 0.07 * rows, 1, 1))
+    runs = sorted({r["run"] for r in records})
+    meta = {"Software": f"lar {__version__}",
+            "Description": json.dumps({"created": utc_now(), "groups": list(GROUPS), "runs": runs})}
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=120, metadata=meta)
+    plt.close(fig)
+    return out

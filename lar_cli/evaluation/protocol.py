@@ -1,0 +1,117 @@
+"""The test protocol: which episodes a trained run is scored on, and how they are batched.
+
+Every method is scored the same way so its row in the table is comparable with the others:
+every test instance is started from a fixed, seeded set of poses, the agent runs its T steps,
+and the accuracy of its belief is counted after every step 1..T (so one evaluation answers
+"T=2", "T=3" and "T=5"). Episodes are run in chunks of (instance, start) pairs, so memory stays
+bounded while no Python loop runs over single episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from lar_cli.env import ViewGridEnv
+from lar_cli.errors import LarError
+from lar_cli.methods.base import Agent
+from lar_cli.progress import progress
+
+SPREAD_STRIDE = 2  # later code by the paper's group: every second elevation and azimuth
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """How a run is evaluated; stored with every cached result, which it invalidates when changed.
+
+    ``starts`` is ``"all"`` (every valid pose), ``"spread"`` (every second elevation and azimuth:
+    36 starts on a 12x12 grid) or a number K of seeded random valid starts per instance.
+    ``chunk`` is part of the protocol because stochastic agents draw from one generator in
+    chunk order, so a different chunking would draw different random moves.
+    """
+
+    starts: str | int = "all"
+    greedy: bool = True
+    seed: int = 0
+    chunk: int = 4096
+
+    def __post_init__(self) -> None:
+        if isinstance(self.starts, str) and self.starts not in ("all", "spread"):
+            raise LarError(f"--starts must be 'all', 'spread' or a number, not '{self.starts}'")
+        if isinstance(self.starts, int) and self.starts < 1:
+            raise LarError(f"--starts needs at least 1 start per instance, not {self.starts}")
+        if self.chunk < 1:
+            raise LarError(f"the evaluation chunk must hold at least one episode, not {self.chunk}")
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def parse_starts(text: str) -> str | int:
+    """The ``--starts`` option: 'all', 'spread' or a positive integer."""
+    if text in ("all", "spread"):
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise LarError(f"--starts must be 'all', 'spread' or a number, not '{text}'") from None
+
+
+def episodes(env: ViewGridEnv, protocol: Protocol, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every (instance, start pose) pair the protocol scores, as (E,) and (E, 2) long tensors.
+
+    Fixed start sets drop the pairs whose start view does not exist for that instance; random
+    starts are drawn among the valid views only, so no episode begins on a missing view.
+    """
+    n = env.n_instances
+    if isinstance(protocol.starts, int):
+        instances = torch.arange(n, device=env.device).repeat_interleave(protocol.starts)
+        return instances, env.random_starts(instances, generator)
+    if protocol.starts == "all":
+        poses = torch.cartesian_prod(
+            torch.arange(env.n_elev, device=env.device), torch.arange(env.n_azim, device=env.device)
+        ).reshape(-1, 2)
+    else:
+        poses = env.spread_starts(SPREAD_STRIDE)
+    instances = torch.arange(n, device=env.device).repeat_interleave(len(poses))
+    starts = poses.repeat(n, 1)
+    if env.valid is not None:
+        keep = env.valid[instances, starts[:, 0], starts[:, 1]]
+        instances, starts = instances[keep], starts[keep]
+    return instances, starts
+
+
+def _check_rollout(log_probs: torch.Tensor, poses: torch.Tensor, batch: int, T: int, env: ViewGridEnv,
+                   instances: torch.Tensor, starts: torch.Tensor, name: str) -> None:
+    """Hold an agent to the contract, so a buggy method fails loudly instead of scoring wrongly."""
+    if tuple(log_probs.shape) != (batch, T, env.n_classes) or tuple(poses.shape) != (batch, T, 2):
+        raise LarError(
+            f"method '{name}' broke the rollout contract: log_probs {tuple(log_probs.shape)} and poses"
+            f" {tuple(poses.shape)}, expected ({batch}, {T}, {env.n_classes}) and ({batch}, {T}, 2)"
+        )
+    if not torch.equal(poses[:, 0], starts):
+        raise LarError(f"method '{name}' did not begin its episodes at the given start poses")
+    if env.valid is not None:
+        seen = env.valid[instances[:, None], poses[..., 0], poses[..., 1]]
+        if not bool(seen.all()):
+            raise LarError(f"method '{name}' visited {int((~seen).sum())} views that do not exist")
+
+
+def accuracy_per_step(
+    agent: Agent, env: ViewGridEnv, T: int, protocol: Protocol, name: str = "agent", quiet: bool = False
+) -> tuple[list[float], int]:
+    """Percent of episodes whose arg-max label is right after each step 1..T, and the episode count."""
+    generator = torch.Generator(device=env.device).manual_seed(protocol.seed)
+    instances, starts = episodes(env, protocol, generator)
+    if len(instances) == 0:
+        raise LarError("the test split has no episodes to evaluate (no instances or no valid start)")
+    correct = torch.zeros(T, dtype=torch.long, device=env.device)
+    bounds = range(0, len(instances), protocol.chunk)
+    with torch.no_grad():
+        for lo in progress(bounds, total=len(bounds), desc=f"eval {name}", quiet=quiet):
+            inst, st = instances[lo : lo + protocol.chunk], starts[lo : lo + protocol.chunk]
+            out = agent.rollout(env, inst, st, T, greedy=protocol.greedy, generator=generator)
+            _check_rollout(out.log_probs, out.poses, len(inst), T, env, inst, st, name)
+            correct += (out.log_probs.argmax(dim=-1) == env.labels[inst][:, None]).sum(dim=0)
+    return (correct.double() * 100.0 / len(instances)).tolist(), int(len(instances))

@@ -1,0 +1,215 @@
+"""Turning per-run evaluation records into the paper's Table 1 (Markdown or LaTeX).
+
+Records are grouped by dataset and method; a cell is the mean over the seeds with its standard
+error (sample standard deviation / sqrt(n), shown when there are two or more seeds). Rows come
+in the registry's order inside the paper's four groups; one column per dataset and T, only for
+T up to the longest episode trained on that dataset; the best value of each column is bold.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+from lar_cli import __version__
+from lar_cli.errors import LarError
+from lar_cli.methods import method_names
+from lar_cli.provenance import utc_now
+
+GROUPS = {"passive": "Passive", "random": "Random views", "prior": "Prior active", "ours": "Ours"}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """Mean accuracy (percent) over ``n`` seeds and its standard error (None with one seed)."""
+
+    mean: float
+    se: float | None
+    n: int
+
+    def text(self) -> tuple[str, str]:
+        """(mean, s.e.) as printed, two decimals; the s.e. is '' for a single seed."""
+        return f"{self.mean:.2f}", "" if self.se is None else f"{self.se:.2f}"
+
+
+def mean_se(values: Sequence[float]) -> Cell:
+    """The mean and the standard error of the mean of a few per-seed values."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return Cell(mean, None, n)
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return Cell(mean, math.sqrt(var / n), n)
+
+
+@dataclass
+class Curve:
+    """One method on one dataset: a cell per step 1..T (T = the longest run of the group)."""
+
+    method: str
+    label: str
+    group: str
+    dataset: str
+    cells: list[Cell]
+    runs: list[str] = field(default_factory=list)
+
+
+def _check_unique(records: Iterable[dict[str, Any]]) -> None:
+    seen: dict[tuple, str] = {}
+    for r in records:
+        key = (r["dataset"], r["method"], r["seed"], r["T"])
+        if key in seen:
+            raise LarError(
+                f"runs {seen[key]} and {r['run']} are both {r['method']} on {r['dataset']} with seed"
+                f" {r['seed']} and T={r['T']}; pass only one of them"
+            )
+        seen[key] = r["run"]
+
+
+def _rank(group: str, method: str) -> tuple[int, int, str]:
+    """Table order: the paper's groups, then registration order; unknown names last, by name."""
+    names = method_names()
+    group_rank = list(GROUPS).index(group) if group in GROUPS else len(GROUPS)
+    return group_rank, names.index(method) if method in names else len(names), method
+
+
+def curves(records: Sequence[dict[str, Any]]) -> dict[str, list[Curve]]:
+    """Per dataset (in order of first appearance), one curve per method in table order."""
+    _check_unique(records)
+    grouped: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        grouped.setdefault((r["dataset"], r["method"]), []).append(r)
+    by_dataset: dict[str, list[Curve]] = {}
+    for (dataset, method), rs in grouped.items():
+        T = max(r["T"] for r in rs)
+        cells = [mean_se([r["per_step"][t - 1] for r in rs if r["T"] >= t]) for t in range(1, T + 1)]
+        first = rs[0]
+        curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs])
+        by_dataset.setdefault(dataset, []).append(curve)
+    for dataset_curves in by_dataset.values():
+        dataset_curves.sort(key=lambda c: _rank(c.group, c.method))
+    return by_dataset
+
+
+@dataclass
+class Table:
+    """The results table: columns (dataset, T), rows of optional cells, the bold cells."""
+
+    columns: list[tuple[str, int]]
+    rows: list[tuple[str, str, list[Cell | None]]]  # (group, label, one cell per column)
+    best: set[tuple[int, int]]  # (row index, column index) of the bold cells
+    runs: list[str]
+
+
+def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3, 5)) -> Table:
+    """The Table 1 layout of ``records``; columns for each requested T <= the dataset's run T."""
+    if not records:
+        raise LarError("no evaluation results to tabulate")
+    per_dataset = curves(records)
+    columns = [
+        (dataset, t)
+        for dataset, cs in per_dataset.items()
+        for t in sorted(set(steps))
+        if 1 <= t <= max(len(c.cells) for c in cs)
+    ]
+    if not columns:
+        raise LarError(f"no requested step ({', '.join(map(str, steps))}) is within the runs' T")
+    keys = [(c.group, c.label, c.method) for cs in per_dataset.values() for c in cs]
+    row_keys = sorted(dict.fromkeys(keys), key=lambda k: _rank(k[0], k[2]))
+    lookup = {(c.dataset, c.method): c for cs in per_dataset.values() for c in cs}
+    rows = []
+    for group, label, method in row_keys:
+        cells = []
+        for dataset, t in columns:
+            curve = lookup.get((dataset, method))
+            cells.append(curve.cells[t - 1] if curve and t <= len(curve.cells) else None)
+        rows.append((group, label, cells))
+    best = set()
+    for j in range(len(columns)):
+        shown = {i: row[2][j].text()[0] for i, row in enumerate(rows) if row[2][j] is not None}
+        if shown:
+            top = max(float(v) for v in shown.values())
+            best |= {(i, j) for i, v in shown.items() if float(v) == top}
+    runs = [run for cs in per_dataset.values() for c in cs for run in c.runs]
+    return Table(columns, rows, best, runs)
+
+
+def _provenance_line(table: Table) -> str:
+    return json.dumps({"lar_version": __version__, "created": utc_now(), "runs": table.runs})
+
+
+def to_markdown(table: Table) -> str:
+    """A GitHub Markdown table; the group is named on its first row; best values in bold."""
+    header = ["group", "method"] + [f"{d} T={t}" for d, t in table.columns]
+    lines = [f"<!-- made by lar eval: {_provenance_line(table)} -->",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    previous = None
+    for i, (group, label, cells) in enumerate(table.rows):
+        out = [GROUPS.get(group, group) if group != previous else "", label]
+        previous = group
+        for j, cell in enumerate(cells):
+            if cell is None:
+                out.append("–")
+                continue
+            mean, se = cell.text()
+            value = f"{mean}±{se}" if se else mean
+            out.append(f"**{value}**" if (i, j) in table.best else value)
+        lines.append("| " + " | ".join(out) + " |")
+    return "\n".join(lines) + "\n"
+
+
+_LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
+                  "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\\": r"\textbackslash{}"}
+
+
+def latex_escape(text: str) -> str:
+    """Escape LaTeX's special characters in a label or dataset name."""
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in text)
+
+
+def to_latex(table: Table) -> str:
+    """A booktabs tabular with a multirow group column, ready to paste (needs booktabs, multirow)."""
+    datasets = list(dict.fromkeys(d for d, _ in table.columns))
+    spans = [(d, sum(1 for c in table.columns if c[0] == d)) for d in datasets]
+    lines = [
+        f"% made by lar eval: {_provenance_line(table)}",
+        r"% needs \usepackage{booktabs} and \usepackage{multirow}",
+        r"\begin{tabular}{ll" + "c" * len(table.columns) + "}",
+        r"\toprule",
+        " & & " + " & ".join(rf"\multicolumn{{{n}}}{{c}}{{{latex_escape(d)}}}" for d, n in spans) + r" \\",
+    ]
+    rules, first = [], 3
+    for _, n in spans:
+        rules.append(rf"\cmidrule(lr){{{first}-{first + n - 1}}}")
+        first += n
+    lines.append(" ".join(rules))
+    lines.append("Group & Method & " + " & ".join(f"$T={t}$" for _, t in table.columns) + r" \\")
+    groups = list(dict.fromkeys(g for g, _, _ in table.rows))
+    for group in groups:
+        lines.append(r"\midrule")
+        members = [(i, row) for i, row in enumerate(table.rows) if row[0] == group]
+        for k, (i, (_, label, cells)) in enumerate(members):
+            name = latex_escape(GROUPS.get(group, group))
+            head = rf"\multirow{{{len(members)}}}{{*}}{{{name}}}" if k == 0 else ""
+            values = []
+            for j, cell in enumerate(cells):
+                if cell is None:
+                    values.append("--")
+                    continue
+                mean, se = cell.text()
+                value = rf"{mean} $\pm$ {se}" if se else mean
+                values.append(rf"\textbf{{{value}}}" if (i, j) in table.best else value)
+            lines.append(f"{head} & {latex_escape(label)} & " + " & ".join(values) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def render(table: Table, fmt: str) -> str:
+    """The table as 'md' or 'latex' text."""
+    if fmt == "md":
+        return to_markdown(table)
+    if fmt == "latex":
+        return to_latex(table)
+    raise LarError(f"unknown table format '{fmt}' (choose md or latex)")

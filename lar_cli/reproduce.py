@@ -1,0 +1,255 @@
+"""Reproducing the paper's Table 1 in one call: train every method over the seeds on every
+dataset, evaluate, and write the tables and the plot.
+
+Each (dataset, method, seed) is one job with its own run directory under ``OUT/runs``; a job
+whose run is finished is skipped, so an interrupted reproduction resumes where it stopped, and
+an unfinished run resumes from its last checkpoint. Jobs run in parallel local processes or on
+a SLURM cluster through submitit. Evaluation results are cached in the run directories, so the
+final tables cost nothing when rerun.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as futures
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import click
+
+from lar_cli import __version__
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.errors import LarError, file_error
+from lar_cli.evaluation import build_table, evaluate_runs, render
+from lar_cli.methods import get_method, method_names
+from lar_cli.progress import progress
+from lar_cli.provenance import sha256_file, utc_now, write_json_atomic, write_text_atomic
+from lar_cli.runs import RunDir
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training run of the reproduction."""
+
+    data: Path
+    dataset: str
+    method: str
+    seed: int
+    run_dir: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.dataset}/{self.method}/seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class SlurmOptions:
+    """What each SLURM job asks for; ``cluster`` is submitit's name ("local" runs jobs here)."""
+
+    partition: str | None = None
+    time_min: int = 240
+    cpus: int = 2
+    cluster: str = "slurm"
+
+
+Trainer = Callable[[Job], None]
+
+
+def train_job(job: Job) -> None:
+    """The real trainer: ``lar_cli.training.train_run``, resuming an interrupted run."""
+    try:
+        from lar_cli.training import train_run
+    except ImportError:
+        raise LarError("this build of lar has no training driver (lar_cli.training)") from None
+    train_run(job.data, job.method, job.run_dir, seed=job.seed, resume=True, quiet=True)
+
+
+def training_methods(methods: str | Sequence[str]) -> list[str]:
+    """The methods to train, in table order: 'all' = every method that is not a readout.
+
+    A readout method asked for by name is trained through the method it reads.
+    """
+    if methods == "all":
+        return [n for n in method_names() if get_method(n).readout_of is None]
+    names = [m.strip() for m in ([methods] if isinstance(methods, str) else methods) for m in m.split(",")]
+    wanted = {get_method(n).readout_of or n for n in names if n}  # get_method rejects unknown names
+    if not wanted:
+        raise LarError("--methods names no method")
+    return [n for n in method_names() if n in wanted]
+
+
+def _check_resumable(job: Job, data_sha: str) -> None:
+    """A finished run in the way must be this very job's, never one from other data or seed."""
+    run = RunDir(job.run_dir)
+    if not run.config_path.is_file():
+        return
+    config = run.read_config()
+    mine = {"method": job.method, "seed": job.seed, "data_sha256": data_sha}
+    other = {k: config.get(k) for k in mine}
+    if other != mine:
+        raise file_error(run.path, f"holds a different run ({other}); use another --out or remove it")
+
+
+def plan(data_files: Sequence[str | Path], methods: str | Sequence[str], seeds: int,
+         out_dir: str | Path) -> list[Job]:
+    """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN."""
+    if seeds < 1:
+        raise LarError(f"--seeds must be at least 1, not {seeds}")
+    names = training_methods(methods)
+    jobs, datasets = [], {}
+    for data in map(Path, data_files):
+        dataset = open_viewgrid(data).meta.dataset
+        if dataset in datasets:
+            raise file_error(data, f"is dataset '{dataset}' again (also {datasets[dataset]}); give each once")
+        datasets[dataset] = data
+        data_sha = sha256_file(data)
+        for method in names:
+            for seed in range(seeds):
+                job = Job(data.resolve(), dataset, method, seed, Path(out_dir) / "runs" / dataset / method / f"seed{seed}")
+                _check_resumable(job, data_sha)
+                jobs.append(job)
+    return jobs
+
+
+def job_threads(jobs: int) -> int:
+    """Torch threads per job: the cores this process may use, shared between parallel jobs."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(jobs, 1))
+
+
+def _run_one(job: Job, trainer: Trainer, threads: int) -> float:
+    """Train one job with a fixed thread budget (in a worker process); returns seconds taken."""
+    import torch
+
+    torch.set_num_threads(threads)
+    began = time.perf_counter()
+    trainer(job)
+    return time.perf_counter() - began
+
+
+@dataclass
+class Outcome:
+    """What happened to the jobs of one call."""
+
+    skipped: list[Job] = field(default_factory=list)
+    done: dict[str, float] = field(default_factory=dict)  # job name -> seconds
+    failed: dict[str, str] = field(default_factory=dict)  # job name -> error message
+
+
+def _local(todo: list[Job], trainer: Trainer, n_jobs: int, outcome: Outcome, quiet: bool) -> None:
+    threads = job_threads(n_jobs)
+    context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch threads
+    with futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
+        pending = {pool.submit(_run_one, job, trainer, threads): job for job in todo}
+        try:
+            for future in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
+                _record(pending[future], future, outcome, quiet)
+        except KeyboardInterrupt:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _slurm(todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOptions, outcome: Outcome,
+           quiet: bool) -> None:
+    try:
+        import submitit
+    except ImportError:
+        raise LarError("--launcher slurm needs submitit: pip install 'lar[slurm]'") from None
+    executor = submitit.AutoExecutor(folder=folder, cluster=options.cluster)
+    params: dict[str, Any] = {"timeout_min": options.time_min, "cpus_per_task": options.cpus, "name": "lar"}
+    if options.partition:
+        params["slurm_partition"] = options.partition
+    executor.update_parameters(**params)
+    with executor.batch():
+        submitted = [(job, executor.submit(_run_one, job, trainer, options.cpus)) for job in todo]
+    for job, handle in progress(submitted, total=len(submitted), desc="runs", quiet=quiet):
+        _record(job, handle, outcome, quiet)
+
+
+def _record(job: Job, handle: Any, outcome: Outcome, quiet: bool) -> None:
+    """Collect a finished future or submitit job; one failure does not stop the others."""
+    try:
+        outcome.done[job.name] = float(handle.result())
+    except Exception as exc:  # any error of a job is reported with the job's name, and kept going
+        message = str(exc).strip().splitlines()
+        outcome.failed[job.name] = message[-1] if message else exc.__class__.__name__
+        return
+    if not quiet:
+        click.echo(f"trained {job.name} in {outcome.done[job.name]:.0f}s", err=True)
+
+
+def run_jobs(jobs: Sequence[Job], trainer: Trainer | None = None, n_jobs: int = 1, launcher: str = "local",
+             slurm: SlurmOptions = SlurmOptions(), folder: Path | None = None, quiet: bool = False) -> Outcome:
+    """Train the jobs whose runs are not finished: inline (1 job), in processes, or via SLURM."""
+    trainer = trainer or train_job
+    outcome = Outcome(skipped=[j for j in jobs if RunDir(j.run_dir).is_finished()])
+    todo = [j for j in jobs if j not in outcome.skipped]
+    if not todo:
+        return outcome
+    if launcher == "slurm":
+        _slurm(todo, trainer, folder or Path("slurm"), slurm, outcome, quiet)
+    elif launcher != "local":
+        raise LarError(f"unknown launcher '{launcher}' (choose local or slurm)")
+    elif n_jobs <= 1:
+        for job in progress(todo, total=len(todo), desc="runs", quiet=quiet):
+            began = time.perf_counter()
+            trainer(job)  # in this process: errors surface directly, Ctrl-C keeps finished runs
+            outcome.done[job.name] = time.perf_counter() - began
+    else:
+        _local(todo, trainer, n_jobs, outcome, quiet)
+    return outcome
+
+
+def write_results(records: list[dict[str, Any]], out_dir: Path, steps: Sequence[int], settings: dict[str, Any]) -> list[Path]:
+    """results.md, results.tex, accuracy.png and results.json (every record and the settings)."""
+    from lar_cli.evaluation.plots import plot_accuracy
+
+    table = build_table(records, steps)
+    paths = [out_dir / "results.md", out_dir / "results.tex", out_dir / "accuracy.png", out_dir / "results.json"]
+    write_text_atomic(paths[0], render(table, "md"))
+    write_text_atomic(paths[1], render(table, "latex"))
+    plot_accuracy(records, paths[2])
+    write_json_atomic(paths[3], {"lar_version": __version__, "created": utc_now(), "settings": settings,
+                                 "records": records})
+    return paths
+
+
+def prepare_builtin_benchmark(out_dir: Path, seed: int = 0, quiet: bool = False) -> list[Path]:
+    """The built-in benchmark's data files (synthetic SUN360-like and GERMS-like view grids).
+
+    Renders synthetic panoramas and turntable videos, then runs ``prepare sun360`` (HOG
+    features) and ``prepare germs`` on them. The three data modules are being written in other
+    branches; this function is where they are wired together.
+    """
+    try:
+        from lar_cli.data import germs, sun360, synthetic  # noqa: F401
+    except ImportError:
+        raise LarError(
+            "this build of lar has no built-in benchmark (lar_cli.data.synthetic, sun360, germs);"
+            " give view-grid files: lar reproduce DATA.h5 ..."
+        ) from None
+    raise LarError("the built-in benchmark is not wired into lar reproduce yet; give DATA.h5 files")
+
+
+def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int = 5,
+              methods: str | Sequence[str] = "all", n_jobs: int = 1, launcher: str = "local",
+              slurm: SlurmOptions = SlurmOptions(), steps: Sequence[int] = (2, 3, 5), starts: str | int = "all",
+              trainer: Trainer | None = None, quiet: bool = False) -> tuple[Outcome, list[Path]]:
+    """Train what is missing, evaluate every run and write the results into ``out_dir``."""
+    out = Path(out_dir)
+    files = [Path(f) for f in data_files] or prepare_builtin_benchmark(out / "data", quiet=quiet)
+    jobs = plan(files, methods, seeds, out)
+    outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)
+    if outcome.failed:
+        name, message = next(iter(outcome.failed.items()))
+        raise LarError(
+            f"{len(outcome.failed)} of {len(jobs)} runs failed (first: {name}: {message});"
+            " finished runs are kept, rerun the same command to resume"
+        )
+    records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet)
+    settings = {"data": [str(f) for f in files], "seeds": seeds, "methods": training_methods(methods),
+                "launcher": launcher, "jobs": n_jobs, "steps": list(steps), "starts": starts}
+    return outcome, write_results(records, out, steps, settings)

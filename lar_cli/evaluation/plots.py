@@ -12,16 +12,15 @@ matplotlib.use("Agg")  # files only: no display on servers, CI or SLURM nodes
 import matplotlib.pyplot as plt  # noqa: E402
 
 from lar_cli import __version__  # noqa: E402
-from lar_cli.evaluation.tables import GROUPS, Curve, curves  # noqa: E402
+from lar_cli.evaluation.tables import GROUPS, Curve, rank, curves  # noqa: E402
 from lar_cli.provenance import atomic_path, utc_now  # noqa: E402
 
 # One line style per group, so the paper's four families read apart even in grey print.
 _STYLE = {"passive": ("s", ":"), "random": ("^", "--"), "prior": ("D", "-."), "ours": ("o", "-")}
 
 
-def _panel(ax: Any, dataset: str, dataset_curves: list[Curve]) -> None:
-    colours = plt.get_cmap("tab10")
-    for k, curve in enumerate(dataset_curves):
+def _panel(ax: Any, dataset: str, dataset_curves: list[Curve], colours: dict[str, Any]) -> None:
+    for curve in dataset_curves:
         marker, line = _STYLE.get(curve.group, ("x", "-"))
         steps = list(range(1, len(curve.cells) + 1))
         ax.errorbar(
@@ -31,7 +30,7 @@ def _panel(ax: Any, dataset: str, dataset_curves: list[Curve]) -> None:
             label=curve.label,
             marker=marker,
             linestyle=line,
-            color=colours(k % 10),
+            color=colours[curve.method],
             capsize=3,
             linewidth=1.6 if curve.group == "ours" else 1.1,
             markersize=5,
@@ -48,8 +47,12 @@ def plot_accuracy(records: Sequence[dict[str, Any]], out: str | Path) -> Path:
     """Write the PNG of accuracy (mean +- s.e. over seeds) against step for every method."""
     per_dataset = curves(records)
     fig, axes = plt.subplots(1, len(per_dataset), figsize=(5.2 * len(per_dataset), 4.4), squeeze=False)
+    methods = sorted({c.method: c for cs in per_dataset.values() for c in cs}.values(),
+                     key=lambda c: rank(c.group, c.method))
+    palette = plt.get_cmap("tab10")
+    colours = {c.method: palette(k % 10) for k, c in enumerate(methods)}  # the same colour in every panel
     for ax, (dataset, dataset_curves) in zip(axes[0], per_dataset.items()):
-        _panel(ax, dataset, dataset_curves)
+        _panel(ax, dataset, dataset_curves, colours)
     axes[0][0].set_ylabel("accuracy (%)")
     handles: dict[str, Any] = {}  # one legend entry per method across all panels
     for ax in axes[0]:
@@ -58,7 +61,7 @@ def plot_accuracy(records: Sequence[dict[str, Any]], out: str | Path) -> Path:
     fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=min(len(handles), 4),
                frameon=False, fontsize=9)
     rows = -(-len(handles) // 4)
-    fig.tight_layout(rect=(0, 0.07 * rows, 1, 1))
+    fig.tight_layout(rect=(0, 0.055 * rows, 1, 1))
     runs = sorted({r["run"] for r in records})
     meta = {"Software": f"lar {__version__}",
             "Description": json.dumps({"created": utc_now(), "groups": list(GROUPS), "runs": runs})}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -68,7 +69,7 @@ def _check_unique(records: Iterable[dict[str, Any]]) -> None:
         seen[key] = r["run"]
 
 
-def _rank(group: str, method: str) -> tuple[int, int, str]:
+def rank(group: str, method: str) -> tuple[int, int, str]:
     """Table order: the paper's groups, then registration order; unknown names last, by name."""
     names = method_names()
     group_rank = list(GROUPS).index(group) if group in GROUPS else len(GROUPS)
@@ -89,7 +90,7 @@ def curves(records: Sequence[dict[str, Any]]) -> dict[str, list[Curve]]:
         curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs])
         by_dataset.setdefault(dataset, []).append(curve)
     for dataset_curves in by_dataset.values():
-        dataset_curves.sort(key=lambda c: _rank(c.group, c.method))
+        dataset_curves.sort(key=lambda c: rank(c.group, c.method))
     return by_dataset
 
 
@@ -101,6 +102,7 @@ class Table:
     rows: list[tuple[str, str, list[Cell | None]]]  # (group, label, one cell per column)
     best: set[tuple[int, int]]  # (row index, column index) of the bold cells
     runs: list[str]
+    protocols: list[dict[str, Any]]
 
 
 def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3, 5)) -> Table:
@@ -117,7 +119,7 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
     if not columns:
         raise LarError(f"no requested step ({', '.join(map(str, steps))}) is within the runs' T")
     keys = [(c.group, c.label, c.method) for cs in per_dataset.values() for c in cs]
-    row_keys = sorted(dict.fromkeys(keys), key=lambda k: _rank(k[0], k[2]))
+    row_keys = sorted(dict.fromkeys(keys), key=lambda k: rank(k[0], k[2]))
     lookup = {(c.dataset, c.method): c for cs in per_dataset.values() for c in cs}
     rows = []
     for group, label, method in row_keys:
@@ -132,12 +134,16 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
         if shown:
             top = max(float(v) for v in shown.values())
             best |= {(i, j) for i, v in shown.items() if float(v) == top}
-    runs = [run for cs in per_dataset.values() for c in cs for run in c.runs]
-    return Table(columns, rows, best, runs)
+    runs = sorted({run for cs in per_dataset.values() for c in cs for run in c.runs})
+    protocols = list({json.dumps(r["key"]["protocol"], sort_keys=True): r["key"]["protocol"]
+                      for r in records if "key" in r}.values())
+    return Table(columns, rows, best, runs, protocols)
 
 
 def _provenance_line(table: Table) -> str:
-    return json.dumps({"lar_version": __version__, "created": utc_now(), "runs": table.runs})
+    """How the table was made: lar version, time, the evaluation protocol(s), which runs."""
+    return json.dumps({"lar_version": __version__, "created": utc_now(), "protocols": table.protocols,
+                       "n_runs": len(table.runs), "runs_under": os.path.commonpath(table.runs)})
 
 
 def to_markdown(table: Table) -> str:

@@ -1,0 +1,104 @@
+"""Table 1 from evaluation records: grouping over seeds, s.e., columns, bold, Markdown, LaTeX, plot."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from lar_cli.errors import LarError
+from lar_cli.evaluation.tables import build_table, mean_se, to_latex, to_markdown
+from tests.conftest import run_cli
+from tests.evalkit import expected_template_accuracy, make_run, toy_grid, toy_methods  # noqa: F401
+
+
+def _record(method, seed, per_step, dataset="sun", group="ours", label=None):
+    return {"dataset": dataset, "method": method, "label": label or method.title(), "group": group,
+            "seed": seed, "T": len(per_step), "per_step": per_step, "run": f"runs/{dataset}/{method}/{seed}"}
+
+
+def _rows(markdown: str) -> dict[str, list[str]]:
+    """Markdown body rows by method label: the cells after the group and label columns."""
+    rows = {}
+    for line in markdown.splitlines()[3:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[1]] = cells[2:]
+    return rows
+
+
+def test_mean_and_standard_error_over_seeds():
+    values = [50.0, 52.5, 54.0, 49.0]
+    cell = mean_se(values)
+    assert cell.mean == pytest.approx(np.mean(values))
+    assert cell.se == pytest.approx(np.std(values, ddof=1) / np.sqrt(len(values)))
+    assert mean_se([40.0]).se is None and mean_se([40.0]).text() == ("40.00", "")
+
+
+def test_layout_groups_columns_bold_and_missing_cells():
+    records = [
+        _record("template", 0, [30.0, 50.0, 60.0, 61.0, 70.0]),
+        _record("template", 1, [32.0, 54.0, 62.0, 63.0, 72.0]),
+        _record("chance", 0, [14.0] * 5, group="passive", label="Chance"),
+        _record("prior-x", 0, [20.0, 52.0, 60.0, 40.0, 41.0], group="prior", label="Prior X"),
+        _record("template", 0, [40.0, 45.0, 46.0], dataset="germs"),
+        _record("chance", 0, [1.0] * 3, dataset="germs", group="passive", label="Chance"),
+    ]
+    table = build_table(records, steps=(2, 3, 5))
+    assert table.columns == [("sun", 2), ("sun", 3), ("sun", 5), ("germs", 2), ("germs", 3)]
+    assert [label for _, label, _ in table.rows] == ["Chance", "Prior X", "Template"]  # group order
+    md = to_markdown(table)
+    rows = _rows(md)
+    assert rows["Template"] == ["**52.00±2.00**", "**61.00±1.00**", "**71.00±1.00**", "**45.00**", "**46.00**"]
+    assert rows["Prior X"] == ["**52.00**", "60.00", "41.00", "–", "–"]  # a tie shares the bold; no germs run
+    assert rows["Chance"][0] == "14.00"
+    assert md.splitlines()[0].startswith("<!-- made by lar eval:") and '"n_runs": 6, "runs_under": "runs"' in md
+
+
+def test_columns_stop_at_the_dataset_T_and_duplicates_are_refused():
+    table = build_table([_record("a", 0, [1.0, 2.0]), _record("a", 1, [3.0, 4.0])], steps=(1, 2, 3, 5))
+    assert table.columns == [("sun", 1), ("sun", 2)]
+    with pytest.raises(LarError, match="both a on sun with seed 0"):
+        build_table([_record("a", 0, [1.0, 2.0]), _record("a", 0, [3.0, 4.0])])
+    with pytest.raises(LarError, match="no requested step"):
+        build_table([_record("a", 0, [1.0])], steps=(2,))
+
+
+def test_latex_is_booktabs_with_multirow_groups_and_escapes():
+    records = [_record("template", s, [10.0 + s, 20.0 + s], dataset="toy_set") for s in range(3)]
+    records += [_record("chance", 0, [5.0, 5.0], dataset="toy_set", group="passive", label="Chance & co")]
+    latex = to_latex(build_table(records, steps=(1, 2)))
+    assert r"\begin{tabular}{llcc}" in latex and latex.rstrip().endswith(r"\end{tabular}")
+    assert r"\multicolumn{2}{c}{toy\_set}" in latex and r"\cmidrule(lr){3-4}" in latex
+    assert r"\multirow{1}{*}{Passive} & Chance \& co & 5.00 & 5.00 \\" in latex
+    assert r"\textbf{11.00 $\pm$ 0.58}" in latex
+    for line in latex.splitlines():
+        if line.endswith(r"\\") and r"\multicolumn" not in line:
+            assert len(re.split(r"(?<!\\)&", line)) == 4  # group, method and one cell per column
+    assert latex.count(r"\midrule") == 2 and r"\toprule" in latex and r"\bottomrule" in latex
+
+
+def test_lar_eval_end_to_end(tmp_path, toy_methods):
+    a = toy_grid(tmp_path / "a.h5", seed=1, dataset="toy-a", T=3)
+    b = toy_grid(tmp_path / "b.h5", seed=2, dataset="toy-b", T=2)
+    for seed in range(3):
+        make_run(tmp_path / "runs" / f"a-t{seed}", a, "template", seed)
+    make_run(tmp_path / "runs" / "a-c", a, "chance")
+    make_run(tmp_path / "runs" / "b-t", b, "template", T=2)
+    out = run_cli("eval", tmp_path / "runs", "--quiet").output
+    rows = _rows(out)
+    per_seed = [expected_template_accuracy(a, 1 if s % 2 == 0 else -1, 3)[2] for s in range(3)]
+    mean, se = mean_se(per_seed).text()
+    assert rows["Template (test)"][1].strip("*") == f"{mean}±{se}"  # toy-a, T=3
+    assert len(rows["Template (test)"]) == 3  # toy-a T=2, T=3, toy-b T=2 (no T=5 anywhere)
+    assert rows["Template first view (test)"][2] != "–"  # the readout row came with the runs
+    cache = tmp_path / "runs" / "a-t0" / "eval.json"
+    stamp = cache.stat().st_mtime_ns
+    tex, png = tmp_path / "t.tex", tmp_path / "acc.png"
+    run_cli("eval", tmp_path / "runs", "--table", "latex", "--out", tex, "--plot", png)
+    assert cache.stat().st_mtime_ns == stamp  # cached: not evaluated again
+    assert tex.read_text().startswith("% made by lar eval") and r"\multirow" in tex.read_text()
+    assert '"starts": "all"' in tex.read_text().splitlines()[0]  # the protocol is recorded
+    import matplotlib.image
+
+    assert matplotlib.image.imread(png).shape[2] in (3, 4)

@@ -5,6 +5,7 @@ selected views). Thumbnails come from the data file's ``/{split}/views``."""
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,9 +48,23 @@ def _grid_panel(ax: Any, shape: tuple[int, int], path: np.ndarray, step: int, va
     ax.tick_params(which="both", length=0, labelbottom=False, labelleft=False)
 
 
-def show_run(run_dir: str | Path, out: str | Path, instances: int = 4, seed: int = 0,
-             device: str = "cpu") -> Path:
-    """Draw the greedy episodes of a few seeded test instances from seeded random starts."""
+@dataclass
+class Episodes:
+    """What a picture shows: per drawn instance, the pose, view and believed label of each step."""
+
+    title: str
+    instances: np.ndarray  # (N,) test indices
+    ids: list[str]
+    truths: list[str]
+    poses: np.ndarray  # (N, T, 2)
+    beliefs: list[list[str]]  # (N, T) class names
+    views: np.ndarray  # (N, T, h, w, 3) the thumbnail seen at each step
+    grid_shape: tuple[int, int]
+    valid: np.ndarray | None  # (N, n_elev, n_azim) or None
+
+
+def chosen_views(run_dir: str | Path, instances: int = 4, seed: int = 0, device: str = "cpu") -> Episodes:
+    """Greedy episodes of a few seeded test instances from seeded random valid starts."""
     run = RunDir(run_dir)
     config = run_config(run)
     data = run_data_path(run, config)
@@ -59,39 +74,59 @@ def show_run(run_dir: str | Path, out: str | Path, instances: int = 4, seed: int
     meta, test = load_test(data)
     env = ViewGridEnv(test, meta, device=device)
     chosen = pick_instances(env.n_instances, instances, seed)
-    T = int(config["T"])
     generator = torch.Generator(device=env.device).manual_seed(seed)
     inst = torch.as_tensor(chosen, dtype=torch.long, device=env.device)
     with torch.no_grad():
         rollout = get_method(config["method"]).load_agent(run, device=device).rollout(
-            env, inst, env.random_starts(inst, generator), T, greedy=True, generator=generator
+            env, inst, env.random_starts(inst, generator), int(config["T"]), greedy=True, generator=generator
         )
     poses = rollout.poses.cpu().numpy()
-    beliefs = rollout.log_probs.argmax(dim=-1).cpu().numpy()
     thumbs = grid.load_views("test", chosen)
-    fig = plt.figure(figsize=(2.0 * T + 0.4, 2.75 * len(chosen)))
-    rows = fig.add_gridspec(2 * len(chosen), T, height_ratios=[3, 1] * len(chosen), hspace=0.35, wspace=0.08)
-    for r, index in enumerate(chosen):
-        truth = meta.classes[int(test.labs[index])]
+    rows = np.arange(len(chosen))[:, None]
+    return Episodes(
+        title=f"{config['method']} on {config['dataset']} (seed {config['seed']})",
+        instances=chosen,
+        ids=[test.ids[i] for i in chosen],
+        truths=[meta.classes[int(test.labs[i])] for i in chosen],
+        poses=poses,
+        beliefs=[[meta.classes[int(c)] for c in row] for row in rollout.log_probs.argmax(dim=-1).cpu().numpy()],
+        views=thumbs[rows, poses[..., 0], poses[..., 1]],
+        grid_shape=meta.grid.shape,
+        valid=None if test.valid is None else test.valid[chosen],
+    )
+
+
+def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Path:
+    """One row per instance: the view of each step over its place on the grid; the label
+    believed after the step is its title, green when right and red when wrong."""
+    n, T = episodes.poses.shape[:2]
+    fig = plt.figure(figsize=(2.0 * T + 0.4, 2.75 * n))
+    rows = fig.add_gridspec(2 * n, T, height_ratios=[3, 1] * n, hspace=0.35, wspace=0.08)
+    for r in range(n):
         for t in range(T):
-            e, a = poses[r, t]
             ax = fig.add_subplot(rows[2 * r, t])
-            ax.imshow(thumbs[r, e, a])
+            ax.imshow(episodes.views[r, t])
             ax.set_xticks([])
             ax.set_yticks([])
-            guess = meta.classes[int(beliefs[r, t])]
-            ax.set_title(f"t={t + 1}: {guess}", fontsize=9, color="tab:green" if guess == truth else "tab:red")
+            guess = episodes.beliefs[r][t]
+            right = guess == episodes.truths[r]
+            ax.set_title(f"t={t + 1}: {guess}", fontsize=9, color="tab:green" if right else "tab:red")
             if t == 0:
-                ax.set_ylabel(f"{test.ids[index]}\n({truth})", fontsize=9)
-            valid = None if test.valid is None else test.valid[index]
-            _grid_panel(fig.add_subplot(rows[2 * r + 1, t]), meta.grid.shape, poses[r], t, valid)
-    fig.suptitle(f"{config['method']} on {config['dataset']} (seed {config['seed']}): chosen views,"
-                 " red = current pose on the grid", fontsize=10)
+                ax.set_ylabel(f"{episodes.ids[r]}\n({episodes.truths[r]})", fontsize=9)
+            valid = None if episodes.valid is None else episodes.valid[r]
+            _grid_panel(fig.add_subplot(rows[2 * r + 1, t]), episodes.grid_shape, episodes.poses[r], t, valid)
+    fig.suptitle(f"{episodes.title}: chosen views (grid: red = current pose, blue = seen before, grey = missing view)", fontsize=10)
     meta_png = {"Software": f"lar {__version__}",
-                "Description": json.dumps({"created": utc_now(), "run": str(run.path), "seed": seed,
-                                           "instances": chosen.tolist()})}
+                "Description": json.dumps({"created": utc_now(), **provenance, "instances": episodes.instances.tolist()})}
     out = Path(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=110, metadata=meta_png)
     plt.close(fig)
     return out
+
+
+def show_run(run_dir: str | Path, out: str | Path, instances: int = 4, seed: int = 0,
+             device: str = "cpu") -> Path:
+    """The picture of ``chosen_views`` as a PNG that records the run and seed it shows."""
+    episodes = chosen_views(run_dir, instances, seed, device)
+    return draw(episodes, out, {"run": str(Path(run_dir)), "seed": seed})

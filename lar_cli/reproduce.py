@@ -146,7 +146,7 @@ def _local(todo: list[Job], trainer: Trainer, n_jobs: int, outcome: Outcome, qui
         pending = {pool.submit(_run_one, job, trainer, threads): job for job in todo}
         try:
             for future in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
-                _record(pending[future], future, outcome, quiet)
+                _record(pending[future], future.result, outcome, quiet)
         except KeyboardInterrupt:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -166,13 +166,13 @@ def _slurm(todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOption
     with executor.batch():
         submitted = [(job, executor.submit(_run_one, job, trainer, options.cpus)) for job in todo]
     for job, handle in progress(submitted, total=len(submitted), desc="runs", quiet=quiet):
-        _record(job, handle, outcome, quiet)
+        _record(job, handle.result, outcome, quiet)
 
 
-def _record(job: Job, handle: Any, outcome: Outcome, quiet: bool) -> None:
-    """Collect a finished future or submitit job; one failure does not stop the others."""
+def _record(job: Job, result: Callable[[], float], outcome: Outcome, quiet: bool) -> None:
+    """Collect one job's outcome (seconds, or its error); one failure does not stop the others."""
     try:
-        outcome.done[job.name] = float(handle.result())
+        outcome.done[job.name] = float(result())
     except Exception as exc:  # any error of a job is reported with the job's name, and kept going
         message = str(exc).strip().splitlines()
         outcome.failed[job.name] = message[-1] if message else exc.__class__.__name__
@@ -195,9 +195,7 @@ def run_jobs(jobs: Sequence[Job], trainer: Trainer | None = None, n_jobs: int = 
         raise LarError(f"unknown launcher '{launcher}' (choose local or slurm)")
     elif n_jobs <= 1:
         for job in progress(todo, total=len(todo), desc="runs", quiet=quiet):
-            began = time.perf_counter()
-            trainer(job)  # in this process: errors surface directly, Ctrl-C keeps finished runs
-            outcome.done[job.name] = time.perf_counter() - began
+            _record(job, lambda: _run_one(job, trainer, job_threads(1)), outcome, quiet)
     else:
         _local(todo, trainer, n_jobs, outcome, quiet)
     return outcome
@@ -245,9 +243,11 @@ def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int 
     outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)
     if outcome.failed:
         name, message = next(iter(outcome.failed.items()))
+        job = next(j for j in jobs if j.name == name)
         raise LarError(
-            f"{len(outcome.failed)} of {len(jobs)} runs failed (first: {name}: {message});"
-            " finished runs are kept, rerun the same command to resume"
+            f"{len(outcome.failed)} of {len(jobs)} runs failed (first: {name}: {message}); finished runs"
+            f" are kept, rerun to resume; to see the failure: lar train {job.data} --method {job.method}"
+            f" --seed {job.seed} --out {job.run_dir} --resume"
         )
     records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet)
     settings = {"data": [str(f) for f in files], "seeds": seeds, "methods": training_methods(methods),

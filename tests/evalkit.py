@@ -179,3 +179,16 @@ def expected_template_accuracy(data: Path, direction: int, T: int, starts: np.nd
                 seen = seen or bool(informative[i, e, a])
                 correct[t] += seen or label == 0
     return list(correct * 100.0 / episodes)
+
+
+def stand_in_trainer(job) -> None:
+    """A trainer for reproduce tests, used in place of lar_cli.training.train_run (picklable, so
+    it also runs in worker processes): makes the finished run and notes who trained it."""
+    import json
+    import os
+
+    if job.method == "broken":
+        raise RuntimeError("stand-in failure\nthe last line names the problem")
+    make_run(job.run_dir, job.data, job.method, job.seed)
+    note = {"pid": os.getpid(), "threads": torch.get_num_threads()}
+    (Path(job.run_dir) / "trained-by.json").write_text(json.dumps(note))

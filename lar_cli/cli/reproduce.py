@@ -38,4 +38,5 @@ def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: i
     if not quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)
     click.echo(paths[0].read_text(encoding="utf-8"), nl=False)
-    click.echo("wrote " + ", ".join(str(p) for p in paths), err=True)
+    if not quiet:
+        click.echo("wrote " + ", ".join(str(p) for p in paths), err=True)

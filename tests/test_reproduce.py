@@ -1,0 +1,111 @@
+"""lar reproduce: planning jobs, skipping finished runs, parallel and SLURM (submitit) launching,
+and writing the tables and the plot. Training is a stand-in here (tests/evalkit.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from lar_cli import methods as registry
+from lar_cli import reproduce as rep
+from lar_cli.errors import LarError
+from lar_cli.runs import RunDir
+from tests.conftest import run_cli
+from tests.evalkit import make_run, stand_in_trainer, toy_grid, toy_methods  # noqa: F401
+
+
+@pytest.fixture
+def two_datasets(tmp_path):
+    return [toy_grid(tmp_path / "a.h5", seed=1, dataset="toy-a"), toy_grid(tmp_path / "b.h5", seed=2, dataset="toy-b")]
+
+
+def _trained_by(job) -> dict:
+    return json.loads((job.run_dir / "trained-by.json").read_text())
+
+
+def test_methods_to_train(toy_methods):
+    assert rep.training_methods("all") == ["chance", "template"]  # the readout is not trained
+    assert rep.training_methods("template-first,chance") == ["chance", "template"]  # table order, via parent
+    with pytest.raises(LarError, match="unknown method 'nope'"):
+        rep.training_methods("chance,nope")
+
+
+def test_plan_lays_out_runs_and_refuses_clashes(tmp_path, two_datasets, toy_methods):
+    jobs = rep.plan(two_datasets, "all", 3, tmp_path / "out")
+    assert len(jobs) == 2 * 2 * 3
+    assert {j.run_dir.relative_to(tmp_path / "out").as_posix() for j in jobs} >= {
+        "runs/toy-a/chance/seed0", "runs/toy-b/template/seed2"}
+    with pytest.raises(LarError, match="is dataset 'toy-a' again"):
+        rep.plan([two_datasets[0], two_datasets[0]], "all", 1, tmp_path / "out")
+    make_run(tmp_path / "out" / "runs" / "toy-a" / "chance" / "seed0", two_datasets[1], "chance")
+    with pytest.raises(LarError, match="holds a different run"):  # a run from other data is in the way
+        rep.plan(two_datasets, "all", 1, tmp_path / "out")
+    with pytest.raises(LarError, match="--seeds"):
+        rep.plan(two_datasets, "all", 0, tmp_path / "x")
+
+
+def test_finished_runs_are_skipped(tmp_path, two_datasets, toy_methods):
+    jobs = rep.plan(two_datasets[:1], "all", 2, tmp_path / "out")
+    make_run(jobs[0].run_dir, jobs[0].data, jobs[0].method, jobs[0].seed)  # finished before
+    calls = []
+    outcome = rep.run_jobs(jobs, trainer=lambda job: (calls.append(job), stand_in_trainer(job)))
+    assert outcome.skipped == [jobs[0]] and calls == jobs[1:]
+    assert rep.run_jobs(jobs, trainer=calls.append).skipped == jobs and len(calls) == 3  # nothing left
+
+
+def test_parallel_jobs_run_in_worker_processes_with_shared_threads(tmp_path, two_datasets, toy_methods):
+    jobs = rep.plan(two_datasets[:1], "all", 2, tmp_path / "out")
+    outcome = rep.run_jobs(jobs, trainer=stand_in_trainer, n_jobs=2, quiet=True)
+    assert sorted(outcome.done) == sorted(j.name for j in jobs) and not outcome.failed
+    for job in jobs:
+        note = _trained_by(job)
+        assert note["pid"] != os.getpid() and note["threads"] == rep.job_threads(2)
+        assert RunDir(job.run_dir).is_finished()
+
+
+def test_a_failed_job_is_reported_and_the_others_kept(tmp_path, two_datasets, toy_methods, monkeypatch):
+    monkeypatch.setitem(registry._REGISTRY, "broken", type("Broken", (registry.Method,), {
+        "name": "broken", "label": "Broken", "group": "ours"}))
+    with pytest.raises(LarError, match=r"1 of 2 runs failed \(first: toy-a/broken/seed0: the last line"):
+        rep.reproduce(two_datasets[:1], tmp_path / "out", seeds=1, methods="chance,broken",
+                      trainer=stand_in_trainer, quiet=True)
+    assert RunDir(tmp_path / "out" / "runs" / "toy-a" / "chance" / "seed0").is_finished()
+
+
+def test_lar_reproduce_end_to_end_and_resume(tmp_path, two_datasets, toy_methods, monkeypatch):
+    calls = []
+    monkeypatch.setattr(rep, "train_job", lambda job: (calls.append(job.name), stand_in_trainer(job)))
+    out = tmp_path / "out"
+    args = ["reproduce", *two_datasets, "--seeds", "2", "--out", out, "--steps", "2,3"]
+    first = run_cli(*args, "--quiet").stdout
+    assert len(calls) == 2 * 2 * 2
+    assert "| Ours | Template (test) |" in first and "Template first view (test)" in first
+    for name in ("results.md", "results.tex", "accuracy.png", "results.json"):
+        assert (out / name).is_file()
+    assert (out / "results.md").read_text() == first
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["settings"]["seeds"] == 2 and len(saved["records"]) == 2 * 2 * 3  # 3 rows a dataset
+    again = run_cli(*args).output  # stdout and stderr
+    assert len(calls) == 8  # all finished: nothing trained again
+    assert "0 runs trained, 8 already finished" in again
+    body = [line for line in again.splitlines() if line.startswith("|")]
+    assert body == [line for line in first.splitlines() if line.startswith("|")]
+
+
+def test_slurm_launcher_through_submitit_local_executor(tmp_path, two_datasets, toy_methods):
+    pytest.importorskip("submitit", reason="submitit (lar[slurm]) is not installed")
+    slurm = rep.SlurmOptions(partition="ignored-locally", time_min=5, cpus=1, cluster="local")
+    outcome, paths = rep.reproduce(two_datasets[:1], tmp_path / "out", seeds=1, methods="chance",
+                                   launcher="slurm", slurm=slurm, trainer=stand_in_trainer, steps=(2,), quiet=True)
+    assert list(outcome.done) == ["toy-a/chance/seed0"] and not outcome.failed
+    job = rep.plan(two_datasets[:1], "chance", 1, tmp_path / "out")[0]
+    assert _trained_by(job)["pid"] != os.getpid() and _trained_by(job)["threads"] == 1
+    assert any((tmp_path / "out" / "slurm").iterdir())  # submitit's job folder
+    assert "toy-a T=2" in paths[0].read_text()
+
+
+def test_no_data_and_no_builtin_benchmark_is_a_clear_error(tmp_path):
+    result = run_cli("reproduce", "--out", tmp_path / "out", expect=2)
+    assert "built-in benchmark" in result.output and "Traceback" not in result.output

@@ -26,7 +26,8 @@ from lar_cli.errors import LarError, file_error
 from lar_cli.evaluation import build_table, evaluate_runs, render
 from lar_cli.methods import get_method, method_names
 from lar_cli.progress import progress
-from lar_cli.provenance import sha256_file, utc_now, write_json_atomic, write_text_atomic
+from lar_cli.evaluation.evaluate import data_sha256
+from lar_cli.provenance import utc_now, write_json_atomic, write_text_atomic
 from lar_cli.runs import RunDir
 
 
@@ -105,7 +106,7 @@ def plan(data_files: Sequence[str | Path], methods: str | Sequence[str], seeds: 
         if dataset in datasets:
             raise file_error(data, f"is dataset '{dataset}' again (also {datasets[dataset]}); give each once")
         datasets[dataset] = data
-        data_sha = sha256_file(data)
+        data_sha = data_sha256(data)
         for method in names:
             for seed in range(seeds):
                 job = Job(data.resolve(), dataset, method, seed, Path(out_dir) / "runs" / dataset / method / f"seed{seed}")
@@ -216,20 +217,13 @@ def write_results(records: list[dict[str, Any]], out_dir: Path, steps: Sequence[
 
 
 def prepare_builtin_benchmark(out_dir: Path, seed: int = 0, quiet: bool = False) -> list[Path]:
-    """The built-in benchmark's data files (synthetic SUN360-like and GERMS-like view grids).
+    """The built-in benchmark's view-grid files, made under ``out_dir`` (reused when present).
 
-    Renders synthetic panoramas and turntable videos, then runs ``prepare sun360`` (HOG
-    features) and ``prepare germs`` on them. The three data modules are being written in other
-    branches; this function is where they are wired together.
+    To be wired at merge time, once the data modules of the other branches land: synthetic
+    panoramas and turntable videos (``lar_cli.data.synthetic``), then ``prepare_sun360`` with HOG
+    features and ``prepare_germs`` on them; returns the SUN360-like and GERMS-like files.
     """
-    try:
-        from lar_cli.data import germs, sun360, synthetic  # noqa: F401
-    except ImportError:
-        raise LarError(
-            "this build of lar has no built-in benchmark (lar_cli.data.synthetic, sun360, germs);"
-            " give view-grid files: lar reproduce DATA.h5 ..."
-        ) from None
-    raise LarError("the built-in benchmark is not wired into lar reproduce yet; give DATA.h5 files")
+    raise LarError("this build of lar has no built-in benchmark yet; give view-grid files: lar reproduce DATA.h5 ...")
 
 
 def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int = 5,

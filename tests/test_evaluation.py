@@ -137,3 +137,19 @@ def test_bad_runs_and_options_give_one_line_errors(tmp_path, toy_methods):
     result = run_cli("eval", other, expect=2)
     assert "changed since run" in result.output and "Traceback" not in result.output
     assert "--steps" in run_cli("eval", other, "--steps", "2,x", expect=2).output
+
+
+def test_sampling_reaches_the_agent_and_the_seed_fixes_random_draws(tmp_path):
+    env = _env(toy_grid(tmp_path / "g.h5"))
+    seen = []
+
+    class Guesser:  # answers at random from the evaluation's generator
+        def rollout(self, env, instances, starts, T, greedy=True, generator=None):
+            seen.append(greedy)
+            log_probs = torch.rand((len(starts), T, env.n_classes), generator=generator).log()
+            return Rollout(log_probs, starts[:, None].expand(-1, T, 2).clone())
+
+    a = accuracy_per_step(Guesser(), env, 3, Protocol("all", greedy=False, seed=5))[0]
+    assert seen == [False]
+    assert accuracy_per_step(Guesser(), env, 3, Protocol("all", greedy=False, seed=5))[0] == a
+    assert accuracy_per_step(Guesser(), env, 3, Protocol("all", greedy=False, seed=6))[0] != a

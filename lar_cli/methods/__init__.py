@@ -31,5 +31,6 @@ def get_method(name: str) -> Method:
 
 # Importing the modules registers them; the order here is the order of the table's rows.
 from lar_cli.methods import chance  # noqa: E402,F401
+from lar_cli.methods import prior  # noqa: E402,F401
 
 __all__ = ["Agent", "Method", "Rollout", "get_method", "method_names", "register"]

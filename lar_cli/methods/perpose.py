@@ -1,0 +1,319 @@
+"""A bank of per-pose classifiers: p(class | view, pose) for every grid position.
+
+The prior active methods (Schiele & Crowley 1998; Denzler & Brown 2002) reason about what each
+*pose* of a known object tells them, so they need one classifier per grid position, trained on
+the training instances' views at that position (an instance's own pose indices are taken as
+world coordinates, as the paper did). All P = n_elev * n_azim classifiers are softmax regressions
+held in one (P, F, C) weight tensor and trained together with batched matrix products: one
+optimiser step updates every pose, and each pose keeps the epoch with its own best validation
+log-loss (the posteriors are fused and fed into entropies, so calibration is what matters, not
+only accuracy).
+
+This module also builds the *evidence pool*: the posteriors of a class-balanced sample of
+training instances at every pose. The Monte Carlo information estimate only ever looks at those
+posteriors, so the pool replaces the training features at test time (a few MB instead of GB).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from lar_cli.data.viewgrid import SplitData
+from lar_cli.progress import progress
+from lar_cli.runs import RunDir
+
+_INSTANCE_CHUNK = 64  # instances per batched forward pass when only inference is needed
+
+
+def _valid_views(split: SplitData) -> np.ndarray:
+    """(N, P) bool: which views of a split exist (all of them when the file has no mask)."""
+    n, n_elev, n_azim = split.feats.shape[:3]
+    if split.valid is None:
+        return np.ones((n, n_elev * n_azim), dtype=bool)
+    return split.valid.reshape(n, n_elev * n_azim)
+
+
+def _views(split: SplitData, rows: np.ndarray, device: torch.device) -> torch.Tensor:
+    """The float32 features of some instances at every pose, (B, P, F)."""
+    chunk = split.feats[rows]
+    return torch.from_numpy(chunk.reshape(len(rows), -1, chunk.shape[-1])).to(device).float()
+
+
+def feature_stats(split: SplitData, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of every feature dimension over the existing training views.
+
+    Standardising once makes one learning rate and one L2 strength fit every feature scale
+    (CNN activations are non-negative and heavy-tailed). Accumulated in float64 over chunks so a
+    SUN360-scale split is never converted to float32 as a whole.
+    """
+    valid = _valid_views(split)
+    total = np.zeros(split.feats.shape[-1])
+    total_sq = np.zeros_like(total)
+    count = 0
+    for lo in range(0, len(split), chunk):
+        views = split.feats[lo : lo + chunk].reshape(-1, split.feats.shape[-1])
+        views = views[valid[lo : lo + chunk].reshape(-1)].astype(np.float64)
+        total += views.sum(0)
+        total_sq += (views**2).sum(0)
+        count += len(views)
+    mean = total / max(count, 1)
+    std = np.sqrt(np.maximum(total_sq / max(count, 1) - mean**2, 0.0))
+    return mean.astype(np.float32), np.maximum(std, 1e-6).astype(np.float32)
+
+
+@dataclass
+class PerPoseBank:
+    """P softmax classifiers over standardised features, one per grid position."""
+
+    weight: torch.Tensor  # (P, F, C)
+    bias: torch.Tensor  # (P, C)
+    mean: torch.Tensor  # (F,)
+    std: torch.Tensor  # (F,)
+
+    @property
+    def n_poses(self) -> int:
+        return int(self.weight.shape[0])
+
+    def logits_all_poses(self, views: torch.Tensor) -> torch.Tensor:
+        """(B, P, F) views of whole instances -> (P, B, C) logits, every pose in one bmm."""
+        x = ((views - self.mean) / self.std).transpose(0, 1)
+        return torch.baddbmm(self.bias[:, None, :], x, self.weight)
+
+    def log_posteriors(self, feats: torch.Tensor, flat_pose: torch.Tensor) -> torch.Tensor:
+        """log p(class | view, pose) for single views, (B, F) at (B,) flat poses -> (B, C).
+
+        Episodes are grouped by pose, one matrix product per distinct pose, so no per-episode
+        copy of a (F, C) weight matrix is ever made (at most P products however large B is).
+        """
+        x = (feats - self.mean) / self.std
+        out = x.new_empty((len(x), self.weight.shape[-1]))
+        for pose in torch.unique(flat_pose).tolist():
+            rows = flat_pose == pose
+            out[rows] = torch.log_softmax(x[rows] @ self.weight[pose] + self.bias[pose], dim=-1)
+        return out
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"weight": self.weight, "bias": self.bias, "mean": self.mean, "std": self.std}
+
+    @classmethod
+    def from_state(cls, state: dict[str, torch.Tensor], device: str | torch.device = "cpu") -> "PerPoseBank":
+        return cls(**{k: state[k].to(device).float() for k in ("weight", "bias", "mean", "std")})
+
+
+# -------------------------------------------------------------------------------------- training
+
+
+def _masked_pose_nll(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-pose sum of the log-loss over existing views: (P, B, C), (B,), (P, B) -> (P,)."""
+    n_poses, batch, n_classes = logits.shape
+    nll = F.cross_entropy(
+        logits.reshape(-1, n_classes), labels.repeat(n_poses), reduction="none"
+    ).reshape(n_poses, batch)
+    return (nll * mask).sum(dim=1)
+
+
+def evaluate_bank(bank: PerPoseBank, split: SplitData, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pose mean log-loss and accuracy on a split, (P,) each (NaN where a pose has no view)."""
+    valid = _valid_views(split)
+    nll = torch.zeros(bank.n_poses, device=device)
+    correct = torch.zeros_like(nll)
+    count = torch.zeros_like(nll)
+    with torch.no_grad():
+        for lo in range(0, len(split), _INSTANCE_CHUNK):
+            rows = np.arange(lo, min(lo + _INSTANCE_CHUNK, len(split)))
+            labels = torch.from_numpy(split.labs[rows]).to(device)
+            mask = torch.from_numpy(valid[rows]).to(device).T.float()
+            logits = bank.logits_all_poses(_views(split, rows, device))
+            nll += _masked_pose_nll(logits, labels, mask)
+            correct += ((logits.argmax(-1) == labels).float() * mask).sum(1)
+            count += mask.sum(1)
+    return nll / count, correct / count
+
+
+def _class_log_prior(labels: np.ndarray, valid: np.ndarray, n_classes: int) -> torch.Tensor:
+    """(P, C) log class frequencies among each pose's existing views: the bias a classifier
+    starts from (a pose nobody ever saw answers with the prior and so adds no evidence)."""
+    onehot = np.eye(n_classes)[labels]  # (N, C)
+    counts = valid.T.astype(np.float64) @ onehot + 1e-3  # (P, C), smoothed
+    return torch.from_numpy(np.log(counts / counts.sum(1, keepdims=True))).float()
+
+
+def train_bank(
+    run: RunDir,
+    train: SplitData,
+    val: SplitData,
+    n_classes: int,
+    hparams: dict[str, Any],
+    seed: int,
+    device: str = "cpu",
+    quiet: bool = False,
+) -> PerPoseBank:
+    """Train every pose's classifier at once (Adam on mean log-loss + L2), resumably.
+
+    After each epoch the state goes to ``run``'s ``last`` checkpoint and a record to its
+    metrics log; a killed run resumes from the last finished epoch. The epoch order of each
+    epoch comes from ``seed + epoch``, so a resumed run takes the same path as an unbroken one.
+    Training stops after ``epochs`` or when no pose's validation log-loss improved for
+    ``patience`` epochs; each pose keeps its own best epoch.
+    """
+    dev = torch.device(device)
+    train_valid, val_n = _valid_views(train), len(val)
+    if run.has_checkpoint("last"):
+        state = run.load_checkpoint("last", device=device)
+        run.truncate_metrics(int(state["epoch"]))
+    else:
+        mean, std = feature_stats(train)
+        n_poses, feat_dim = train_valid.shape[1], train.feats.shape[-1]
+        state = {
+            "epoch": 0,
+            "stale": 0,
+            "weight": torch.zeros((n_poses, feat_dim, n_classes)),
+            "bias": _class_log_prior(train.labs, train_valid, n_classes),
+            "mean": torch.from_numpy(mean),
+            "std": torch.from_numpy(std),
+            "best_nll": torch.full((n_poses,), math.inf),
+            "optimizer": None,
+        }
+        state["best_weight"], state["best_bias"] = state["weight"].clone(), state["bias"].clone()
+    bank = PerPoseBank.from_state(state, dev)
+    bank.weight.requires_grad_(True)
+    bank.bias.requires_grad_(True)
+    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=float(hparams["lr"]))
+    if state["optimizer"] is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    best = PerPoseBank(state["best_weight"].to(dev), state["best_bias"].to(dev), bank.mean, bank.std)
+    best_nll = state["best_nll"].to(dev)
+    epoch, stale = int(state["epoch"]), int(state["stale"])
+    batch_size, l2 = int(hparams["batch_size"]), float(hparams["l2"])
+
+    for epoch in progress(range(epoch, int(hparams["epochs"])), desc="per-pose classifiers", quiet=quiet):
+        if stale >= int(hparams["patience"]):
+            break
+        started = time.perf_counter()
+        order = torch.randperm(len(train), generator=torch.Generator().manual_seed(seed + epoch)).numpy()
+        total = 0.0
+        for lo in range(0, len(order), batch_size):
+            rows = np.sort(order[lo : lo + batch_size])
+            labels = torch.from_numpy(train.labs[rows]).to(dev)
+            mask = torch.from_numpy(train_valid[rows]).to(dev).T.float()  # (P, B)
+            logits = bank.logits_all_poses(_views(train, rows, dev))
+            pose_loss = _masked_pose_nll(logits, labels, mask) / mask.sum(1).clamp(min=1.0)
+            loss = pose_loss.sum() + 0.5 * l2 * (bank.weight**2).sum()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += float(pose_loss.detach().mean()) * len(rows)
+        if val_n:
+            val_nll, val_acc = evaluate_bank(bank, val, dev)
+        else:  # no validation split: every pose keeps its latest epoch
+            val_nll = val_acc = torch.full_like(best_nll, math.nan)
+        better = val_nll < best_nll  # False where NaN (a pose without validation views)
+        improved = better | torch.isnan(val_nll)
+        with torch.no_grad():
+            best.weight[improved] = bank.weight[improved]
+            best.bias[improved] = bank.bias[improved]
+            best_nll = torch.where(better, val_nll, best_nll)
+        stale = 0 if bool(better.any()) or not val_n else stale + 1
+        run.save_checkpoint(
+            "last",
+            {
+                "epoch": epoch + 1,
+                "stale": stale,
+                "weight": bank.weight.detach().cpu(),
+                "bias": bank.bias.detach().cpu(),
+                "mean": bank.mean.cpu(),
+                "std": bank.std.cpu(),
+                "best_weight": best.weight.cpu(),
+                "best_bias": best.bias.cpu(),
+                "best_nll": best_nll.cpu(),
+                "optimizer": optimizer.state_dict(),
+            },
+        )
+        run.append_metrics(
+            {
+                "epoch": epoch + 1,
+                "train_loss": total / len(train),
+                "val_nll": float(val_nll.nanmean()),
+                "val_acc": float(val_acc.nanmean()),
+                "poses_improved": int(improved.sum()),
+                "seconds": time.perf_counter() - started,
+            }
+        )
+    return PerPoseBank(best.weight.detach(), best.bias.detach(), best.mean, best.std)
+
+
+# --------------------------------------------------------------------------------- evidence pool
+
+
+@dataclass
+class EvidencePool:
+    """Per-pose posteriors of training instances, sorted by class: the Monte Carlo samples.
+
+    Sampling "a training instance in proportion to the current belief" is done as: draw a class
+    from the belief, then one of the pool's instances of that class uniformly. That makes the
+    class balance of the pool irrelevant, so a few instances per class suffice.
+    """
+
+    log_post: torch.Tensor  # (N, P, C) log p(class | view of instance n at pose p, p)
+    valid: torch.Tensor  # (N, P) bool: the view exists
+    labels: torch.Tensor  # (N,) long, sorted ascending
+    class_start: torch.Tensor  # (C,) long: first pool row of each class
+    class_count: torch.Tensor  # (C,) long: pool rows of each class
+
+    @classmethod
+    def from_labels(cls, log_post: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, n_classes: int) -> "EvidencePool":
+        order = torch.argsort(labels, stable=True)
+        labels = labels[order]
+        count = torch.bincount(labels, minlength=n_classes)
+        start = torch.cumsum(count, 0) - count
+        return cls(log_post[order].float(), valid[order], labels, start, count)
+
+    def sample(self, belief: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+        """(B, C) class probabilities -> (B, n) pool rows drawn in proportion to the belief."""
+        present = (self.class_count > 0).to(belief.dtype)
+        weights = belief * present
+        weights = torch.where(weights.sum(1, keepdim=True) > 0, weights, present.expand_as(weights))
+        classes = torch.multinomial(weights, n, replacement=True, generator=generator)
+        offset = torch.rand(classes.shape, generator=generator, device=belief.device)
+        count = self.class_count[classes]
+        return self.class_start[classes] + (offset * count).long().clamp(max=count - 1)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """Stored as float16 log-posteriors (clamped so no -inf is rounded into the file)."""
+        return {"log_post": self.log_post.clamp(min=-60.0).half(), "valid": self.valid, "labels": self.labels}
+
+    @classmethod
+    def from_state(cls, state: dict[str, torch.Tensor], n_classes: int, device: str | torch.device = "cpu") -> "EvidencePool":
+        return cls.from_labels(
+            state["log_post"].to(device), state["valid"].to(device), state["labels"].to(device), n_classes
+        )
+
+
+def choose_pool(labels: np.ndarray, per_class: int, seed: int) -> np.ndarray:
+    """Row indices of at most ``per_class`` training instances of each class (all when <= 0)."""
+    rng = np.random.default_rng(seed)
+    rows = [
+        np.sort(rng.permutation(np.flatnonzero(labels == c))[: per_class if per_class > 0 else None])
+        for c in np.unique(labels)
+    ]
+    return np.sort(np.concatenate(rows))
+
+
+def build_pool(bank: PerPoseBank, train: SplitData, rows: np.ndarray, n_classes: int) -> EvidencePool:
+    """The bank's posteriors for the chosen training instances at every pose."""
+    device = bank.weight.device
+    parts = []
+    with torch.no_grad():
+        for lo in range(0, len(rows), _INSTANCE_CHUNK):
+            chunk = rows[lo : lo + _INSTANCE_CHUNK]
+            parts.append(torch.log_softmax(bank.logits_all_poses(_views(train, chunk, device)), -1).transpose(0, 1))
+    log_post = torch.cat(parts) if parts else torch.zeros((0, bank.n_poses, n_classes))
+    valid = torch.from_numpy(_valid_views(train)[rows]).to(device)
+    return EvidencePool.from_labels(log_post, valid, torch.from_numpy(train.labs[rows]).to(device), n_classes)

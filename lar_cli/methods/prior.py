@@ -1,0 +1,233 @@
+"""The prior active approaches of Table 1: Transinformation, SeqDP, and the two together.
+
+All three share per-pose classifiers (:mod:`lar_cli.methods.perpose`) and one agent, which
+differs only by two switches:
+
+* ``fuse`` (SeqDP, after Denzler & Brown 2002): the belief is the Bayesian fusion of every view
+  seen so far, p(c | x_1..x_t) ∝ Π_i p(c | x_i, pose_i) / p(c)^(t-1) (views independent given
+  the class). Without it (Transinformation, after Schiele & Crowley 1998) the belief and the
+  answer are the current view's posterior alone.
+* ``early_stop`` (Transinformation): the episode ends, keeping its answer and its pose, as soon
+  as two consecutive views give the same hypothesis (arg-max class). The remaining steps of the
+  rollout repeat it, so accuracy can still be read at every t.
+
+The next view is chosen greedily among the moves the environment allows, maximising the
+expected information gain about the class: the mutual information between the class and the
+view at the candidate pose, taking the current belief as the class prior,
+``H(b) - E[H(b')]`` with ``b' ∝ b · p(c | x', pose') / p(c)``. The expectation is estimated by
+Monte Carlo: draw training instances in proportion to the belief (a class from b, then an
+instance of it), read their posteriors at the candidate pose (the instance's own coordinates as
+world coordinates), average the entropy after the update. The same draws serve every candidate
+move of an episode (common random numbers), so moves are compared on the same samples. A pose
+already visited has a gain of exactly zero (its view is known), and its evidence is not fused
+twice.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+
+from lar_cli.env import ViewGridEnv
+from lar_cli.methods import register
+from lar_cli.methods.base import Method, Rollout, TrainContext
+from lar_cli.methods.chance import class_prior
+from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, train_bank
+from lar_cli.runs import RunDir
+
+
+def entropy(log_p: torch.Tensor) -> torch.Tensor:
+    """Shannon entropy (nats) of log-distributions over the last axis."""
+    return -(log_p.exp() * log_p).sum(-1)
+
+
+def fuse(log_belief: torch.Tensor, log_view: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
+    """Bayesian fusion of one more view: log of b · p(c | view) / p(c), renormalised."""
+    return torch.log_softmax(log_belief + log_view - log_prior, dim=-1)
+
+
+def expected_information_gain(
+    log_belief: torch.Tensor, log_evidence: torch.Tensor, weight: torch.Tensor, log_prior: torch.Tensor
+) -> torch.Tensor:
+    """Monte Carlo estimate of the entropy reduction of each candidate view, (B, M).
+
+    ``log_belief`` (B, C); ``log_evidence`` (B, M, S, C): the posteriors of S sampled training
+    instances at each of M candidate poses; ``weight`` (B, M, S): 1 where that view exists. A
+    candidate none of whose samples has a view there gets a gain of zero.
+    """
+    after = entropy(fuse(log_belief[:, None, None, :], log_evidence, log_prior))  # (B, M, S)
+    seen = weight.sum(-1)
+    gain = entropy(log_belief)[:, None] - (after * weight).sum(-1) / seen.clamp(min=1.0)
+    return torch.where(seen > 0, gain, torch.zeros_like(gain))
+
+
+class InformationGainAgent:
+    """Looks where the expected information gain about the class is largest (batched)."""
+
+    def __init__(
+        self,
+        bank: PerPoseBank,
+        pool: EvidencePool,
+        log_prior: torch.Tensor,
+        fuse_views: bool,
+        early_stop: bool,
+        mc_samples: int,
+        chunk: int = 256,
+        seed: int = 0,
+    ):
+        self.bank, self.pool, self.log_prior = bank, pool, log_prior
+        self.fuse_views, self.early_stop = fuse_views, early_stop
+        self.mc_samples, self.chunk, self.seed = mc_samples, chunk, seed
+
+    def information_gains(
+        self, log_belief: torch.Tensor, target_flat: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """(B, C) beliefs, (B, M) candidate flat poses -> (B, M) estimated gains."""
+        gains = []
+        for lo in range(0, len(log_belief), self.chunk):
+            belief, targets = log_belief[lo : lo + self.chunk], target_flat[lo : lo + self.chunk]
+            rows = self.pool.sample(belief.exp(), self.mc_samples, generator)[:, None, :]  # (b, 1, S)
+            cells = targets[:, :, None]  # (b, M, 1)
+            evidence = self.pool.log_post[rows, cells]  # (b, M, S, C)
+            weight = self.pool.valid[rows, cells].to(evidence.dtype)
+            gains.append(expected_information_gain(belief, evidence, weight, self.log_prior))
+        return torch.cat(gains)
+
+    def choose(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        poses: torch.Tensor,
+        log_belief: torch.Tensor,
+        visited: torch.Tensor,
+        generator: torch.Generator,
+    ) -> torch.Tensor:
+        """The next pose of each episode, (B, 2): the allowed move of largest expected gain."""
+        batch, n_moves = len(instances), env.n_moves
+        every = torch.arange(n_moves, device=env.device)
+        targets = env.move(poses.repeat_interleave(n_moves, dim=0), every.repeat(batch)).reshape(batch, n_moves, 2)
+        target_flat = targets[..., 0] * env.n_azim + targets[..., 1]
+        gains = self.information_gains(log_belief, target_flat, generator)
+        gains = torch.where(visited.gather(1, target_flat), torch.zeros_like(gains), gains)
+        gains = gains.masked_fill(~env.move_mask(instances, poses), -torch.inf)
+        return targets[torch.arange(batch, device=env.device), gains.argmax(dim=1)]
+
+    def rollout(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        starts: torch.Tensor,
+        T: int,
+        greedy: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> Rollout:
+        """Episodes of T steps. The policy is always the arg-max of the gain (``greedy`` is
+        accepted for the common contract); the only randomness is the Monte Carlo draws."""
+        if generator is None:
+            generator = torch.Generator(device=env.device).manual_seed(self.seed)
+        batch, every = len(instances), torch.arange(len(instances), device=env.device)
+        poses = starts.clone()
+        visited = torch.zeros((batch, env.n_elev * env.n_azim), dtype=torch.bool, device=env.device)
+        flat = poses[:, 0] * env.n_azim + poses[:, 1]
+        visited[every, flat] = True
+        belief = self.bank.log_posteriors(env.observe(instances, poses), flat)
+        beliefs, path = [belief], [poses]
+        running = torch.ones(batch, dtype=torch.bool, device=env.device)
+        for _ in range(1, T):
+            idx = running.nonzero().squeeze(1)
+            if len(idx):
+                old = belief[idx]
+                new_poses = self.choose(env, instances[idx], poses[idx], old, visited[idx], generator)
+                new_flat = new_poses[:, 0] * env.n_azim + new_poses[:, 1]
+                view = self.bank.log_posteriors(env.observe(instances[idx], new_poses), new_flat)
+                if self.fuse_views:
+                    fresh = ~visited[idx, new_flat]
+                    view = torch.where(fresh[:, None], fuse(old, view, self.log_prior), old)
+                if self.early_stop:
+                    running[idx] = view.argmax(1) != old.argmax(1)
+                visited[idx, new_flat] = True
+                belief = belief.index_copy(0, idx, view)
+                poses = poses.index_copy(0, idx, new_poses)
+            beliefs.append(belief)
+            path.append(poses)
+        return Rollout(log_probs=torch.stack(beliefs, dim=1), poses=torch.stack(path, dim=1))
+
+
+class PriorActiveMethod(Method):
+    """Shared training and loading of the three rows; subclasses only set the two switches."""
+
+    group = "prior"
+    fuse_views: ClassVar[bool]
+    early_stop: ClassVar[bool]
+
+    def default_config(self, dataset_kind: str) -> dict[str, Any]:
+        return {
+            "lr": 1e-3,  # Adam, on each pose's mean log-loss
+            "l2": 1e-3,  # 0.5 * l2 * ||W_pose||^2 added to each pose's loss
+            "epochs": 30,
+            "patience": 5,  # stop when no pose's validation log-loss improved for this many epochs
+            "batch_size": 128,  # training instances (each with all its poses) per step
+            "mc_samples": 32,  # Monte Carlo draws per episode and step
+            "mc_pool_per_class": 100,  # training instances per class kept for the draws (<=0: all)
+            "mc_chunk": 256,  # episodes per batched information-gain evaluation (memory bound)
+        }
+
+    def train(self, context: TrainContext) -> None:
+        n_classes = len(context.meta.classes)
+        bank = train_bank(
+            context.run, context.train, context.val, n_classes, context.config,
+            context.seed, context.device, context.quiet,
+        )
+        rows = choose_pool(context.train.labs, int(context.config["mc_pool_per_class"]), context.seed)
+        pool = build_pool(bank, context.train, rows, n_classes)
+        prior = class_prior(torch.from_numpy(context.train.labs), n_classes).clamp(min=1e-6)
+        context.run.save_checkpoint(
+            "best",
+            {
+                "bank": {k: v.cpu() for k, v in bank.state().items()},
+                "pool": {k: v.cpu() for k, v in pool.state().items()},
+                "pool_train_rows": torch.from_numpy(rows),
+                "log_prior": torch.log(prior / prior.sum()),
+            },
+        )
+
+    def load_agent(self, run: RunDir, device: str = "cpu") -> InformationGainAgent:
+        config = run.read_config()
+        hparams = {**self.default_config(str(config.get("kind", ""))), **config.get("hparams", {})}
+        state = run.load_checkpoint("best", device=device)
+        log_prior = state["log_prior"].float()
+        return InformationGainAgent(
+            bank=PerPoseBank.from_state(state["bank"], device),
+            pool=EvidencePool.from_state(state["pool"], len(log_prior), device),
+            log_prior=log_prior,
+            fuse_views=self.fuse_views,
+            early_stop=self.early_stop,
+            mc_samples=int(hparams["mc_samples"]),
+            chunk=int(hparams["mc_chunk"]),
+            seed=int(config.get("seed", 0)),
+        )
+
+
+@register
+class Transinformation(PriorActiveMethod):
+    name = "transinformation"
+    label = "Transinformation"
+    fuse_views = False
+    early_stop = True
+
+
+@register
+class SeqDP(PriorActiveMethod):
+    name = "seqdp"
+    label = "SeqDP"
+    fuse_views = True
+    early_stop = False
+
+
+@register
+class TransinformationSeqDP(PriorActiveMethod):
+    name = "transinformation-seqdp"
+    label = "Transinformation + SeqDP"
+    fuse_views = True
+    early_stop = True

@@ -11,7 +11,14 @@ from lar_cli.env import ViewGridEnv, block_motions
 from lar_cli.methods import get_method, method_names
 from lar_cli.methods.base import TrainContext
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, choose_pool, train_bank
-from lar_cli.methods.prior import InformationGainAgent, expected_information_gain, fuse
+from lar_cli.methods.prior import (
+    InformationGainAgent,
+    entropy,
+    expected_information_gain,
+    fuse,
+    fused_entropies,
+    likelihood_terms,
+)
 from lar_cli.runs import RunDir
 
 N_ELEV, N_AZIM, FEAT, N_CLASSES = 2, 4, 8, 3
@@ -119,12 +126,22 @@ def test_information_gain_prefers_evidence_that_separates_the_believed_classes()
     log_prior = torch.log(torch.full((3,), 1 / 3))
     sharp = torch.log(torch.tensor([[0.98, 0.01, 0.01], [0.01, 0.98, 0.01]]))
     flat = torch.log(torch.full((2, 3), 1 / 3))
-    evidence = torch.stack([flat, sharp])[None]  # (1, M=2, S=2, C)
+    terms = likelihood_terms(torch.stack([flat, sharp])[None], log_prior)  # (1, M=2, S=2, 2C)
     weight = torch.ones((1, 2, 2))
-    gain = expected_information_gain(log_belief, evidence, weight, log_prior)[0]
+    gain = expected_information_gain(log_belief, terms, weight)[0]
     assert gain[0].abs() < 1e-5 and gain[1] > 0.5  # uninformative view: no gain
     weight[0, 1] = 0.0  # no sampled instance has that view: it counts as no gain
-    assert expected_information_gain(log_belief, evidence, weight, log_prior)[0, 1] == 0
+    assert expected_information_gain(log_belief, terms, weight)[0, 1] == 0
+
+
+def test_fused_entropies_shortcut_equals_fusing_then_taking_the_entropy():
+    gen = torch.Generator().manual_seed(0)
+    log_prior = torch.log_softmax(torch.randn(5, generator=gen), 0)
+    log_belief = torch.log_softmax(3 * torch.randn((4, 5), generator=gen), 1)
+    log_post = torch.log_softmax(4 * torch.randn((4, 7, 5), generator=gen), 2)
+    direct = entropy(fuse(log_belief[:, None, :], log_post, log_prior))
+    shortcut = fused_entropies(log_belief, likelihood_terms(log_post, log_prior))
+    torch.testing.assert_close(shortcut, direct, atol=1e-4, rtol=1e-4)
 
 
 def _constant_agent(early_stop: bool) -> InformationGainAgent:

@@ -89,14 +89,18 @@ class PerPoseBank:
     def log_posteriors(self, feats: torch.Tensor, flat_pose: torch.Tensor) -> torch.Tensor:
         """log p(class | view, pose) for single views, (B, F) at (B,) flat poses -> (B, C).
 
-        Episodes are grouped by pose, one matrix product per distinct pose, so no per-episode
-        copy of a (F, C) weight matrix is ever made (at most P products however large B is).
+        Episodes are sorted by pose and each pose's contiguous block gets one matrix product
+        (at most P of them however large B is), so no per-episode copy of a (F, C) weight
+        matrix is ever made.
         """
-        x = (feats - self.mean) / self.std
-        out = x.new_empty((len(x), self.weight.shape[-1]))
-        for pose in torch.unique(flat_pose).tolist():
-            rows = flat_pose == pose
-            out[rows] = torch.log_softmax(x[rows] @ self.weight[pose] + self.bias[pose], dim=-1)
+        order = torch.argsort(flat_pose)
+        poses, counts = torch.unique_consecutive(flat_pose[order], return_counts=True)
+        blocks = ((feats[order] - self.mean) / self.std).split(counts.tolist())
+        logits = torch.cat(
+            [block @ self.weight[p] + self.bias[p] for block, p in zip(blocks, poses.tolist())]
+        )
+        out = torch.empty_like(logits)
+        out[order] = torch.log_softmax(logits, dim=-1)
         return out
 
     def state(self) -> dict[str, torch.Tensor]:

@@ -47,16 +47,45 @@ def fuse(log_belief: torch.Tensor, log_view: torch.Tensor, log_prior: torch.Tens
     return torch.log_softmax(log_belief + log_view - log_prior, dim=-1)
 
 
-def expected_information_gain(
-    log_belief: torch.Tensor, log_evidence: torch.Tensor, weight: torch.Tensor, log_prior: torch.Tensor
-) -> torch.Tensor:
+def likelihood_terms(log_post: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
+    """(..., C) log-posteriors -> (..., 2C): the ratio r = p(c | x) / p(c) and r · log r.
+
+    These are all :func:`fused_entropies` needs of a piece of evidence, so the evidence pool is
+    turned into them once, not at every step of every episode.
+    """
+    log_ratio = log_post - log_prior
+    ratio = log_ratio.exp()
+    return torch.cat([ratio, ratio * log_ratio], dim=-1)
+
+
+def fused_entropies(log_belief: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
+    """Entropy of ``fuse(belief, e)`` for K pieces of evidence per episode: (B, C), (B, K, 2C) -> (B, K).
+
+    With u = b · r the fused posterior is u / Σu, so H = log Σu − Σ u log u / Σu, and
+    Σ u log u = r · (b log b) + (r log r) · b. That is three contractions over the classes,
+    one batched matrix product, instead of a log-softmax and an entropy per piece of evidence:
+    the Monte Carlo estimate reads its samples once.
+    """
+    belief = log_belief.exp()
+    zero = torch.zeros_like(belief)
+    project = torch.stack(
+        [torch.cat([belief, zero], 1), torch.cat([belief * log_belief, zero], 1), torch.cat([zero, belief], 1)],
+        dim=2,
+    )  # (B, 2C, 3)
+    total, cross, self_info = torch.bmm(terms, project).unbind(-1)
+    return torch.log(total) - (cross + self_info) / total
+
+
+def expected_information_gain(log_belief: torch.Tensor, terms: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """Monte Carlo estimate of the entropy reduction of each candidate view, (B, M).
 
-    ``log_belief`` (B, C); ``log_evidence`` (B, M, S, C): the posteriors of S sampled training
-    instances at each of M candidate poses; ``weight`` (B, M, S): 1 where that view exists. A
-    candidate none of whose samples has a view there gets a gain of zero.
+    ``log_belief`` (B, C); ``terms`` (B, M, S, 2C): :func:`likelihood_terms` of S sampled
+    training instances at each of M candidate poses; ``weight`` (B, M, S): 1 where that view
+    exists. A candidate none of whose samples has a view there gets a gain of zero.
     """
-    after = entropy(fuse(log_belief[:, None, None, :], log_evidence, log_prior))  # (B, M, S)
+    batch, n_moves, n_samples, _ = terms.shape
+    after = fused_entropies(log_belief, terms.reshape(batch, n_moves * n_samples, -1))
+    after = after.reshape(batch, n_moves, n_samples)
     seen = weight.sum(-1)
     gain = entropy(log_belief)[:, None] - (after * weight).sum(-1) / seen.clamp(min=1.0)
     return torch.where(seen > 0, gain, torch.zeros_like(gain))
@@ -77,6 +106,8 @@ class InformationGainAgent:
         seed: int = 0,
     ):
         self.bank, self.pool, self.log_prior = bank, pool, log_prior
+        self.terms = likelihood_terms(pool.log_post, log_prior).flatten(0, 1)  # (N * P, 2C)
+        self.valid = pool.valid.flatten().to(self.terms.dtype)  # (N * P,)
         self.fuse_views, self.early_stop = fuse_views, early_stop
         self.mc_samples, self.chunk, self.seed = mc_samples, chunk, seed
 
@@ -89,9 +120,10 @@ class InformationGainAgent:
             belief, targets = log_belief[lo : lo + self.chunk], target_flat[lo : lo + self.chunk]
             rows = self.pool.sample(belief.exp(), self.mc_samples, generator)[:, None, :]  # (b, 1, S)
             cells = targets[:, :, None]  # (b, M, 1)
-            evidence = self.pool.log_post[rows, cells]  # (b, M, S, C)
-            weight = self.pool.valid[rows, cells].to(evidence.dtype)
-            gains.append(expected_information_gain(belief, evidence, weight, self.log_prior))
+            cell = (rows * self.bank.n_poses + cells).reshape(-1)  # rows of the flat pool table
+            terms = self.terms.index_select(0, cell).reshape(*targets.shape, self.mc_samples, -1)
+            weight = self.valid.index_select(0, cell).reshape(terms.shape[:-1])  # (b, M, S)
+            gains.append(expected_information_gain(belief, terms, weight))
         return torch.cat(gains)
 
     def choose(

@@ -143,9 +143,11 @@ def evaluate_bank(bank: PerPoseBank, split: SplitData, device: torch.device) -> 
 
 def _class_log_prior(labels: np.ndarray, valid: np.ndarray, n_classes: int) -> torch.Tensor:
     """(P, C) log class frequencies among each pose's existing views: the bias a classifier
-    starts from (a pose nobody ever saw answers with the prior and so adds no evidence)."""
+    starts from. A pose without training views keeps the (Laplace-smoothed) overall frequencies,
+    so it answers with the prior and adds no evidence when fused."""
     onehot = np.eye(n_classes)[labels]  # (N, C)
-    counts = valid.T.astype(np.float64) @ onehot + 1e-3  # (P, C), smoothed
+    overall = (onehot.sum(0) + 1.0) / (len(labels) + n_classes)
+    counts = valid.T.astype(np.float64) @ onehot + 1e-3 * overall  # (P, C)
     return torch.from_numpy(np.log(counts / counts.sum(1, keepdims=True))).float()
 
 
@@ -245,7 +247,7 @@ def train_bank(
                 "epoch": epoch + 1,
                 "train_loss": total / len(train),
                 "val_nll": float(val_nll.nanmean()),
-                "val_acc": float(val_acc.nanmean()),
+                "val_view_acc": float(val_acc.nanmean()),  # mean over poses, one view each
                 "poses_improved": int(improved.sum()),
                 "seconds": time.perf_counter() - started,
             }

@@ -8,6 +8,7 @@ import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv, block_motions
+from lar_cli.errors import LarError
 from lar_cli.methods import get_method, method_names
 from lar_cli.methods.base import TrainContext
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, choose_pool, train_bank
@@ -233,3 +234,23 @@ def test_pool_sampling_follows_the_belief():
     drawn = pool.labels[rows[1]]
     assert set(drawn.tolist()) == {0, 2} and abs(float((drawn == 0).float().mean()) - 0.5) < 0.1
     assert set(rows[1][drawn == 2].tolist()) == {3, 4, 5}  # every instance of a class is used
+
+
+def test_bad_options_are_one_line_errors(tmp_path):
+    method = get_method("transinformation")
+    run = RunDir(tmp_path / "run")
+    hparams = {**method.default_config("sun360"), "mc_samples": 0, "l2": -1.0}
+    with pytest.raises(LarError, match=r"mc_samples=0 \(must be > 0\), l2=-1.0 \(must be >= 0\)"):
+        method.train(TrainContext(run, _meta(), _split(6, 1), _split(3, 2), hparams, seed=0, T=3))
+    assert not run.has_checkpoint("last")  # refused before any work
+
+
+def test_a_pose_without_training_views_answers_with_the_prior(tmp_path):
+    valid = np.ones((60, N_ELEV, N_AZIM), dtype=bool)
+    valid[:, 0, 3] = False
+    train = _split(60, 5, valid)
+    train.labs[:] = np.r_[np.zeros(40, dtype=np.int64), np.ones(10, dtype=np.int64), np.full(10, 2)]
+    bank = train_bank(RunDir(tmp_path / "run"), train, _split(30, 6), N_CLASSES, {**FAST, "l2": 1e-3, "epochs": 2}, seed=0)
+    posterior = bank.log_posteriors(torch.randn((5, FEAT)), torch.full((5,), 3)).exp()
+    expected = torch.tensor([41.0, 11.0, 11.0]) / 63.0  # Laplace-smoothed training frequencies
+    torch.testing.assert_close(posterior, expected.expand(5, 3), atol=1e-4, rtol=1e-4)

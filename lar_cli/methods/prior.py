@@ -30,6 +30,7 @@ from typing import Any, ClassVar
 import torch
 
 from lar_cli.env import ViewGridEnv
+from lar_cli.errors import LarError
 from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout, TrainContext
 from lar_cli.methods.chance import class_prior
@@ -205,7 +206,16 @@ class PriorActiveMethod(Method):
             "mc_chunk": 256,  # episodes per batched information-gain evaluation (memory bound)
         }
 
+    def check_config(self, hparams: dict[str, Any]) -> None:
+        """A one-line error for option values the code below cannot use."""
+        positive = ("lr", "epochs", "batch_size", "mc_samples", "mc_chunk")
+        bad = [f"{k}={hparams[k]} (must be > 0)" for k in positive if not hparams[k] > 0]
+        bad += [f"{k}={hparams[k]} (must be >= 0)" for k in ("l2", "patience") if not hparams[k] >= 0]
+        if bad:
+            raise LarError(f"{self.name}: bad option {', '.join(bad)}")
+
     def train(self, context: TrainContext) -> None:
+        self.check_config(context.config)
         n_classes = len(context.meta.classes)
         bank = train_bank(
             context.run, context.train, context.val, n_classes, context.config,
@@ -227,6 +237,7 @@ class PriorActiveMethod(Method):
     def load_agent(self, run: RunDir, device: str = "cpu") -> InformationGainAgent:
         config = run.read_config()
         hparams = {**self.default_config(str(config.get("kind", ""))), **config.get("hparams", {})}
+        self.check_config(hparams)
         state = run.load_checkpoint("best", device=device)
         log_prior = state["log_prior"].float()
         return InformationGainAgent(

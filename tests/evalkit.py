@@ -128,9 +128,13 @@ TEST_METHODS = {cls.name: cls for cls in (Template, TemplateFirst)}
 
 @pytest.fixture
 def toy_methods(monkeypatch):
-    """Register the test-only methods for one test (the real registry is restored after)."""
-    for name, cls in TEST_METHODS.items():
-        monkeypatch.setitem(registry._REGISTRY, name, cls)
+    """For one test, a registry of chance and the test-only methods (the real one is restored after).
+
+    Isolating the registry keeps these tests about evaluation and scheduling, whatever methods
+    the package registers.
+    """
+    isolated = {"chance": registry._REGISTRY["chance"], **TEST_METHODS}
+    monkeypatch.setattr(registry, "_REGISTRY", isolated)
     return TEST_METHODS
 
 

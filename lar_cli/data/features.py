@@ -1,0 +1,341 @@
+"""Feature extractors for rendered views, in a small registry by name.
+
+- ``googlenet`` (the paper's choice) and any other torchvision classification model: the
+  output of the layer before the final linear classifier (GoogLeNet: the 1024-d global average
+  pool). ImageNet weights come from a local file only; lar never downloads.
+- ``hog``: weight-free HOG plus a colour histogram, for benchmarks and tests.
+- ``pixels``: the view shrunk to 8 x 8 RGB, for files whose point is the thumbnails.
+
+Every extractor maps a batch of RGB uint8 views (B, h, w, 3) to float32 features (B, dim).
+Weight-free extractors are cheap and picklable, so the pipeline runs them inside its worker
+processes; torch models run in the main process on batches, overlapping the workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import cv2
+import numpy as np
+
+from lar_cli.errors import LarError, file_error
+from lar_cli.provenance import sha256_file
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+class FeatureExtractor(Protocol):
+    """What the preparation pipeline needs from a backbone."""
+
+    name: str
+    dim: int
+    weights_sha256: str  # "" when no weight file was used
+    weights_label: str  # "none", "random (seed N)" or the weight file's name
+    in_worker: bool  # cheap and picklable: run it in the worker processes
+
+    def __call__(self, views: np.ndarray) -> np.ndarray: ...
+
+
+# --------------------------------------------------------------------------- weight-free ones
+
+
+@dataclass
+class HogExtractor:
+    """HOG (Dalal & Triggs layout: 16-px cells on the grey view resized to 64 x 64, 9 unsigned
+    orientation bins, 2 x 2-cell blocks, L2-Hys; 324-d) plus a joint 4 x 4 x 4 RGB histogram
+    (64-d): shape and colour, no weights, any view size.
+
+    Our own vectorised numpy version: OpenCV 5 no longer ships ``cv2.HOGDescriptor`` in its
+    main module, and one batched pass is faster than a call per view anyway.
+    """
+
+    name: str = "hog"
+    dim: int = 324 + 64
+    weights_sha256: str = ""
+    weights_label: str = "none"
+    in_worker: bool = True
+
+    def __call__(self, views: np.ndarray) -> np.ndarray:
+        grey = np.stack([_grey64(v) for v in views])
+        out = np.empty((len(views), self.dim), dtype=np.float32)
+        out[:, :324] = hog_features(grey)
+        out[:, 324:] = colour_histograms(views)
+        return out
+
+
+def _grey64(view: np.ndarray) -> np.ndarray:
+    grey = cv2.cvtColor(view, cv2.COLOR_RGB2GRAY)
+    if grey.shape != (64, 64):
+        grey = cv2.resize(grey, (64, 64), interpolation=cv2.INTER_AREA)
+    return grey
+
+
+def hog_features(grey: np.ndarray, cell: int = 16, bins: int = 9) -> np.ndarray:
+    """HOG of a batch of equal-size grey images (B, H, W) -> (B, blocks * 4 * bins).
+
+    Central-difference gradients, magnitude votes split linearly between the two nearest
+    orientation bins, 2 x 2-cell blocks at a one-cell stride, L2-Hys (clip at 0.2).
+    """
+    img = grey.astype(np.float32)
+    n, h, w = img.shape
+    gx = np.zeros_like(img)
+    gy = np.zeros_like(img)
+    gx[:, :, 1:-1] = img[:, :, 2:] - img[:, :, :-2]
+    gy[:, 1:-1, :] = img[:, :-2, :] - img[:, 2:, :]
+    mag, angle = cv2.cartToPolar(gx.reshape(n * h, w), gy.reshape(n * h, w))  # SIMD, radians
+    # Angles in [0, 2 pi) to bin positions shifted one turn up so truncation is floor; a small
+    # table then folds opposite directions together (unsigned gradients) and wraps the bins.
+    pos = angle * np.float32(bins / np.pi) + np.float32(bins - 0.5)
+    whole = pos.astype(np.int32)
+    frac = pos - whole
+    fold = np.arange(3 * bins + 1, dtype=np.int64) % bins
+    low, high = fold[whole], fold[whole + 1]
+    cy, cx = h // cell, w // cell
+    cell_of = (np.arange(h)[:, None] // cell) * cx + np.arange(w)[None, :] // cell
+    base = ((np.arange(n)[:, None, None] * cy * cx + cell_of[None]) * bins).reshape(n * h, w)
+    upper = mag * frac
+    votes = np.concatenate([(base + low).ravel(), (base + high).ravel()])
+    weights = np.concatenate([(mag - upper).ravel(), upper.ravel()])
+    hist = np.bincount(votes, weights=weights, minlength=n * cy * cx * bins)
+    hist = hist.reshape(n, cy, cx, bins)
+    blocks = np.concatenate(
+        [hist[:, :-1, :-1], hist[:, :-1, 1:], hist[:, 1:, :-1], hist[:, 1:, 1:]], axis=-1
+    ).reshape(n, (cy - 1) * (cx - 1), 4 * bins)
+    blocks = np.minimum(blocks / (np.linalg.norm(blocks, axis=-1, keepdims=True) + 1e-6), 0.2)
+    blocks = blocks / (np.linalg.norm(blocks, axis=-1, keepdims=True) + 1e-6)
+    return blocks.reshape(n, -1).astype(np.float32)
+
+
+def colour_histograms(views: np.ndarray, levels: int = 4) -> np.ndarray:
+    """Joint RGB histograms (B, levels**3), each summing to 1, in one bincount for the batch.
+
+    ``levels`` must divide 256 (a power of two).
+    """
+    q = (views // (256 // levels)).astype(np.int32)
+    bins = (q[..., 0] * levels + q[..., 1]) * levels + q[..., 2]
+    n_bins = levels**3
+    offsets = (np.arange(len(views)) * n_bins).reshape(-1, *([1] * (bins.ndim - 1)))
+    counts = np.bincount((bins + offsets).ravel(), minlength=len(views) * n_bins)
+    counts = counts.reshape(len(views), n_bins).astype(np.float32)
+    return counts / counts.sum(axis=1, keepdims=True)
+
+
+@dataclass
+class PixelExtractor:
+    """The view averaged down to 8 x 8 RGB in [0, 1] (192-d): a feature nobody has to trust."""
+
+    name: str = "pixels"
+    dim: int = 8 * 8 * 3
+    weights_sha256: str = ""
+    weights_label: str = "none"
+    in_worker: bool = True
+
+    def __call__(self, views: np.ndarray) -> np.ndarray:
+        small = [cv2.resize(v, (8, 8), interpolation=cv2.INTER_AREA) for v in views]
+        return np.stack(small).reshape(len(views), -1).astype(np.float32) / 255.0
+
+
+# --------------------------------------------------------------------------- torchvision ones
+
+
+def weights_file_name(model_name: str) -> str:
+    """The file torchvision would download for the model's default ImageNet weights."""
+    import torchvision
+
+    try:
+        default = torchvision.models.get_model_weights(model_name).DEFAULT
+    except (ValueError, KeyError, AttributeError):
+        raise LarError(f"torchvision has no ImageNet weights for '{model_name}'") from None
+    return default.url.rsplit("/", 1)[-1]
+
+
+def find_weights(model_name: str, weights: str | None) -> Path | None:
+    """The weight file to load: ``--weights PATH``, else torchvision's offline cache.
+
+    Returns None for ``random``. Never downloads: where no file is found the error says where
+    to put it, because a silent download (or a silent random model) would corrupt results.
+    """
+    if weights == "random":
+        return None
+    if weights:
+        path = Path(weights)
+        if not path.is_file():
+            raise file_error(path, "weight file not found")
+        return path
+    import torch
+
+    name = weights_file_name(model_name)
+    cache = Path(torch.hub.get_dir()) / "checkpoints"
+    path = cache / name
+    if not path.is_file():
+        raise LarError(
+            f"no ImageNet weights for '{model_name}' offline: put {name} in {cache}/ "
+            f"(TORCH_HOME moves that folder) or pass --weights PATH; --weights random gives "
+            "untrained features. lar never downloads."
+        )
+    return path
+
+
+def check_torchvision_hash(path: Path, sha256: str) -> None:
+    """torchvision names files ``<model>-<first 8 hex of sha256>.pth``: catch truncated copies."""
+    stem = path.stem.rsplit("-", 1)
+    if len(stem) == 2 and len(stem[1]) >= 8 and all(c in "0123456789abcdef" for c in stem[1]):
+        if not sha256.startswith(stem[1]):
+            raise file_error(path, f"sha256 {sha256[:8]}... does not match its name (corrupt copy?)")
+
+
+def resolve_precision(precision: str, device: str) -> str:
+    """``auto`` means bf16 where the hardware runs it fast (AMX/AVX512-BF16 CPUs, bf16 GPUs)."""
+    import torch
+
+    if precision not in PRECISIONS:
+        raise LarError(f"unknown precision '{precision}' (choose from {', '.join(PRECISIONS)})")
+    if precision != "auto":
+        return precision
+    if device.startswith("cuda"):
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+
+
+def _replace_classifier(model: Any) -> int:
+    """Swap the LAST linear layer for identity; return its input width (the feature size)."""
+    import torch
+
+    linears = [(n, m) for n, m in model.named_modules() if isinstance(m, torch.nn.Linear)]
+    if not linears:
+        raise LarError("this torchvision model has no final linear classifier to remove")
+    name, layer = linears[-1]
+    parent = model.get_submodule(name.rsplit(".", 1)[0]) if "." in name else model
+    setattr(parent, name.rsplit(".", 1)[-1], torch.nn.Identity())
+    return int(layer.in_features)
+
+
+def _random_init(model: Any) -> None:
+    """He-normal weights: torchvision's own GoogLeNet init (std 0.01) shrinks activations to
+    ~1e-12, which float16 storage turns into zeros; He init keeps them at unit scale."""
+    import torch
+
+    for module in model.modules():
+        if isinstance(module, (torch.nn.Conv2d, torch.nn.Linear)):
+            torch.nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+            if module.bias is not None:
+                torch.nn.init.zeros_(module.bias)
+
+
+def _fold_batchnorm(model: Any) -> Any:
+    """Fold eval-mode BatchNorm into the preceding convolutions (fewer passes over memory).
+
+    Uses torch.fx; models it cannot trace run unfolded, which gives the same numbers, slower.
+    """
+    from torch.fx.experimental.optimization import fuse
+
+    try:
+        return fuse(model)
+    except Exception:  # noqa: BLE001 - fx tracing fails on data-dependent control flow
+        return model
+
+
+def build_torchvision_model(model_name: str, weight_path: Path | None, seed: int) -> Any:
+    """An eval-mode torchvision classifier with ImageNet weights (or seeded random ones)."""
+    import torch
+    import torchvision
+
+    if model_name not in torchvision.models.list_models(module=torchvision.models):
+        raise LarError(
+            f"unknown backbone '{model_name}' (hog, pixels, or a torchvision classifier such as "
+            "googlenet, resnet50, vgg16)"
+        )
+    kwargs: dict[str, Any] = {}
+    if model_name in ("googlenet", "inception_v3"):
+        # The ImageNet files were trained on the original normalisation and hold the auxiliary
+        # heads; build the matching network and drop the heads after loading.
+        kwargs = {"aux_logits": True, "transform_input": True, "init_weights": False}
+    torch.manual_seed(seed)
+    model = torchvision.models.get_model(model_name, weights=None, **kwargs)
+    if weight_path is None:
+        _random_init(model)
+    else:
+        state = torch.load(weight_path, map_location="cpu", weights_only=True)
+        try:
+            model.load_state_dict(state)
+        except (RuntimeError, TypeError, AttributeError) as exc:
+            first = str(exc).strip().splitlines()[0][:160]
+            raise file_error(weight_path, f"does not hold {model_name} weights ({first})") from None
+    if hasattr(model, "aux_logits"):
+        model.aux_logits = False
+        model.aux1 = model.aux2 = model.AuxLogits = None
+    return model.eval()
+
+
+class TorchExtractor:
+    """A torchvision classifier cut before its last linear layer, run on batches.
+
+    bf16 autocast with channels-last tensors and BatchNorm folded into the convolutions is
+    several times faster than a plain fp32 loop on AMX CPUs and changes features only slightly
+    (cosine > 0.99; tests/test_features.py checks it).
+    """
+
+    in_worker = False
+
+    def __init__(
+        self,
+        name: str,
+        weights: str | None = None,
+        device: str = "cpu",
+        precision: str = "auto",
+        seed: int = 0,
+    ):
+        import torch
+
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise LarError("--device cuda asked for, but torch sees no CUDA device")
+        path = find_weights(name, weights)
+        self.name = name
+        self.weights_sha256 = sha256_file(path) if path else ""
+        if path is not None:
+            check_torchvision_hash(path, self.weights_sha256)
+        self.weights_label = path.name if path else f"random (seed {seed})"
+        model = build_torchvision_model(name, path, seed)
+        self.dim = _replace_classifier(model)
+        self.device = torch.device(device)
+        self.precision = resolve_precision(precision, device)
+        self.model = _fold_batchnorm(model).to(self.device, memory_format=torch.channels_last)
+        self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1) * 255
+        self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1) * 255
+
+    def __call__(self, views: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(views)).to(self.device)
+            x = x.permute(0, 3, 1, 2).float().sub_(self._mean).div_(self._std)
+            x = x.contiguous(memory_format=torch.channels_last)
+            with torch.autocast(
+                self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
+            ):
+                out = self.model(x)
+            return out.float().cpu().numpy()
+
+
+# -------------------------------------------------------------------------------- registry
+
+WEIGHT_FREE: dict[str, Callable[[], FeatureExtractor]] = {"hog": HogExtractor, "pixels": PixelExtractor}
+
+
+def build_extractor(
+    name: str,
+    weights: str | None = None,
+    device: str = "cpu",
+    precision: str = "auto",
+    seed: int = 0,
+) -> FeatureExtractor:
+    """The extractor called ``name``: a weight-free one, else a torchvision classifier."""
+    if name in WEIGHT_FREE:
+        if weights not in (None, "", "random"):
+            raise LarError(f"backbone '{name}' uses no weights; drop --weights")
+        return WEIGHT_FREE[name]()
+    return TorchExtractor(name, weights=weights, device=device, precision=precision, seed=seed)

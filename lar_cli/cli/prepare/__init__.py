@@ -5,9 +5,13 @@ from __future__ import annotations
 import click
 
 from lar_cli.cli.common import LarGroup
+from lar_cli.cli.prepare import merge, sun360
 
 
 @click.group("prepare", cls=LarGroup)
 def group() -> None:
     """Turn raw data into view-grid HDF5 files."""
 
+
+group.add_command(sun360.command)
+group.add_command(merge.command)

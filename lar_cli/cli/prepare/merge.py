@@ -1,0 +1,24 @@
+"""``lar prepare merge SHARD.h5... OUT.h5``: join the shards of one ``--shard K/N`` job."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from lar_cli.cli.common import quiet_option
+from lar_cli.data.sun360 import merge_shards
+from lar_cli.errors import LarError
+
+
+@click.command("merge")
+@click.argument("files", nargs=-1, type=click.Path(dir_okay=False))
+@quiet_option
+def command(files: tuple[str, ...], quiet: bool) -> None:
+    """Join shard files (all of 1/N..N/N) into OUT, the last argument: the same file a single
+    run would have written."""
+    if len(files) < 2:
+        raise LarError("give the shard files and then the output file")
+    *shards, out = files
+    sizes = merge_shards([Path(p) for p in shards], Path(out), quiet=quiet)
+    click.echo(f"wrote {out} ({', '.join(f'{s} {n}' for s, n in sizes.items())})")

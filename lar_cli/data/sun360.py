@@ -1,0 +1,586 @@
+"""SUN360-style panoramas -> a view-grid file (``lar prepare sun360``; see docs/sun360.md).
+
+The pipeline: scan ``PANO_ROOT/<category>/*`` (or read a manifest), split it (seeded,
+stratified), then for every panorama decode + project + (weight-free) features in worker
+processes while the main process runs the CNN on batches. Every finished panorama is saved at
+once as a small part file in ``OUT.h5.parts/`` (temp name, then rename), so a job killed at any
+moment loses at most the panoramas in flight; rerunning the same command skips finished parts
+and finally assembles them, in manifest order, into ``OUT.h5`` (again temp name, then rename).
+Shards (``--shard K/N``) run the same pipeline on every N-th manifest row; :func:`merge_shards`
+interleaves them back into the file a single run would have written.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import json
+import multiprocessing
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import cv2
+import h5py
+import numpy as np
+
+from lar_cli.data.features import FeatureExtractor, build_extractor
+from lar_cli.data.projection import project_views, sun360_grid
+from lar_cli.data.viewgrid import (
+    SPLITS,
+    GridSpec,
+    ViewGrid,
+    ViewGridMeta,
+    create_viewgrid,
+    open_viewgrid,
+)
+from lar_cli.errors import LarError, file_error
+from lar_cli.progress import progress
+from lar_cli.provenance import atomic_path, provenance, sha256_file, write_json_atomic
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+MANIFEST_FIELDS = ("path", "category", "split", "sha256")
+ASPECT_TOLERANCE = 0.01  # width / height may be 2 +- 1 %: resized SUN360 files are exactly 2:1
+
+
+def sun360_motions() -> np.ndarray:
+    """The paper's 5 x 7 block of relative moves (d_elev -2..2, d_azim -3..3), 'stay' included."""
+    return np.array([(de, da) for de in range(-2, 3) for da in range(-3, 4)], dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class Sun360Config:
+    """Every option of ``lar prepare sun360``; the defaults are the paper's setting."""
+
+    grid: tuple[int, int] = (12, 12)
+    fov_deg: float = 45.0
+    view_size: int = 224
+    backbone: str = "googlenet"
+    weights: str | None = None
+    precision: str = "auto"
+    thumbnails: int = 0
+    train_fraction: float = 0.8
+    val_fraction: float = 0.1  # of the training part
+    seed: int = 0
+    batch_size: int = 48
+    workers: int | None = None  # None: as many as make sense for the backbone
+    device: str = "cpu"
+    shard: tuple[int, int] | None = None  # (K, N), K counted from 1
+    manifest: str | None = None
+    dataset: str = "sun360"
+
+    def job_key(self) -> dict[str, Any]:
+        """The options that change the output (not how many workers compute it)."""
+        key = asdict(self)
+        key.pop("workers")
+        return key
+
+
+# ------------------------------------------------------------------------------- the inputs
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One manifest row: a panorama, its category, its split and its content hash."""
+
+    path: str  # relative to PANO_ROOT, with forward slashes
+    category: str
+    split: str
+    sha256: str
+
+
+@dataclass
+class Inventory:
+    """The manifest rows plus everything that was left out while scanning, with reasons."""
+
+    entries: list[Entry]
+    skipped: dict[str, str] = field(default_factory=dict)  # relative path -> reason
+
+
+def scan_panoramas(root: Path) -> Inventory:
+    """Find ``root/<category>/*.jpg|png``: hash each file, drop empty files and duplicates.
+
+    Duplicates (same sha256) keep the first file in sorted order; empty category folders are
+    reported, because a category silently missing would change the class list.
+    """
+    if not root.is_dir():
+        raise file_error(root, "no such folder")
+    entries: list[Entry] = []
+    skipped: dict[str, str] = {}
+    first_of: dict[str, str] = {}
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            skipped[folder.name + "/"] = "empty category folder (no .jpg/.png files)"
+        for path in files:
+            rel = path.relative_to(root).as_posix()
+            if path.stat().st_size == 0:
+                skipped[rel] = "empty file"
+                continue
+            digest = sha256_file(path)
+            if digest in first_of:
+                skipped[rel] = f"duplicate of {first_of[digest]}"
+                continue
+            first_of[digest] = rel
+            entries.append(Entry(rel, folder.name, "", digest))
+    if not entries:
+        raise file_error(root, "no panoramas found (expected <category>/*.jpg or *.png)")
+    return Inventory(entries, skipped)
+
+
+def assign_splits(entries: list[Entry], train: float, val: float, seed: int) -> list[Entry]:
+    """Seeded split, stratified by category: ``1 - train`` of each category is test, ``val`` of
+    the rest is validation. Rows keep their order; only their ``split`` is filled in."""
+    if not (0 < train <= 1 and 0 <= val < 1):
+        raise LarError(f"--split must be in (0, 1] and --val in [0, 1), got {train} and {val}")
+    rng = np.random.default_rng(seed)
+    split_of: dict[int, str] = {}
+    by_category: dict[str, list[int]] = collections.defaultdict(list)
+    for i, entry in enumerate(entries):
+        by_category[entry.category].append(i)
+    for category in sorted(by_category):
+        rows = rng.permutation(by_category[category])
+        n_test = int(round(len(rows) * (1 - train)))
+        n_val = int(round((len(rows) - n_test) * val))
+        for k, row in enumerate(rows):
+            split_of[int(row)] = "test" if k < n_test else "val" if k < n_test + n_val else "train"
+    return [replace(e, split=split_of[i]) for i, e in enumerate(entries)]
+
+
+def write_manifest(path: Path, entries: list[Entry]) -> None:
+    """The manifest CSV (format: data_manifests/README.md), written atomically."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(MANIFEST_FIELDS)
+            for e in entries:
+                writer.writerow([e.path, e.category, e.split, e.sha256])
+
+
+def read_manifest(path: Path, root: Path) -> Inventory:
+    """Rows of a manifest, each checked against ``root``: a manifest promises an exact split,
+    so a missing or changed file is an error rather than a silently different dataset."""
+    if not path.is_file():
+        raise file_error(path, "no such manifest")
+    with open(path, newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        if tuple(reader.fieldnames or ()) != MANIFEST_FIELDS:
+            raise file_error(path, f"header must be {','.join(MANIFEST_FIELDS)}")
+        rows = list(reader)
+    entries = []
+    for line, row in enumerate(rows, start=2):
+        if row["split"] not in SPLITS:
+            raise file_error(path, f"line {line}: split '{row['split']}' is not one of {SPLITS}")
+        image = root / row["path"]
+        if not image.is_file():
+            raise file_error(image, f"listed in {path} (line {line}) but missing")
+        if sha256_file(image) != row["sha256"]:
+            raise file_error(image, f"changed since {path} was written (sha256 differs)")
+        entries.append(Entry(row["path"], row["category"], row["split"], row["sha256"]))
+    if not entries:
+        raise file_error(path, "manifest lists no panoramas")
+    return Inventory(entries)
+
+
+# ----------------------------------------------------------------------- one panorama (worker)
+
+
+class PanoramaError(Exception):
+    """A panorama that cannot be used; the message is the reason listed in the output."""
+
+
+def load_panorama(path: Path) -> np.ndarray:
+    """Decode to RGB uint8 (H, W, 3): grey becomes three channels, 16-bit is scaled to 8-bit,
+    alpha is dropped; anything not 2:1 is refused (it does not cover the sphere)."""
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise PanoramaError("cannot be decoded (corrupt or not an image)")
+    if img.dtype == np.uint16:
+        img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise PanoramaError(f"unsupported pixel type {img.dtype}")
+    if img.ndim == 2 or img.shape[2] == 1:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    else:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    h, w = img.shape[:2]
+    if abs(w / h - 2) > 2 * ASPECT_TOLERANCE:
+        raise PanoramaError(f"{w}x{h} is not a 2:1 equirectangular panorama")
+    return img
+
+
+@dataclass(frozen=True)
+class RenderSpec:
+    """What a worker needs to turn a panorama file into views (and weight-free features)."""
+
+    grid: GridSpec
+    fov_deg: float
+    view_size: int
+    thumbnails: int
+    extractor: FeatureExtractor | None  # set when it runs in the workers
+
+
+@dataclass
+class Rendered:
+    """A worker's answer for one manifest row."""
+
+    row: int
+    error: str = ""
+    views: np.ndarray | None = None  # (n_views, h, w, 3) when the main process extracts
+    feats: np.ndarray | None = None  # (n_views, F) when the worker did
+    thumbs: np.ndarray | None = None  # (n_elev, n_azim, s, s, 3)
+
+
+def render(spec: RenderSpec, row: int, path: Path) -> Rendered:
+    """Decode, project and (for weight-free backbones) featurise one panorama."""
+    try:
+        pano = load_panorama(path)
+    except PanoramaError as exc:
+        return Rendered(row, error=str(exc))
+    views = project_views(pano, spec.grid, spec.fov_deg, (spec.view_size, spec.view_size))
+    flat = views.reshape(-1, *views.shape[2:])
+    thumbs = None
+    if spec.thumbnails:
+        size = (spec.thumbnails, spec.thumbnails)
+        small = [cv2.resize(v, size, interpolation=cv2.INTER_AREA) for v in flat]
+        thumbs = np.stack(small).reshape(*views.shape[:2], *size, 3)
+    if spec.extractor is not None:
+        return Rendered(row, feats=spec.extractor(flat), thumbs=thumbs)
+    return Rendered(row, views=flat, thumbs=thumbs)
+
+
+_WORKER_SPEC: RenderSpec | None = None
+
+
+def _init_worker(spec: RenderSpec) -> None:
+    global _WORKER_SPEC
+    _WORKER_SPEC = spec
+    cv2.setNumThreads(1)  # parallelism comes from the processes
+
+
+def _render_in_worker(row: int, path: str) -> Rendered:
+    assert _WORKER_SPEC is not None
+    return render(_WORKER_SPEC, row, Path(path))
+
+
+def rendered_stream(
+    spec: RenderSpec, tasks: list[tuple[int, Path]], workers: int
+) -> Iterator[Rendered]:
+    """Render ``tasks`` in order, with at most ``2 * workers`` panoramas in flight.
+
+    The bounded window keeps memory flat however many panoramas there are, and lets the
+    workers render ahead while the caller runs the CNN on the previous results.
+    """
+    if workers == 0:
+        for row, path in tasks:
+            yield render(spec, row, path)
+        return
+    ctx = multiprocessing.get_context("spawn")  # fork after torch/OpenCV threads can hang
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(spec,)) as pool:
+        pending: collections.deque = collections.deque()
+        for row, path in tasks:
+            pending.append(pool.apply_async(_render_in_worker, (row, str(path))))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().get()
+        while pending:
+            yield pending.popleft().get()
+
+
+def extract(extractor: FeatureExtractor, views: np.ndarray, batch_size: int) -> np.ndarray:
+    """Features of one panorama's views in fixed batches (so results never depend on which
+    other panoramas were in flight: a resumed or sharded run gives identical numbers)."""
+    return np.concatenate(
+        [extractor(views[i : i + batch_size]) for i in range(0, len(views), batch_size)]
+    )
+
+
+# ------------------------------------------------------------------------ resumable storage
+
+
+class PartStore:
+    """Finished panoramas of one job, one small file each, in ``OUT.h5.parts/``.
+
+    ``job.json`` pins the options; a rerun with other options refuses to mix results.
+    """
+
+    def __init__(self, out_path: Path, job: dict[str, Any]):
+        self.dir = out_path.with_name(out_path.name + ".parts")
+        self.dir.mkdir(parents=True, exist_ok=True)
+        job_file = self.dir / "job.json"
+        if job_file.is_file():
+            previous = json.loads(job_file.read_text(encoding="utf-8"))
+            if previous != json.loads(json.dumps(job, default=str)):
+                raise file_error(
+                    self.dir,
+                    "holds an unfinished job with other options or inputs; rerun it with the "
+                    "same options, or delete the folder to start over",
+                )
+        else:
+            write_json_atomic(job_file, job)
+
+    def _part(self, row: int) -> Path:
+        return self.dir / f"{row:07d}.npz"
+
+    def _skip(self, row: int) -> Path:
+        return self.dir / f"{row:07d}.skip.json"
+
+    def done(self, row: int) -> bool:
+        return self._part(row).is_file() or self._skip(row).is_file()
+
+    def save(self, row: int, feats: np.ndarray, thumbs: np.ndarray | None) -> None:
+        arrays = {"feats": feats} if thumbs is None else {"feats": feats, "thumbs": thumbs}
+        tmp = self.dir / f"{row:07d}.tmp.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, self._part(row))
+
+    def save_skip(self, row: int, reason: str) -> None:
+        write_json_atomic(self._skip(row), {"reason": reason})
+
+    def load(self, row: int) -> dict[str, np.ndarray] | None:
+        """The arrays of a finished row, or None when the panorama was skipped."""
+        if not self._part(row).is_file():
+            return None
+        with np.load(self._part(row)) as data:
+            return {k: data[k] for k in data.files}
+
+    def skip_reason(self, row: int) -> str | None:
+        path = self._skip(row)
+        return json.loads(path.read_text(encoding="utf-8"))["reason"] if path.is_file() else None
+
+    def remove(self) -> None:
+        shutil.rmtree(self.dir)
+
+
+# ------------------------------------------------------------------------------- the job
+
+
+@dataclass
+class PrepareSummary:
+    """What a run did, for the CLI's report and for callers such as ``lar reproduce``."""
+
+    out_path: Path
+    manifest_path: Path
+    sizes: dict[str, int]
+    skipped: dict[str, str]
+    resumed: int  # panoramas found finished from an earlier, interrupted run
+    seconds: float
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``K/N`` -> (K, N) with 1 <= K <= N."""
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise LarError(f"--shard must look like K/N (e.g. 2/8), got '{text}'") from None
+    if not 1 <= k <= n:
+        raise LarError(f"--shard {text}: K must be between 1 and N")
+    return k, n
+
+
+def manifest_path_for(out_path: Path) -> Path:
+    """The manifest written next to an output: ``OUT.manifest.csv``."""
+    return out_path.with_name(out_path.stem + ".manifest.csv")
+
+
+def default_workers(extractor: FeatureExtractor) -> int:
+    """Weight-free backbones: one worker per core. CNNs: the main process needs the cores for
+    inference, and one or two workers keep it fed (decoding + remap take a few % of its time)."""
+    cores = os.cpu_count() or 1
+    return cores if extractor.in_worker else max(1, min(2, cores // 4))
+
+
+def _inventory(pano_root: Path, config: Sun360Config) -> Inventory:
+    if config.manifest:
+        return read_manifest(Path(config.manifest), pano_root)
+    inventory = scan_panoramas(pano_root)
+    inventory.entries = assign_splits(
+        inventory.entries, config.train_fraction, config.val_fraction, config.seed
+    )
+    return inventory
+
+
+def _my_rows(entries: list[Entry], shard: tuple[int, int] | None) -> list[int]:
+    """Manifest rows this job renders: all of them, or every N-th one for shard K/N."""
+    if shard is None:
+        return list(range(len(entries)))
+    k, n = shard
+    return [i for i in range(len(entries)) if i % n == k - 1]
+
+
+def prepare_sun360(
+    pano_root: str | Path, out_path: str | Path, config: Sun360Config, quiet: bool = False
+) -> PrepareSummary:
+    """Build (or resume building) the view-grid file ``out_path`` from a panorama folder."""
+    start = time.monotonic()
+    pano_root, out_path = Path(pano_root), Path(out_path)
+    inventory = _inventory(pano_root, config)
+    entries = inventory.entries
+    manifest_path = manifest_path_for(out_path)
+    write_manifest(manifest_path, entries)
+    classes = sorted({e.category for e in entries})
+    extractor = build_extractor(
+        config.backbone, config.weights, config.device, config.precision, config.seed
+    )
+    grid = sun360_grid(*config.grid)
+    rows = _my_rows(entries, config.shard)
+    manifest_sha = sha256_file(manifest_path)
+    job = {"config": config.job_key(), "manifest_sha256": manifest_sha,
+           "weights_sha256": extractor.weights_sha256}
+    store = PartStore(out_path, job)
+    todo = [r for r in rows if not store.done(r)]
+    spec = RenderSpec(grid, config.fov_deg, config.view_size, config.thumbnails,
+                      extractor if extractor.in_worker else None)
+    workers = default_workers(extractor) if config.workers is None else config.workers
+    tasks = [(r, pano_root / entries[r].path) for r in todo]
+    for result in progress(rendered_stream(spec, tasks, workers), total=len(tasks),
+                           desc="panoramas", quiet=quiet):
+        if result.error:
+            store.save_skip(result.row, result.error)
+            continue
+        feats = result.feats if result.feats is not None else extract(
+            extractor, result.views, config.batch_size)
+        store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
+
+    skipped = dict(inventory.skipped)
+    for r in rows:
+        reason = store.skip_reason(r)
+        if reason is not None:
+            skipped[entries[r].path] = reason
+    kept = {s: [r for r in rows if entries[r].split == s and entries[r].path not in skipped]
+            for s in SPLITS}
+    meta = ViewGridMeta(
+        dataset=config.dataset,
+        grid=grid,
+        classes=classes,
+        feature_dim=extractor.dim,
+        motions=sun360_motions(),
+        default_T=5,
+        proprio_axis="elevation",
+        backbone=extractor.name,
+        weights_sha256=extractor.weights_sha256,
+        fov_deg=config.fov_deg,
+        view_size=(config.view_size, config.view_size),
+        provenance=provenance(
+            asdict(config), {"manifest": manifest_sha, "weights": extractor.weights_sha256}
+        ),
+        extra={"weights": extractor.weights_label, "manifest_sha256": manifest_sha,
+               "skipped": dict(sorted(skipped.items()))},
+    )
+    if config.shard is not None:
+        meta.extra["shard"] = {"index": config.shard[0], "count": config.shard[1], "rows": kept}
+    labels = {s: [classes.index(entries[r].category) for r in kept[s]] for s in SPLITS}
+    ids = {s: [entries[r].path for r in kept[s]] for s in SPLITS}
+    thumb = (config.thumbnails, config.thumbnails) if config.thumbnails else None
+    write_instances(out_path, meta, thumb, labels, ids, lambda s, i: store.load(kept[s][i]))
+    store.remove()
+    sizes = {s: len(kept[s]) for s in SPLITS}
+    return PrepareSummary(out_path, manifest_path, sizes, skipped, len(rows) - len(todo),
+                          time.monotonic() - start)
+
+
+def write_instances(
+    out_path: Path,
+    meta: ViewGridMeta,
+    thumb: tuple[int, int] | None,
+    labels: dict[str, list[int]],
+    ids: dict[str, list[str]],
+    arrays: Callable[[str, int], dict[str, np.ndarray]],
+) -> None:
+    """Write a view-grid file one instance at a time (memory stays flat), atomically.
+
+    ``arrays(split, i)`` gives instance i's ``feats`` (and ``thumbs``): parts of a job, or
+    instances of shard files being merged.
+    """
+    sizes = {s: len(labels[s]) for s in SPLITS}
+    with atomic_path(out_path) as tmp:
+        with create_viewgrid(tmp, meta, sizes, thumb) as handle:
+            for split in SPLITS:
+                if not sizes[split]:
+                    continue
+                group = handle[split]
+                for i in range(sizes[split]):
+                    item = arrays(split, i)
+                    group["feats"][i] = item["feats"]
+                    if thumb:
+                        group["views"][i] = item["thumbs"]
+                group["labs"][...] = np.asarray(labels[split], dtype=np.int64)
+                group["ids"][...] = np.asarray(ids[split], dtype=object)
+
+
+# ------------------------------------------------------------------------------ merging
+
+
+def merge_shards(shard_paths: list[Path], out_path: Path, quiet: bool = False) -> dict[str, int]:
+    """Join the files of ``--shard 1/N`` .. ``N/N`` into the file one run would have written."""
+    grids = [open_viewgrid(p) for p in shard_paths]
+    infos = []
+    for grid in grids:
+        info = grid.meta.extra.get("shard")
+        if not info:
+            raise file_error(grid.path, "not a shard (it was prepared without --shard K/N)")
+        infos.append(info)
+    count = infos[0]["count"]
+    indices = sorted(info["index"] for info in infos)
+    if indices != list(range(1, count + 1)):
+        missing = sorted(set(range(1, count + 1)) - set(indices))
+        raise LarError(
+            f"merge needs each of shards 1..{count} exactly once; got {indices}"
+            + (f" (missing {', '.join(map(str, missing))})" if missing else "")
+        )
+    first = grids[0].meta
+    for grid in grids[1:]:
+        _check_same_job(first, grids[0].has_views, grid)
+    skipped: dict[str, str] = {}
+    for grid in grids:
+        skipped.update(grid.meta.extra["skipped"])
+    extra = {k: v for k, v in first.extra.items() if k != "shard"}
+    extra["skipped"] = dict(sorted(skipped.items()))
+    config = json.loads(first.provenance.get("config", "{}"))
+    config["shard"] = None
+    inputs = {g.path.name: sha256_file(g.path) for g in grids}
+    meta = replace(first, extra=extra, provenance=provenance(config, inputs))
+    # Global manifest row -> (shard, position in that shard), split by split.
+    where = {s: sorted((row, k, i) for k, info in enumerate(infos)
+                       for i, row in enumerate(info["rows"][s])) for s in SPLITS}
+    handles = [h5py.File(g.path, "r") for g in grids]
+    try:
+        labels = {s: [int(handles[k][s]["labs"][i]) for _, k, i in where[s]] for s in SPLITS}
+        ids = {s: [_text(handles[k][s]["ids"][i]) for _, k, i in where[s]] for s in SPLITS}
+        thumb = tuple(handles[0]["train"]["views"].shape[3:5]) if grids[0].has_views else None
+
+        def arrays(split: str, i: int) -> dict[str, np.ndarray]:
+            _, k, j = where[split][i]
+            group = handles[k][split]
+            item = {"feats": group["feats"][j]}
+            if thumb:
+                item["thumbs"] = group["views"][j]
+            return item
+
+        write_instances(out_path, meta, thumb, labels, ids, arrays)
+    finally:
+        for handle in handles:
+            handle.close()
+    return {s: len(where[s]) for s in SPLITS}
+
+
+def _text(value: Any) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def _check_same_job(first: ViewGridMeta, first_has_views: bool, grid: ViewGrid) -> None:
+    """Shards of one job share the manifest, the grid, the backbone and its weights."""
+    meta = grid.meta
+    for key in ("classes", "grid", "feature_dim", "backbone", "weights_sha256", "fov_deg",
+                "view_size", "dataset"):
+        if getattr(meta, key) != getattr(first, key):
+            raise file_error(grid.path, f"{key} differs from the first shard's: not the same job")
+    if grid.has_views != first_has_views:
+        raise file_error(grid.path, "thumbnails differ from the first shard's: not the same job")
+    if meta.extra.get("manifest_sha256") != first.extra.get("manifest_sha256"):
+        raise file_error(grid.path, "made from another manifest than the first shard: not the same job")

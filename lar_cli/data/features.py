@@ -142,6 +142,17 @@ class PixelExtractor:
 # --------------------------------------------------------------------------- torchvision ones
 
 
+def check_model_name(model_name: str) -> None:
+    """Refuse names torchvision does not know before looking for any weight file."""
+    import torchvision
+
+    if model_name not in torchvision.models.list_models(module=torchvision.models):
+        raise LarError(
+            f"unknown backbone '{model_name}' (hog, pixels, or a torchvision classifier such as "
+            "googlenet, resnet50, vgg16)"
+        )
+
+
 def weights_file_name(model_name: str) -> str:
     """The file torchvision would download for the model's default ImageNet weights."""
     import torchvision
@@ -244,11 +255,6 @@ def build_torchvision_model(model_name: str, weight_path: Path | None, seed: int
     import torch
     import torchvision
 
-    if model_name not in torchvision.models.list_models(module=torchvision.models):
-        raise LarError(
-            f"unknown backbone '{model_name}' (hog, pixels, or a torchvision classifier such as "
-            "googlenet, resnet50, vgg16)"
-        )
     kwargs: dict[str, Any] = {}
     if model_name in ("googlenet", "inception_v3"):
         # The ImageNet files were trained on the original normalisation and hold the auxiliary
@@ -293,6 +299,7 @@ class TorchExtractor:
 
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise LarError("--device cuda asked for, but torch sees no CUDA device")
+        check_model_name(name)
         path = find_weights(name, weights)
         self.name = name
         self.weights_sha256 = sha256_file(path) if path else ""

@@ -421,12 +421,12 @@ def prepare_sun360(
     pano_root, out_path = Path(pano_root), Path(out_path)
     inventory = _inventory(pano_root, config)
     entries = inventory.entries
-    manifest_path = manifest_path_for(out_path)
-    write_manifest(manifest_path, entries)
-    classes = sorted({e.category for e in entries})
     extractor = build_extractor(
         config.backbone, config.weights, config.device, config.precision, config.seed
     )
+    manifest_path = manifest_path_for(out_path)
+    write_manifest(manifest_path, entries)
+    classes = sorted({e.category for e in entries})
     grid = sun360_grid(*config.grid)
     rows = _my_rows(entries, config.shard)
     manifest_sha = sha256_file(manifest_path)

@@ -225,21 +225,43 @@ def test_missing_googlenet_weights_fail_before_any_work(pano_root, tmp_path, mon
 # ------------------------------------------------------------------- resume, shards, merge
 
 
-def test_killed_job_resumes_to_the_same_file(pano_root, reference, tmp_path):
-    out = tmp_path / "killed.h5"
-    parts = tmp_path / "killed.h5.parts"
+def _interrupt_mid_run(pano_root: Path, out: Path, sig: int):
+    """Start the job as a real process and send ``sig`` once a few panoramas are done."""
+    parts = out.with_name(out.name + ".parts")
     proc = lar_subprocess("prepare", "sun360", pano_root, out, *FAST, "--workers", "1",
                           start_new_session=True)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(list(parts.glob("*.npz"))) < 5:
         time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)  # the job and its worker, mid-run
-    proc.wait()
+    if sig == signal.SIGKILL:
+        os.killpg(proc.pid, sig)  # the job and its worker, mid-run
+    else:
+        os.kill(proc.pid, sig)
+    _, stderr = proc.communicate(timeout=60)
     done = len(list(parts.glob("*.npz")))
-    assert 5 <= done < 2 * N_PER_CLASS and not out.exists(), "the kill must land mid-run"
+    assert 5 <= done < 2 * N_PER_CLASS and not out.exists(), "the interruption must land mid-run"
+    return proc.returncode, stderr
+
+
+def test_killed_job_resumes_to_the_same_file(pano_root, reference, tmp_path):
+    out = tmp_path / "killed.h5"
+    _interrupt_mid_run(pano_root, out, signal.SIGKILL)
+    # What a kill can leave: a half-written part and a half-written final file.
+    (tmp_path / "killed.h5.parts" / "0000000.tmp.npz").write_bytes(b"half")
+    stale = tmp_path / ".killed.h5.tmp-99999"
+    stale.write_bytes(b"half")
     result = run_cli("prepare", "sun360", pano_root, out, *FAST, "--workers", "1")
     assert "already done" in result.output
-    assert not parts.exists()
+    assert not (tmp_path / "killed.h5.parts").exists() and not stale.exists()
+    _assert_same(out, reference)
+
+
+def test_ctrl_c_stops_cleanly_and_resumes(pano_root, reference, tmp_path):
+    out = tmp_path / "int.h5"
+    code, stderr = _interrupt_mid_run(pano_root, out, signal.SIGINT)
+    assert code == 130 and "rerun the same command to resume" in stderr
+    assert "Traceback" not in stderr
+    run_cli("prepare", "sun360", pano_root, out, *FAST, "--workers", "1")
     _assert_same(out, reference)
 
 

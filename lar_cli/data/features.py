@@ -14,6 +14,7 @@ processes; torch models run in the main process on batches, overlapping the work
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
@@ -84,23 +85,20 @@ def hog_features(grey: np.ndarray, cell: int = 16, bins: int = 9) -> np.ndarray:
     n, h, w = img.shape
     gx = np.zeros_like(img)
     gy = np.zeros_like(img)
-    gx[:, :, 1:-1] = img[:, :, 2:] - img[:, :, :-2]
-    gy[:, 1:-1, :] = img[:, :-2, :] - img[:, 2:, :]
+    np.subtract(img[:, :, 2:], img[:, :, :-2], out=gx[:, :, 1:-1])
+    np.subtract(img[:, :-2, :], img[:, 2:, :], out=gy[:, 1:-1, :])
     mag, angle = cv2.cartToPolar(gx.reshape(n * h, w), gy.reshape(n * h, w))  # SIMD, radians
     # Angles in [0, 2 pi) to bin positions shifted one turn up so truncation is floor; a small
     # table then folds opposite directions together (unsigned gradients) and wraps the bins.
     pos = angle * np.float32(bins / np.pi) + np.float32(bins - 0.5)
     whole = pos.astype(np.int32)
-    frac = pos - whole
+    upper = mag * (pos - whole)
     fold = np.arange(3 * bins + 1, dtype=np.int64) % bins
-    low, high = fold[whole], fold[whole + 1]
+    base = _vote_base(n, h, w, cell, bins)
+    size = n * (h // cell) * (w // cell) * bins
+    hist = np.bincount((base + fold[whole]).ravel(), weights=(mag - upper).ravel(), minlength=size)
+    hist += np.bincount((base + fold[whole + 1]).ravel(), weights=upper.ravel(), minlength=size)
     cy, cx = h // cell, w // cell
-    cell_of = (np.arange(h)[:, None] // cell) * cx + np.arange(w)[None, :] // cell
-    base = ((np.arange(n)[:, None, None] * cy * cx + cell_of[None]) * bins).reshape(n * h, w)
-    upper = mag * frac
-    votes = np.concatenate([(base + low).ravel(), (base + high).ravel()])
-    weights = np.concatenate([(mag - upper).ravel(), upper.ravel()])
-    hist = np.bincount(votes, weights=weights, minlength=n * cy * cx * bins)
     hist = hist.reshape(n, cy, cx, bins)
     blocks = np.concatenate(
         [hist[:, :-1, :-1], hist[:, :-1, 1:], hist[:, 1:, :-1], hist[:, 1:, 1:]], axis=-1
@@ -110,16 +108,27 @@ def hog_features(grey: np.ndarray, cell: int = 16, bins: int = 9) -> np.ndarray:
     return blocks.reshape(n, -1).astype(np.float32)
 
 
+@lru_cache(maxsize=8)
+def _vote_base(n: int, h: int, w: int, cell: int, bins: int) -> np.ndarray:
+    """Index of bin 0 of each pixel's cell in the flat (image, cell row, cell col, bin) array;
+    the same for every batch of one shape, so it is built once."""
+    cx = w // cell
+    cell_of = (np.arange(h)[:, None] // cell) * cx + np.arange(w)[None, :] // cell
+    per_image = (h // cell) * cx
+    return ((np.arange(n)[:, None, None] * per_image + cell_of[None]) * bins).reshape(n * h, w)
+
+
 def colour_histograms(views: np.ndarray, levels: int = 4) -> np.ndarray:
     """Joint RGB histograms (B, levels**3), each summing to 1, in one bincount for the batch.
 
-    ``levels`` must divide 256 (a power of two).
+    ``levels`` must be a power of two.
     """
-    q = (views // (256 // levels)).astype(np.int32)
-    bins = (q[..., 0] * levels + q[..., 1]) * levels + q[..., 2]
+    bits = levels.bit_length() - 1
+    q = views >> (8 - bits)  # quantised levels, still uint8
+    code = (q[..., 0].astype(np.int32) << (2 * bits)) | (q[..., 1] << bits) | q[..., 2]
     n_bins = levels**3
-    offsets = (np.arange(len(views)) * n_bins).reshape(-1, *([1] * (bins.ndim - 1)))
-    counts = np.bincount((bins + offsets).ravel(), minlength=len(views) * n_bins)
+    offsets = (np.arange(len(views), dtype=np.int32) * n_bins).reshape(-1, *([1] * (code.ndim - 1)))
+    counts = np.bincount((code + offsets).ravel(), minlength=len(views) * n_bins)
     counts = counts.reshape(len(views), n_bins).astype(np.float32)
     return counts / counts.sum(axis=1, keepdims=True)
 

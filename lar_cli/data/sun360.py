@@ -18,7 +18,10 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -262,6 +265,7 @@ def _init_worker(spec: RenderSpec) -> None:
     global _WORKER_SPEC
     _WORKER_SPEC = spec
     cv2.setNumThreads(1)  # parallelism comes from the processes
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
 
 
 def _render_in_worker(row: int, path: str) -> Rendered:
@@ -282,14 +286,20 @@ def rendered_stream(
             yield render(spec, row, path)
         return
     ctx = multiprocessing.get_context("spawn")  # fork after torch/OpenCV threads can hang
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(spec,)) as pool:
-        pending: collections.deque = collections.deque()
-        for row, path in tasks:
-            pending.append(pool.apply_async(_render_in_worker, (row, str(path))))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().get()
-        while pending:
-            yield pending.popleft().get()
+    try:
+        with ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(spec,)) as pool:
+            pending: collections.deque[Future] = collections.deque()
+            for row, path in tasks:
+                pending.append(pool.submit(_render_in_worker, row, str(path)))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+    except BrokenProcessPool:
+        raise LarError(
+            "a worker process died (out of memory?); finished panoramas are kept, "
+            "rerun the same command to resume"
+        ) from None
 
 
 def extract(extractor: FeatureExtractor, views: np.ndarray, batch_size: int) -> np.ndarray:
@@ -312,6 +322,10 @@ class PartStore:
     def __init__(self, out_path: Path, job: dict[str, Any]):
         self.dir = out_path.with_name(out_path.name + ".parts")
         self.dir.mkdir(parents=True, exist_ok=True)
+        # A job killed while writing the final file leaves its temporary sibling behind
+        # (atomic_path cannot clean up after SIGKILL); one job per output, so it is stale.
+        for stale in out_path.parent.glob(f".{out_path.name}.tmp-*"):
+            stale.unlink()
         job_file = self.dir / "job.json"
         if job_file.is_file():
             previous = json.loads(job_file.read_text(encoding="utf-8"))
@@ -426,26 +440,15 @@ def prepare_sun360(
     )
     manifest_path = manifest_path_for(out_path)
     write_manifest(manifest_path, entries)
-    classes = sorted({e.category for e in entries})
+    manifest_sha = sha256_file(manifest_path)
     grid = sun360_grid(*config.grid)
     rows = _my_rows(entries, config.shard)
-    manifest_sha = sha256_file(manifest_path)
     job = {"config": config.job_key(), "manifest_sha256": manifest_sha,
            "weights_sha256": extractor.weights_sha256}
     store = PartStore(out_path, job)
     todo = [r for r in rows if not store.done(r)]
-    spec = RenderSpec(grid, config.fov_deg, config.view_size, config.thumbnails,
-                      extractor if extractor.in_worker else None)
-    workers = default_workers(extractor) if config.workers is None else config.workers
     tasks = [(r, pano_root / entries[r].path) for r in todo]
-    for result in progress(rendered_stream(spec, tasks, workers), total=len(tasks),
-                           desc="panoramas", quiet=quiet):
-        if result.error:
-            store.save_skip(result.row, result.error)
-            continue
-        feats = result.feats if result.feats is not None else extract(
-            extractor, result.views, config.batch_size)
-        store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
+    _render_parts(store, tasks, grid, extractor, config, quiet)
 
     skipped = dict(inventory.skipped)
     for r in rows:
@@ -454,7 +457,42 @@ def prepare_sun360(
             skipped[entries[r].path] = reason
     kept = {s: [r for r in rows if entries[r].split == s and entries[r].path not in skipped]
             for s in SPLITS}
-    meta = ViewGridMeta(
+    classes = sorted({e.category for e in entries})
+    meta = _meta(config, grid, classes, extractor, manifest_sha, skipped)
+    if config.shard is not None:
+        meta.extra["shard"] = {"index": config.shard[0], "count": config.shard[1], "rows": kept}
+    labels = {s: [classes.index(entries[r].category) for r in kept[s]] for s in SPLITS}
+    ids = {s: [entries[r].path for r in kept[s]] for s in SPLITS}
+    thumb = (config.thumbnails, config.thumbnails) if config.thumbnails else None
+    write_instances(out_path, meta, thumb, labels, ids,
+                    lambda s, i: store.load(kept[s][i]), quiet)
+    store.remove()
+    sizes = {s: len(kept[s]) for s in SPLITS}
+    return PrepareSummary(out_path, manifest_path, sizes, skipped, len(rows) - len(todo),
+                          time.monotonic() - start)
+
+
+def _render_parts(store: PartStore, tasks: list[tuple[int, Path]], grid: GridSpec,
+                  extractor: FeatureExtractor, config: Sun360Config, quiet: bool) -> None:
+    """Render, featurise and save every task; CNN inference here overlaps the workers."""
+    spec = RenderSpec(grid, config.fov_deg, config.view_size, config.thumbnails,
+                      extractor if extractor.in_worker else None)
+    workers = default_workers(extractor) if config.workers is None else config.workers
+    stream = rendered_stream(spec, tasks, workers)
+    for result in progress(stream, total=len(tasks), desc="panoramas", quiet=quiet):
+        if result.error:
+            store.save_skip(result.row, result.error)
+            continue
+        feats = result.feats
+        if feats is None:
+            feats = extract(extractor, result.views, config.batch_size)
+        store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
+
+
+def _meta(config: Sun360Config, grid: GridSpec, classes: list[str],
+          extractor: FeatureExtractor, manifest_sha: str, skipped: dict[str, str]) -> ViewGridMeta:
+    """The file's metadata: the paper's episode setting plus how the features were made."""
+    return ViewGridMeta(
         dataset=config.dataset,
         grid=grid,
         classes=classes,
@@ -472,16 +510,6 @@ def prepare_sun360(
         extra={"weights": extractor.weights_label, "manifest_sha256": manifest_sha,
                "skipped": dict(sorted(skipped.items()))},
     )
-    if config.shard is not None:
-        meta.extra["shard"] = {"index": config.shard[0], "count": config.shard[1], "rows": kept}
-    labels = {s: [classes.index(entries[r].category) for r in kept[s]] for s in SPLITS}
-    ids = {s: [entries[r].path for r in kept[s]] for s in SPLITS}
-    thumb = (config.thumbnails, config.thumbnails) if config.thumbnails else None
-    write_instances(out_path, meta, thumb, labels, ids, lambda s, i: store.load(kept[s][i]))
-    store.remove()
-    sizes = {s: len(kept[s]) for s in SPLITS}
-    return PrepareSummary(out_path, manifest_path, sizes, skipped, len(rows) - len(todo),
-                          time.monotonic() - start)
 
 
 def write_instances(
@@ -491,6 +519,7 @@ def write_instances(
     labels: dict[str, list[int]],
     ids: dict[str, list[str]],
     arrays: Callable[[str, int], dict[str, np.ndarray]],
+    quiet: bool = False,
 ) -> None:
     """Write a view-grid file one instance at a time (memory stays flat), atomically.
 
@@ -504,7 +533,7 @@ def write_instances(
                 if not sizes[split]:
                     continue
                 group = handle[split]
-                for i in range(sizes[split]):
+                for i in progress(range(sizes[split]), sizes[split], f"writing {split}", quiet):
                     item = arrays(split, i)
                     group["feats"][i] = item["feats"]
                     if thumb:
@@ -562,7 +591,7 @@ def merge_shards(shard_paths: list[Path], out_path: Path, quiet: bool = False) -
                 item["thumbs"] = group["views"][j]
             return item
 
-        write_instances(out_path, meta, thumb, labels, ids, arrays)
+        write_instances(out_path, meta, thumb, labels, ids, arrays, quiet)
     finally:
         for handle in handles:
             handle.close()

@@ -1,0 +1,164 @@
+"""Benchmark of ``lar prepare sun360`` against plain baselines, in the same run.
+
+1. projection: our cached single-remap projector vs ``py360convert.e2p`` producing the same
+   views (checked: mean absolute difference printed), views/s and the ratio (target >= 20x);
+2. GoogLeNet: our extractor (bf16 autocast, channels-last, folded BatchNorm) vs a plain fp32
+   torchvision eval loop on the same batch with the same (random) weights, images/s and the
+   ratio (target >= 3x), plus the cosine similarity of their features;
+3. the built-in benchmark's path: ``--backbone hog`` on synthetic 512x256 panoramas, 12x12
+   grid, 64-px views, 32-px thumbnails, end to end (target well under 60 s for 300);
+4. peak memory (main process and workers) for two numbers of panoramas: it must stay flat.
+
+Run:  PYTHONPATH=. python benchmarks/prepare.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURES = REPO.parent / "shared" / "fixtures" / "panoramas"
+
+
+def synthetic_root(root: Path, n: int, size: tuple[int, int] = (256, 512), classes: int = 6) -> Path:
+    """``n`` smooth random-colour panoramas (H, W) in ``classes`` category folders."""
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        folder = root / f"class{i % classes}"
+        folder.mkdir(parents=True, exist_ok=True)
+        coarse = rng.integers(0, 256, size=(8, 16, 3)).astype(np.uint8)
+        pano = cv2.resize(coarse, size[::-1], interpolation=cv2.INTER_CUBIC)
+        pano = cv2.add(pano, rng.integers(0, 24, size=pano.shape, dtype=np.uint8))
+        cv2.imwrite(str(folder / f"p{i:04d}.jpg"), pano)
+    return root
+
+
+def bench_projection(n_panos: int) -> dict:
+    import py360convert
+
+    from lar_cli.data.projection import project_views, sun360_grid
+
+    grid = sun360_grid()
+    panos = [cv2.imread(str(p)) for p in sorted(FIXTURES.glob("*.jpg"))[:n_panos]]
+    project_views(panos[0], grid, 45.0, (224, 224))  # maps built once, as in a real run
+    t = time.perf_counter()
+    reps = 5
+    for _ in range(reps):
+        ours = [project_views(p, grid, 45.0, (224, 224)) for p in panos]
+    t_ours = (time.perf_counter() - t) / reps
+    half = np.tan(np.deg2rad(22.5)) * 223 / 224  # py360convert spans the fov between pixel centres
+    fov_p = float(2 * np.rad2deg(np.arctan(half)))
+    t = time.perf_counter()
+    diffs = []
+    for p, views in zip(panos, ours):
+        for i, e in enumerate(grid.elevations_deg):
+            for j, a in enumerate(grid.azimuths_deg):
+                if abs(e) <= 90:
+                    ref = py360convert.e2p(p, fov_p, a, e, (224, 224))
+                else:
+                    ref = py360convert.e2p(p, fov_p, a + 180, np.sign(e) * 180 - e, (224, 224), in_rot_deg=180)
+                diffs.append(np.abs(ref.astype(np.float32) - views[i, j]).mean())
+    t_ref = time.perf_counter() - t
+    n_views = len(panos) * 144
+    return {"ours": n_views / t_ours, "baseline": n_views / t_ref, "unit": "views/s",
+            "note": f"mean |diff| {np.mean(diffs):.3f} grey levels over {n_views} views"}
+
+
+def bench_googlenet(batch: int, reps: int) -> dict:
+    import torch
+
+    from lar_cli.data.features import TorchExtractor, _replace_classifier, build_torchvision_model
+
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 256, size=(batch, 224, 224, 3), dtype=np.uint8)
+    ours = TorchExtractor("googlenet", weights="random", seed=0)
+    plain = build_torchvision_model("googlenet", None, seed=0)  # same weights as ``ours``
+    _replace_classifier(plain)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+    def baseline(v: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            x = (torch.from_numpy(v).permute(0, 3, 1, 2).float() / 255 - mean) / std
+            return plain(x).numpy()
+
+    def timed(fn):
+        fn(views)  # warm-up (oneDNN primitive creation)
+        t = time.perf_counter()
+        for _ in range(reps):
+            out = fn(views)
+        return batch * reps / (time.perf_counter() - t), out
+
+    ips_ours, f_ours = timed(ours)
+    ips_ref, f_ref = timed(baseline)
+    cos = (f_ours * f_ref).sum(1) / np.linalg.norm(f_ours, axis=1) / np.linalg.norm(f_ref, axis=1)
+    return {"ours": ips_ours, "baseline": ips_ref, "unit": "images/s",
+            "note": f"{ours.precision}, batch {batch}; min cosine vs fp32 {cos.min():.4f}"}
+
+
+def run_child(root: Path, out: Path, workers: int | None) -> dict:
+    """One ``prepare_sun360`` run in a fresh process: wall time and peak RSS (MiB).
+
+    The main process reads its own VmHWM (ru_maxrss would carry over this script's peak
+    across exec); workers are measured by RUSAGE_CHILDREN (the largest one).
+    """
+    code = (
+        "import json, resource, sys, time\n"
+        "from lar_cli.data.sun360 import Sun360Config, prepare_sun360\n"
+        f"cfg = Sun360Config(backbone='hog', view_size=64, thumbnails=32, workers={workers!r})\n"
+        "t = time.perf_counter()\n"
+        f"s = prepare_sun360({str(root)!r}, {str(out)!r}, cfg, quiet=True)\n"
+        "dt = time.perf_counter() - t\n"
+        "me = next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')) / 1024\n"
+        "kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024\n"
+        "print(json.dumps({'seconds': dt, 'main_mib': me, 'worker_mib': kids, 'n': sum(s.sizes.values())}))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer panoramas and repetitions")
+    args = parser.parse_args()
+    n_hog = 100 if args.quick else 300
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:  # first, before torch is loaded here
+        tmp = Path(tmp)
+        root = synthetic_root(tmp / "panos", n_hog)
+        e2e = run_child(root, tmp / "hog.h5", None)
+        single = run_child(root, tmp / "hog1.h5", 0)
+        small_root = synthetic_root(tmp / "small", n_hog // 4)
+        small = run_child(small_root, tmp / "small.h5", None)
+    proj = bench_projection(1 if args.quick else 2)
+    rows.append(("projection 12x12 @224 (vs py360convert.e2p)", proj))
+    goog = bench_googlenet(32, 2 if args.quick else 4)
+    rows.append(("GoogLeNet features (vs plain fp32 eval)", goog))
+    rows.append((f"hog path, {n_hog} panos 512x256 (vs --workers 0)",
+                 {"ours": n_hog / e2e["seconds"], "baseline": n_hog / single["seconds"],
+                  "unit": "panoramas/s",
+                  "note": f"{e2e['seconds']:.1f} s end to end (target < 60 s); "
+                          f"{single['seconds']:.1f} s in one process"}))
+    print(f"\nmachine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end\n")
+    print(f"{'benchmark':<48} {'ours':>10} {'baseline':>10} {'ratio':>7}  unit / note")
+    for name, r in rows:
+        print(f"{name:<48} {r['ours']:>10.1f} {r['baseline']:>10.1f} {r['ours'] / r['baseline']:>6.1f}x"
+              f"  {r['unit']}; {r['note']}")
+    print(f"\npeak memory (hog path, MiB)        {n_hog // 4:>5} panos {n_hog:>5} panos   ratio")
+    for key, label in (("main_mib", "main process"), ("worker_mib", "largest worker")):
+        print(f"  {label:<32} {small[key]:>10.0f} {e2e[key]:>11.0f}   {e2e[key] / small[key]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -30,7 +30,9 @@ REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO.parent / "shared" / "fixtures" / "panoramas"
 
 
-def synthetic_root(root: Path, n: int, size: tuple[int, int] = (256, 512), classes: int = 6) -> Path:
+def synthetic_root(
+    root: Path, n: int, size: tuple[int, int] = (256, 512), classes: int = 6
+) -> Path:
     """``n`` smooth random-colour panoramas (H, W) in ``classes`` category folders."""
     rng = np.random.default_rng(0)
     for i in range(n):
@@ -66,7 +68,8 @@ def bench_projection(n_panos: int) -> dict:
                 if abs(e) <= 90:
                     ref = py360convert.e2p(p, fov_p, a, e, (224, 224))
                 else:
-                    ref = py360convert.e2p(p, fov_p, a + 180, np.sign(e) * 180 - e, (224, 224), in_rot_deg=180)
+                    mirrored = np.sign(e) * 180 - e  # the same camera, seen over the pole
+                    ref = py360convert.e2p(p, fov_p, a + 180, mirrored, (224, 224), in_rot_deg=180)
                 diffs.append(np.abs(ref.astype(np.float32) - views[i, j]).mean())
     t_ref = time.perf_counter() - t
     n_views = len(panos) * 144
@@ -119,12 +122,15 @@ def run_child(root: Path, out: Path, workers: int | None) -> dict:
         "t = time.perf_counter()\n"
         f"s = prepare_sun360({str(root)!r}, {str(out)!r}, cfg, quiet=True)\n"
         "dt = time.perf_counter() - t\n"
-        "me = next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')) / 1024\n"
+        "status = open('/proc/self/status').read().split('VmHWM:')[1]\n"
+        "me = int(status.split()[0]) / 1024\n"
         "kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024\n"
-        "print(json.dumps({'seconds': dt, 'main_mib': me, 'worker_mib': kids, 'n': sum(s.sizes.values())}))\n"
+        "print(json.dumps({'seconds': dt, 'main_mib': me, 'worker_mib': kids}))\n"
     )
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -153,7 +159,8 @@ def main() -> None:
     print(f"\nmachine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end\n")
     print(f"{'benchmark':<48} {'ours':>10} {'baseline':>10} {'ratio':>7}  unit / note")
     for name, r in rows:
-        print(f"{name:<48} {r['ours']:>10.1f} {r['baseline']:>10.1f} {r['ours'] / r['baseline']:>6.1f}x"
+        ratio = r["ours"] / r["baseline"]
+        print(f"{name:<48} {r['ours']:>10.1f} {r['baseline']:>10.1f} {ratio:>6.1f}x"
               f"  {r['unit']}; {r['note']}")
     print(f"\npeak memory (hog path, MiB)        {n_hog // 4:>5} panos {n_hog:>5} panos   ratio")
     for key, label in (("main_mib", "main process"), ("worker_mib", "largest worker")):

@@ -32,7 +32,9 @@ def views() -> np.ndarray:
 def googlenet_state(tmp_path_factory):
     """A googlenet state dict in torchvision's file layout (auxiliary heads included)."""
     torch.manual_seed(1)
-    model = torchvision.models.googlenet(weights=None, aux_logits=True, transform_input=True, init_weights=False)
+    model = torchvision.models.googlenet(
+        weights=None, aux_logits=True, transform_input=True, init_weights=False
+    )
     path = tmp_path_factory.mktemp("w") / "my_googlenet.pth"
     torch.save(model.state_dict(), path)
     return path, model
@@ -59,7 +61,8 @@ def test_weight_file_is_loaded_and_hashed(views, googlenet_state):
     reference.aux_logits, reference.aux1, reference.aux2 = False, None, None
     reference.fc = torch.nn.Identity()
     x = torch.from_numpy(views).permute(0, 3, 1, 2).float() / 255
-    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    x = (x - mean) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.inference_mode():
         expected = reference.eval()(x).numpy()
     np.testing.assert_allclose(ext(views), expected, rtol=1e-3, atol=1e-4)
@@ -132,6 +135,7 @@ def test_pixels_are_the_shrunk_view():
     img = np.full((1, 32, 32, 3), (255, 0, 51), np.uint8)
     feat = PixelExtractor()(img)
     assert feat.shape == (1, 192)
-    np.testing.assert_allclose(feat.reshape(8, 8, 3), np.broadcast_to([1.0, 0.0, 0.2], (8, 8, 3)), atol=1e-6)
+    expected = np.broadcast_to([1.0, 0.0, 0.2], (8, 8, 3))
+    np.testing.assert_allclose(feat.reshape(8, 8, 3), expected, atol=1e-6)
     with pytest.raises(LarError, match="uses no weights"):
         build_extractor("hog", weights="x.pth")

@@ -160,7 +160,8 @@ def test_split_is_stratified_seeded_and_reproduced_by_the_manifest(pano_root, re
         assert splits.count("val") == round((len(splits) - n_test) * 0.1)
     other = tmp_path / "seed1.h5"
     run_cli("prepare", "sun360", pano_root, other, *FAST, "--workers", "0", "--seed", "1")
-    assert open_viewgrid(other).load_split("test").ids != open_viewgrid(reference).load_split("test").ids
+    test_ids = open_viewgrid(reference).load_split("test").ids
+    assert open_viewgrid(other).load_split("test").ids != test_ids
     again = tmp_path / "again.h5"
     run_cli("prepare", "sun360", pano_root, again, *FAST, "--workers", "0", "--seed", "1",
             "--manifest", manifest)
@@ -185,6 +186,9 @@ def test_changed_file_breaks_a_manifest(pano_root, reference, tmp_path):
         (("--shard", "3/2"), "K must be between 1 and N"),
         (("--backbone", "nonet"), "unknown backbone 'nonet'"),
         (("--split", "1.5"), "--split must be in (0, 1]"),
+        (("--view-size", "0"), "--view-size must be at least 8"),
+        (("--fov", "180"), "--fov must be between 0 and 180"),
+        (("--grid", "0x12"), "--grid sizes must be positive"),
     ],
 )
 def test_bad_options_are_one_line_errors(pano_root, tmp_path, args, message):
@@ -278,7 +282,8 @@ def test_shards_merge_into_the_single_run_file(pano_root, reference, tmp_path):
     shards = [tmp_path / f"s{k}.h5" for k in (1, 2, 3)]
     for k, path in enumerate(shards, start=1):
         run_cli("prepare", "sun360", pano_root, path, *FAST, "--workers", "0", "--shard", f"{k}/3")
-    assert 0 < sum(open_viewgrid(shards[0]).sizes.values()) < sum(open_viewgrid(reference).sizes.values())
+    n_shard = sum(open_viewgrid(shards[0]).sizes.values())
+    assert 0 < n_shard < sum(open_viewgrid(reference).sizes.values())
     merged = tmp_path / "merged.h5"
     run_cli("prepare", "merge", shards[2], shards[0], shards[1], merged)
     _assert_same(merged, reference)
@@ -295,14 +300,16 @@ def test_scan_lists_duplicates_and_empty_folders(pano_root):
     inventory = scan_panoramas(pano_root)
     paths = [e.path for e in inventory.entries]
     assert paths == sorted(paths) and "beach/zz_copy.jpg" not in paths
-    assert "notes.txt" not in paths and all(e.category in ("beach", "forest") for e in inventory.entries)
+    assert "notes.txt" not in paths
+    assert {e.category for e in inventory.entries} == {"beach", "forest"}
 
 
 def test_assign_splits_is_seeded_and_keeps_row_order():
     entries = [Entry(f"c{i % 3}/{i}.jpg", f"c{i % 3}", "", str(i)) for i in range(60)]
     a = assign_splits(entries, 0.8, 0.25, seed=5)
     assert [e.path for e in a] == [e.path for e in entries]
-    assert a == assign_splits(entries, 0.8, 0.25, seed=5) != assign_splits(entries, 0.8, 0.25, seed=6)
+    assert a == assign_splits(entries, 0.8, 0.25, seed=5)
+    assert a != assign_splits(entries, 0.8, 0.25, seed=6)
     for c in ("c0", "c1", "c2"):
         splits = [e.split for e in a if e.category == c]
         assert (splits.count("train"), splits.count("val"), splits.count("test")) == (12, 4, 4)
@@ -313,7 +320,8 @@ def test_load_panorama_normalises_pixel_formats(tmp_path):
     cv2.imwrite(str(grey), np.full((8, 16), 77, np.uint8))
     assert load_panorama(grey).shape == (8, 16, 3) and (load_panorama(grey) == 77).all()
     rgba = tmp_path / "a.png"
-    cv2.imwrite(str(rgba), np.dstack([np.full((8, 16, 3), (10, 20, 30), np.uint8), np.zeros((8, 16), np.uint8)]))
+    bgra = np.dstack([np.full((8, 16, 3), (10, 20, 30), np.uint8), np.zeros((8, 16), np.uint8)])
+    cv2.imwrite(str(rgba), bgra)
     assert load_panorama(rgba)[0, 0].tolist() == [30, 20, 10]  # RGB order, alpha dropped
     wide = tmp_path / "w.png"
     cv2.imwrite(str(wide), np.zeros((8, 24, 3), np.uint8))

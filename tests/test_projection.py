@@ -57,7 +57,8 @@ def test_same_views_as_py360convert_on_real_panoramas(fixture_panoramas):
             for j in (0, 4, 9):  # azimuths 0, 120, 270
                 ref = _py360_view(pano, elev, grid.azimuths_deg[j], 45.0)
                 diff = np.abs(ref.astype(np.float64) - views[i, j]).mean()
-                assert diff < 1.0, f"{path.name} elev {elev} azim {grid.azimuths_deg[j]}: {diff:.2f}"
+                pose = f"elev {elev} azim {grid.azimuths_deg[j]}"
+                assert diff < 1.0, f"{path.name} {pose}: {diff:.2f}"
 
 
 def test_fov_convention_matters_for_the_comparison(fixture_panoramas):

@@ -205,7 +205,9 @@ def check_torchvision_hash(path: Path, sha256: str) -> None:
     stem = path.stem.rsplit("-", 1)
     if len(stem) == 2 and len(stem[1]) >= 8 and all(c in "0123456789abcdef" for c in stem[1]):
         if not sha256.startswith(stem[1]):
-            raise file_error(path, f"sha256 {sha256[:8]}... does not match its name (corrupt copy?)")
+            raise file_error(
+                path, f"sha256 {sha256[:8]}... does not match its name (corrupt copy?)"
+            )
 
 
 def resolve_precision(precision: str, device: str) -> str:
@@ -339,7 +341,10 @@ class TorchExtractor:
 
 # -------------------------------------------------------------------------------- registry
 
-WEIGHT_FREE: dict[str, Callable[[], FeatureExtractor]] = {"hog": HogExtractor, "pixels": PixelExtractor}
+WEIGHT_FREE: dict[str, Callable[[], FeatureExtractor]] = {
+    "hog": HogExtractor,
+    "pixels": PixelExtractor,
+}
 
 
 def build_extractor(

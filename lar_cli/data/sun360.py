@@ -75,6 +75,20 @@ class Sun360Config:
     manifest: str | None = None
     dataset: str = "sun360"
 
+    def __post_init__(self) -> None:
+        """Refuse impossible settings here, so library callers get the CLI's messages."""
+        checks = [
+            (0 < self.fov_deg < 180, f"--fov must be between 0 and 180 deg, got {self.fov_deg}"),
+            (self.view_size >= 8, f"--view-size must be at least 8 pixels, got {self.view_size}"),
+            (self.thumbnails >= 0, f"--thumbnails must be 0 or a size, got {self.thumbnails}"),
+            (self.batch_size >= 1, f"--batch-size must be at least 1, got {self.batch_size}"),
+            (self.workers is None or self.workers >= 0, f"--workers must be >= 0: {self.workers}"),
+            (min(self.grid) >= 1, f"--grid sizes must be positive, got {self.grid}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise LarError(message)
+
     def job_key(self) -> dict[str, Any]:
         """The options that change the output (not how many workers compute it)."""
         key = asdict(self)
@@ -612,4 +626,4 @@ def _check_same_job(first: ViewGridMeta, first_has_views: bool, grid: ViewGrid) 
     if grid.has_views != first_has_views:
         raise file_error(grid.path, "thumbnails differ from the first shard's: not the same job")
     if meta.extra.get("manifest_sha256") != first.extra.get("manifest_sha256"):
-        raise file_error(grid.path, "made from another manifest than the first shard: not the same job")
+        raise file_error(grid.path, "made from another manifest than the first shard's")

@@ -17,9 +17,9 @@ def _grid(text: str) -> tuple[int, int]:
     try:
         n_elev, n_azim = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        raise LarError(f"--grid must look like 12x12 (elevations x azimuths), got '{text}'") from None
-    if n_elev < 1 or n_azim < 1:
-        raise LarError(f"--grid {text}: both sizes must be positive")
+        raise LarError(
+            f"--grid must look like 12x12 (elevations x azimuths), got '{text}'"
+        ) from None
     return n_elev, n_azim
 
 
@@ -39,22 +39,107 @@ def report(summary: PrepareSummary) -> str:
 @click.command("sun360")
 @click.argument("pano_root", type=click.Path(file_okay=False))
 @click.argument("out", type=click.Path(dir_okay=False))
-@click.option("--grid", "grid", default="12x12", show_default=True, help="Elevations x azimuths, both evenly covering 360 deg.")
-@click.option("--fov", "fov_deg", type=float, default=_DEFAULT.fov_deg, show_default=True, help="Horizontal field of view of a view, degrees.")
-@click.option("--view-size", type=int, default=_DEFAULT.view_size, show_default=True, help="Rendered view size in pixels (square).")
-@click.option("--backbone", default=_DEFAULT.backbone, show_default=True, help="googlenet, any torchvision classifier, hog or pixels.")
-@click.option("--weights", default=None, help="Weight file, or 'random'; default: torchvision's offline cache.")
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True, help="auto: bf16 where the hardware is fast at it.")
-@click.option("--thumbnails", type=int, default=0, show_default=True, help="Also store views at SIZE x SIZE (0: none).")
-@click.option("--split", "train_fraction", type=float, default=_DEFAULT.train_fraction, show_default=True, help="Train (+val) fraction; the rest is test.")
-@click.option("--val", "val_fraction", type=float, default=_DEFAULT.val_fraction, show_default=True, help="Fraction of the training part held out for validation.")
-@click.option("--seed", type=int, default=_DEFAULT.seed, show_default=True, help="Fixes the split (and random weights).")
-@click.option("--batch-size", type=int, default=_DEFAULT.batch_size, show_default=True, help="Views per CNN batch.")
-@click.option("--workers", type=int, default=None, help="Decoding/projection processes (0: in-process; default: by backbone).")
+@click.option(
+    "--grid",
+    "grid",
+    default="12x12",
+    show_default=True,
+    help="Elevations x azimuths, both evenly covering 360 deg.",
+)
+@click.option(
+    "--fov",
+    "fov_deg",
+    type=float,
+    default=_DEFAULT.fov_deg,
+    show_default=True,
+    help="Horizontal field of view of a view, degrees.",
+)
+@click.option(
+    "--view-size",
+    type=int,
+    default=_DEFAULT.view_size,
+    show_default=True,
+    help="Rendered view size in pixels (square).",
+)
+@click.option(
+    "--backbone",
+    default=_DEFAULT.backbone,
+    show_default=True,
+    help="googlenet, any torchvision classifier, hog or pixels.",
+)
+@click.option(
+    "--weights",
+    default=None,
+    help="Weight file, or 'random'; default: torchvision's offline cache.",
+)
+@click.option(
+    "--precision",
+    type=click.Choice(["auto", "bf16", "fp32"]),
+    default="auto",
+    show_default=True,
+    help="auto: bf16 where the hardware is fast at it.",
+)
+@click.option(
+    "--thumbnails",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Also store views at SIZE x SIZE (0: none).",
+)
+@click.option(
+    "--split",
+    "train_fraction",
+    type=float,
+    default=_DEFAULT.train_fraction,
+    show_default=True,
+    help="Train (+val) fraction; the rest is test.",
+)
+@click.option(
+    "--val",
+    "val_fraction",
+    type=float,
+    default=_DEFAULT.val_fraction,
+    show_default=True,
+    help="Fraction of the training part held out for validation.",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=_DEFAULT.seed,
+    show_default=True,
+    help="Fixes the split (and random weights).",
+)
+@click.option(
+    "--batch-size",
+    type=int,
+    default=_DEFAULT.batch_size,
+    show_default=True,
+    help="Views per CNN batch.",
+)
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="Decoding/projection processes (0: in-process; default: by backbone).",
+)
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
-@click.option("--shard", default=None, help="K/N: prepare every N-th panorama only (join with lar prepare merge).")
-@click.option("--manifest", type=click.Path(dir_okay=False), default=None, help="Reproduce the panoramas and split of this manifest.")
-@click.option("--dataset", default=_DEFAULT.dataset, show_default=True, help="Dataset name recorded in the file.")
+@click.option(
+    "--shard",
+    default=None,
+    help="K/N: prepare every N-th panorama only (join with lar prepare merge).",
+)
+@click.option(
+    "--manifest",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Reproduce the panoramas and split of this manifest.",
+)
+@click.option(
+    "--dataset",
+    default=_DEFAULT.dataset,
+    show_default=True,
+    help="Dataset name recorded in the file.",
+)
 @quiet_option
 def command(pano_root: str, out: str, grid: str, shard: str | None, quiet: bool, **options) -> None:
     """Render every panorama in PANO_ROOT/<category>/ as a grid of views, extract a feature per

@@ -117,7 +117,7 @@ class Inventory:
     skipped: dict[str, str] = field(default_factory=dict)  # relative path -> reason
 
 
-def scan_panoramas(root: Path) -> Inventory:
+def scan_panoramas(root: Path, quiet: bool = False) -> Inventory:
     """Find ``root/<category>/*.jpg|png``: hash each file, drop empty files and duplicates.
 
     Duplicates (same sha256) keep the first file in sorted order; empty category folders are
@@ -125,24 +125,26 @@ def scan_panoramas(root: Path) -> Inventory:
     """
     if not root.is_dir():
         raise file_error(root, "no such folder")
-    entries: list[Entry] = []
     skipped: dict[str, str] = {}
-    first_of: dict[str, str] = {}
+    files: list[Path] = []
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
+        found = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not found:
             skipped[folder.name + "/"] = "empty category folder (no .jpg/.png files)"
-        for path in files:
-            rel = path.relative_to(root).as_posix()
-            if path.stat().st_size == 0:
-                skipped[rel] = "empty file"
-                continue
-            digest = sha256_file(path)
-            if digest in first_of:
-                skipped[rel] = f"duplicate of {first_of[digest]}"
-                continue
-            first_of[digest] = rel
-            entries.append(Entry(rel, folder.name, "", digest))
+        files += found
+    entries: list[Entry] = []
+    first_of: dict[str, str] = {}
+    for path in progress(files, total=len(files), desc="hashing", quiet=quiet):
+        rel = path.relative_to(root).as_posix()
+        if path.stat().st_size == 0:
+            skipped[rel] = "empty file"
+            continue
+        digest = sha256_file(path)
+        if digest in first_of:
+            skipped[rel] = f"duplicate of {first_of[digest]}"
+            continue
+        first_of[digest] = rel
+        entries.append(Entry(rel, path.parent.name, "", digest))
     if not entries:
         raise file_error(root, "no panoramas found (expected <category>/*.jpg or *.png)")
     return Inventory(entries, skipped)
@@ -177,7 +179,7 @@ def write_manifest(path: Path, entries: list[Entry]) -> None:
                 writer.writerow([e.path, e.category, e.split, e.sha256])
 
 
-def read_manifest(path: Path, root: Path) -> Inventory:
+def read_manifest(path: Path, root: Path, quiet: bool = False) -> Inventory:
     """Rows of a manifest, each checked against ``root``: a manifest promises an exact split,
     so a missing or changed file is an error rather than a silently different dataset."""
     if not path.is_file():
@@ -188,7 +190,7 @@ def read_manifest(path: Path, root: Path) -> Inventory:
             raise file_error(path, f"header must be {','.join(MANIFEST_FIELDS)}")
         rows = list(reader)
     entries = []
-    for line, row in enumerate(rows, start=2):
+    for line, row in progress(enumerate(rows, start=2), len(rows), "checking", quiet):
         if row["split"] not in SPLITS:
             raise file_error(path, f"line {line}: split '{row['split']}' is not one of {SPLITS}")
         image = root / row["path"]
@@ -416,17 +418,19 @@ def manifest_path_for(out_path: Path) -> Path:
     return out_path.with_name(out_path.stem + ".manifest.csv")
 
 
-def default_workers(extractor: FeatureExtractor) -> int:
-    """Weight-free backbones: one worker per core. CNNs: the main process needs the cores for
-    inference, and one or two workers keep it fed (decoding + remap take a few % of its time)."""
+def default_workers(extractor: FeatureExtractor, device: str) -> int:
+    """Weight-free backbones, or a CNN on a GPU: every core renders. A CNN on the CPU needs
+    the cores itself, and one or two workers keep it fed (rendering is a few % of its time)."""
     cores = os.cpu_count() or 1
-    return cores if extractor.in_worker else max(1, min(2, cores // 4))
+    if extractor.in_worker or device.startswith("cuda"):
+        return max(1, cores - (0 if extractor.in_worker else 1))
+    return max(1, min(2, cores // 4))
 
 
-def _inventory(pano_root: Path, config: Sun360Config) -> Inventory:
+def _inventory(pano_root: Path, config: Sun360Config, quiet: bool) -> Inventory:
     if config.manifest:
-        return read_manifest(Path(config.manifest), pano_root)
-    inventory = scan_panoramas(pano_root)
+        return read_manifest(Path(config.manifest), pano_root, quiet)
+    inventory = scan_panoramas(pano_root, quiet)
     inventory.entries = assign_splits(
         inventory.entries, config.train_fraction, config.val_fraction, config.seed
     )
@@ -447,7 +451,7 @@ def prepare_sun360(
     """Build (or resume building) the view-grid file ``out_path`` from a panorama folder."""
     start = time.monotonic()
     pano_root, out_path = Path(pano_root), Path(out_path)
-    inventory = _inventory(pano_root, config)
+    inventory = _inventory(pano_root, config, quiet)
     entries = inventory.entries
     extractor = build_extractor(
         config.backbone, config.weights, config.device, config.precision, config.seed
@@ -491,7 +495,9 @@ def _render_parts(store: PartStore, tasks: list[tuple[int, Path]], grid: GridSpe
     """Render, featurise and save every task; CNN inference here overlaps the workers."""
     spec = RenderSpec(grid, config.fov_deg, config.view_size, config.thumbnails,
                       extractor if extractor.in_worker else None)
-    workers = default_workers(extractor) if config.workers is None else config.workers
+    workers = config.workers
+    if workers is None:
+        workers = default_workers(extractor, config.device)
     stream = rendered_stream(spec, tasks, workers)
     for result in progress(stream, total=len(tasks), desc="panoramas", quiet=quiet):
         if result.error:

@@ -95,18 +95,22 @@ def bench_googlenet(batch: int, reps: int) -> dict:
             x = (torch.from_numpy(v).permute(0, 3, 1, 2).float() / 255 - mean) / std
             return plain(x).numpy()
 
-    def timed(fn):
-        fn(views)  # warm-up (oneDNN primitive creation)
-        t = time.perf_counter()
-        for _ in range(reps):
-            out = fn(views)
-        return batch * reps / (time.perf_counter() - t), out
-
-    ips_ours, f_ours = timed(ours)
-    ips_ref, f_ref = timed(baseline)
+    # Interleave the two and keep each one's best repetition, so a burst of load from other
+    # jobs on the machine cannot favour either side.
+    fns = {"ours": ours, "baseline": baseline}
+    outs = {name: fn(views) for name, fn in fns.items()}  # warm-up (oneDNN primitives)
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(reps):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            outs[name] = fn(views)
+            best[name] = min(best[name], time.perf_counter() - t)
+    ips_ours, ips_ref = batch / best["ours"], batch / best["baseline"]
+    f_ours, f_ref = outs["ours"], outs["baseline"]
     cos = (f_ours * f_ref).sum(1) / np.linalg.norm(f_ours, axis=1) / np.linalg.norm(f_ref, axis=1)
     return {"ours": ips_ours, "baseline": ips_ref, "unit": "images/s",
-            "note": f"{ours.precision}, batch {batch}; min cosine vs fp32 {cos.min():.4f}"}
+            "note": f"{ours.precision}, batch {batch}, best of {reps} interleaved; "
+                    f"min cosine vs fp32 {cos.min():.4f}"}
 
 
 def run_child(root: Path, out: Path, workers: int | None) -> dict:
@@ -149,7 +153,7 @@ def main() -> None:
         small = run_child(small_root, tmp / "small.h5", None)
     proj = bench_projection(1 if args.quick else 2)
     rows.append(("projection 12x12 @224 (vs py360convert.e2p)", proj))
-    goog = bench_googlenet(32, 2 if args.quick else 4)
+    goog = bench_googlenet(32, 2 if args.quick else 5)
     rows.append(("GoogLeNet features (vs plain fp32 eval)", goog))
     rows.append((f"hog path, {n_hog} panos 512x256 (vs --workers 0)",
                  {"ours": n_hog / e2e["seconds"], "baseline": n_hog / single["seconds"],

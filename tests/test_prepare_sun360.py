@@ -168,6 +168,21 @@ def test_split_is_stratified_seeded_and_reproduced_by_the_manifest(pano_root, re
     _assert_same(again, reference, scan_problems=False)
 
 
+def test_manifest_rows_are_checked(pano_root, reference, tmp_path):
+    lines = reference.with_name("ref.manifest.csv").read_text().splitlines()
+    twice = tmp_path / "twice.csv"
+    twice.write_text("\n".join(lines + [lines[1]]) + "\n")
+    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST,
+                     "--manifest", twice, expect=2)
+    first = lines[1].split(",")
+    assert f"twice.csv: line {len(lines) + 1}: {first[0]} is listed twice" in result.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join([lines[0], ",".join(first[:2] + ["holdout"] + first[3:])]) + "\n")
+    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST,
+                     "--manifest", bad, expect=2)
+    assert "bad.csv: line 2: split 'holdout'" in result.output
+
+
 def test_changed_file_breaks_a_manifest(pano_root, reference, tmp_path):
     root = tmp_path / "copy"
     shutil.copytree(pano_root, root)

@@ -190,9 +190,13 @@ def read_manifest(path: Path, root: Path, quiet: bool = False) -> Inventory:
             raise file_error(path, f"header must be {','.join(MANIFEST_FIELDS)}")
         rows = list(reader)
     entries = []
+    seen: set[str] = set()
     for line, row in progress(enumerate(rows, start=2), len(rows), "checking", quiet):
         if row["split"] not in SPLITS:
             raise file_error(path, f"line {line}: split '{row['split']}' is not one of {SPLITS}")
+        if row["path"] in seen:
+            raise file_error(path, f"line {line}: {row['path']} is listed twice")
+        seen.add(row["path"])
         image = root / row["path"]
         if not image.is_file():
             raise file_error(image, f"listed in {path} (line {line}) but missing")

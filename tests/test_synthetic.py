@@ -9,10 +9,10 @@ import scipy.io
 
 from lar_cli.data.synthetic import (
     class_signatures,
-    sun360_grid,
     write_synthetic_panoramas,
     write_synthetic_viewgrid,
 )
+from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import open_viewgrid
 from tests.conftest import run_cli
 

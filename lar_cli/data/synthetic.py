@@ -28,6 +28,7 @@ import h5py
 import numpy as np
 import scipy.io
 
+from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, create_viewgrid
 from lar_cli.env import block_motions
 from lar_cli.errors import LarError
@@ -114,18 +115,6 @@ def view_directions(grid: GridSpec) -> np.ndarray:
     """(n_elev, n_azim, 3) viewing directions; elevations past +-90 deg continue over the pole."""
     elev, azim = np.meshgrid(grid.elevations_deg, grid.azimuths_deg, indexing="ij")
     return unit_vectors(azim, elev)
-
-
-def sun360_grid(n_elev: int = 12, n_azim: int = 12) -> GridSpec:
-    """The paper's grid: 30 deg steps on both axes, the horizon at elevation index n_elev//2 - 1.
-
-    With 12 elevations (-150..180 deg) the elevation axis covers the full circle over the poles,
-    so it wraps like azimuth does.
-    """
-    step_e, step_a = 360.0 / n_elev, 360.0 / n_azim
-    elevs = tuple(step_e * (i - (n_elev // 2 - 1)) for i in range(n_elev))
-    azims = tuple(step_a * j for j in range(n_azim))
-    return GridSpec(elevs, azims, wrap_elev=n_elev * step_e >= 360.0, wrap_azim=True)
 
 
 # ------------------------------------------------------------------------------ features-only mode

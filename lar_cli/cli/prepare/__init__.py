@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from lar_cli.cli.common import LarGroup
-from lar_cli.cli.prepare import germs, synthetic
+from lar_cli.cli.prepare import germs, merge, sun360, synthetic
 
 
 @click.group("prepare", cls=LarGroup)
@@ -14,4 +14,6 @@ def group() -> None:
 
 
 group.add_command(synthetic.command)
+group.add_command(sun360.command)
 group.add_command(germs.command)
+group.add_command(merge.command)

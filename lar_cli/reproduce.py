@@ -216,14 +216,37 @@ def write_results(records: list[dict[str, Any]], out_dir: Path, steps: Sequence[
     return paths
 
 
-def prepare_builtin_benchmark(out_dir: Path, seed: int = 0, quiet: bool = False) -> list[Path]:
-    """The built-in benchmark's view-grid files, made under ``out_dir`` (reused when present).
+BUILTIN_SUN360 = "synthetic-sun360"
+BUILTIN_GERMS = "synthetic-germs"
 
-    To be wired at merge time, once the data modules of the other branches land: synthetic
-    panoramas and turntable videos (``lar_cli.data.synthetic``), then ``prepare_sun360`` with HOG
-    features and ``prepare_germs`` on them; returns the SUN360-like and GERMS-like files.
+
+def prepare_builtin_benchmark(
+    out_dir: Path, seed: int = 0, quiet: bool = False, categories: int = 10, per_category: int = 30,
+    objects: int = 24,
+) -> list[Path]:
+    """The built-in benchmark's two view-grid files, made under ``out_dir`` (reused when present).
+
+    It runs the real pipeline on synthetic raw data: panoramas -> ``prepare_sun360`` (HOG and
+    colour features, 64-pixel views, thumbnails for ``lar show``) and turntable videos ->
+    ``prepare_germs``. Each step is skipped when its output exists, and ``prepare_sun360``
+    itself resumes, so an interrupted reproduction picks up here too.
     """
-    raise LarError("this build of lar has no built-in benchmark yet; give view-grid files: lar reproduce DATA.h5 ...")
+    from lar_cli.data.germs import GermsConfig, prepare_germs
+    from lar_cli.data.sun360 import Sun360Config, prepare_sun360
+    from lar_cli.data.synthetic import write_synthetic_germs, write_synthetic_panoramas
+
+    out_dir = Path(out_dir)
+    raw = out_dir / "raw"
+    sun360, germs = out_dir / f"{BUILTIN_SUN360}.h5", out_dir / f"{BUILTIN_GERMS}.h5"
+    if not sun360.is_file():
+        if not (raw / "panoramas" / "recipe.json").is_file():  # the recipe is written last
+            write_synthetic_panoramas(raw, categories=categories, per_category=per_category, seed=seed, quiet=quiet)
+        config = Sun360Config(backbone="hog", view_size=64, thumbnails=32, seed=seed, dataset=BUILTIN_SUN360)
+        prepare_sun360(raw / "panoramas", sun360, config, quiet=quiet)
+    if not germs.is_file():
+        write_synthetic_germs(raw, objects=objects, seed=seed)
+        prepare_germs([raw / "germs"], germs, GermsConfig(seed=seed, dataset=BUILTIN_GERMS), quiet=quiet)
+    return [sun360, germs]
 
 
 def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int = 5,

@@ -106,6 +106,16 @@ def test_slurm_launcher_through_submitit_local_executor(tmp_path, two_datasets, 
     assert "toy-a T=2" in paths[0].read_text()
 
 
-def test_no_data_and_no_builtin_benchmark_is_a_clear_error(tmp_path):
-    result = run_cli("reproduce", "--out", tmp_path / "out", expect=2)
-    assert "built-in benchmark" in result.output and "Traceback" not in result.output
+def test_builtin_benchmark_runs_the_real_preparation_pipeline(tmp_path):
+    """No data argument: synthetic raw data -> prepare sun360 (hog) and prepare germs."""
+    from lar_cli.data.viewgrid import open_viewgrid
+
+    files = rep.prepare_builtin_benchmark(tmp_path, categories=3, per_category=5, objects=4, quiet=True)
+    sun360, germs = (open_viewgrid(f) for f in files)
+    assert sun360.meta.dataset == rep.BUILTIN_SUN360 and germs.meta.dataset == rep.BUILTIN_GERMS
+    assert sun360.meta.backbone == "hog" and sun360.has_views and sun360.meta.grid.shape == (12, 12)
+    assert sum(sun360.sizes.values()) == 15 and len(sun360.meta.classes) == 3
+    assert germs.meta.grid.shape[0] == 1 and len(germs.meta.classes) == 4
+    stamp = [f.stat().st_mtime_ns for f in files]
+    assert rep.prepare_builtin_benchmark(tmp_path, categories=3, per_category=5, objects=4, quiet=True) == files
+    assert [f.stat().st_mtime_ns for f in files] == stamp  # reused, not rebuilt

@@ -69,6 +69,7 @@ class GermsConfig:
     wrap: str = "auto"  # "auto" (only a full circle wraps), "yes" or "no"
     max_step: int = 3
     default_T: int = 3
+    dataset: str = "germs"  # the name recorded in the file and shown in results tables
 
 
 @dataclass
@@ -580,7 +581,7 @@ def read_sources(sources: list[str | Path], config: GermsConfig) -> list[FrameFi
 def _meta(files: list[FrameFile], classes: list[str], bins: AngleBins, config: GermsConfig,
           sources: list[str | Path], extra: dict[str, Any]) -> ViewGridMeta:
     return ViewGridMeta(
-        dataset="germs",
+        dataset=config.dataset,
         grid=GridSpec((0.0,), tuple(float(c) for c in bins.centers_deg), False, bins.wrap),
         classes=classes,
         feature_dim=files[0].feature_dim,

@@ -23,10 +23,13 @@ from lar_cli.data.germs import GermsConfig, prepare_germs
               help="Whether the axis wraps; auto: only when the angles cover the full circle.")
 @click.option("--max-step", default=GermsConfig.max_step, show_default=True,
               help="Default moves: every step from -S to +S positions (stay included).")
+@click.option("--dataset", default=GermsConfig.dataset, show_default=True,
+              help="Dataset name recorded in the file (and shown in results tables).")
 @click.option("--allow-pickle", is_flag=True, help="Read pickles (unpickling can run code: trusted files only).")
 @quiet_option
 def command(sources: tuple[str, ...], out: str, bins: int, val_videos: int | None, seed: int, label_base: str,
-            degrees_per_unit: float, wrap: str, max_step: int, allow_pickle: bool, quiet: bool) -> None:
+            degrees_per_unit: float, wrap: str, max_step: int, dataset: str, allow_pickle: bool,
+            quiet: bool) -> None:
     """Bin GERMS frames by joint angle into K positions, one instance per video.
 
     SRC are .mat (v5 or v7.3) or pickle files, or folders of them; the split (train, val, test)
@@ -34,7 +37,7 @@ def command(sources: tuple[str, ...], out: str, bins: int, val_videos: int | Non
     """
     config = GermsConfig(bins=bins, val_videos=val_videos, seed=seed, label_base=label_base,
                          allow_pickle=allow_pickle, degrees_per_unit=degrees_per_unit, wrap=wrap,
-                         max_step=max_step)
+                         max_step=max_step, dataset=dataset)
     summary = prepare_germs(sources, out, config, quiet=quiet)
     if not quiet:
         sizes = ", ".join(f"{split} {n}" for split, n in summary.sizes.items())

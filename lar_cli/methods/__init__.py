@@ -31,5 +31,12 @@ def get_method(name: str) -> Method:
 
 # Importing the modules registers them; the order here is the order of the table's rows.
 from lar_cli.methods import chance  # noqa: E402,F401
+from lar_cli.methods import single_view  # noqa: E402,F401
+from lar_cli.methods import random_average  # noqa: E402,F401
+from lar_cli.methods import random_recurrent  # noqa: E402,F401
+# (the prior methods' imports go here: transinformation, seqdp, transinformation_seqdp)
+from lar_cli.methods import active_rnn  # noqa: E402,F401
+from lar_cli.methods import lookahead_active_rnn  # noqa: E402,F401
+from lar_cli.methods import lookahead_active_rnn_average  # noqa: E402,F401
 
 __all__ = ["Agent", "Method", "Rollout", "get_method", "method_names", "register"]

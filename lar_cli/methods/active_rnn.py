@@ -1,0 +1,13 @@
+"""Active RNN: SENSOR, AGGREGATOR, ACTOR and CLASSIFIERs trained by softmax loss + REINFORCE."""
+
+from lar_cli.methods import register
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.loop import Recipe
+
+
+@register
+class ActiveRNN(NeuralMethod):
+    name = "active-rnn"
+    label = "Active RNN"
+    group = "ours"
+    recipe = Recipe(policy="learned", memory=True, lookahead=False)

@@ -1,0 +1,13 @@
+"""Look-ahead active RNN: the active RNN plus LOOKAHEAD's forecast loss weighted by lambda."""
+
+from lar_cli.methods import register
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.loop import Recipe
+
+
+@register
+class LookaheadActiveRNN(NeuralMethod):
+    name = "lookahead-active-rnn"
+    label = "Look-ahead active RNN"
+    group = "ours"
+    recipe = Recipe(policy="learned", memory=True, lookahead=True)

@@ -1,0 +1,14 @@
+"""Look-ahead active RNN + average: the trained look-ahead model, per-step outputs averaged."""
+
+from lar_cli.methods import register
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.loop import Recipe
+
+
+@register
+class LookaheadActiveRNNAverage(NeuralMethod):
+    name = "lookahead-active-rnn-average"
+    label = "Look-ahead active RNN + average"
+    group = "ours"
+    readout_of = "lookahead-active-rnn"
+    recipe = Recipe(policy="learned", memory=True, lookahead=True, readout="average")

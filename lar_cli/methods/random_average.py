@@ -1,0 +1,19 @@
+"""Random views (average): the single-view net on T views reached by random moves, averaged.
+
+Nothing of its own is trained: it reads the ``single-view`` run, replacing "stay at the first
+view" by uniformly random moves and averaging the class likelihoods over the views so far.
+"""
+
+from lar_cli.methods import register
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.loop import Recipe
+
+
+@register
+class RandomAverage(NeuralMethod):
+    name = "random-average"
+    label = "Random views (average)"
+    group = "random"
+    readout_of = "single-view"
+    recipe = Recipe(policy="random", memory=False, lookahead=False, readout="average")
+    policy_override = "random"

@@ -1,0 +1,13 @@
+"""Random views (recurrent): the full recurrent system with the ACTOR replaced by random moves."""
+
+from lar_cli.methods import register
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.loop import Recipe
+
+
+@register
+class RandomRecurrent(NeuralMethod):
+    name = "random-recurrent"
+    label = "Random views (recurrent)"
+    group = "random"
+    recipe = Recipe(policy="random", memory=True, lookahead=False)

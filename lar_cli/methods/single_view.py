@@ -1,0 +1,17 @@
+"""Single view (neural net): SENSOR + CLASSIFIER on one view, pose-agnostic.
+
+Trained on views from random poses (every view of an episode is a training example); at test
+time it answers from the starting view alone, so its accuracy is the same at every step.
+"""
+
+from lar_cli.methods import register
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.loop import Recipe
+
+
+@register
+class SingleView(NeuralMethod):
+    name = "single-view"
+    label = "Single view (neural net)"
+    group = "passive"
+    recipe = Recipe(policy="random", memory=False, lookahead=False, readout="first")

@@ -1,0 +1,69 @@
+"""Hyper-parameter defaults of the neural methods, per dataset kind, and what they mean.
+
+Values follow the paper and the group's later public code (SGD lr 7e-3, momentum 0.9, weight
+decay 5e-3, batch 32, hidden 256, lambda 1.5, policy gradient-norm clip 10), with the epoch
+budget chosen so that a run on the small built-in benchmark takes seconds. GERMS-like data
+(one degree of freedom, few instances) gets the "more aggressive regularisation" the paper
+says it needed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from lar_cli.data.viewgrid import ViewGridMeta
+
+KINDS = ("sun360", "germs")
+
+# Every neural method: optimisation, early stopping, the sensor.
+BASE: dict[str, Any] = {
+    "hidden": 256,  # width of s_t and a_t
+    "motion_dim": 16,  # width of the sensor's motion pipeline
+    "dropout": 0.0,  # after the sensor's merge layer
+    "view_dropout": 0.0,  # on the input feature vector
+    "lr": 7e-3,
+    "momentum": 0.9,
+    "weight_decay": 5e-3,
+    "batch_size": 32,
+    "max_epochs": 60,
+    "patience": 12,  # stop after this many epochs without a better validation accuracy at T
+    "val_starts": 4,  # random start poses per validation instance (fixed for the whole run)
+    "threads": 1,  # torch intra-op threads (0: torch's default); see benchmarks/README_train.md
+}
+# Methods with a recurrent memory.
+MEMORY: dict[str, Any] = {"cell": "rnn"}
+# Methods with a learned policy (ACTOR + REINFORCE).
+POLICY: dict[str, Any] = {
+    "actor_head": "softmax",
+    "proprio": True,  # append proprioception to ACTOR's (and LOOKAHEAD's) input
+    "policy_clip": 10.0,  # gradient-norm clip on the actor's weights
+    "reward_scale": 1.0,  # multiplies the REINFORCE reward R = R_c(y_T) - R_c(majority class)
+}
+# The look-ahead variant.
+LOOKAHEAD: dict[str, Any] = {"lambda": 1.5}
+
+PER_KIND: dict[str, dict[str, Any]] = {
+    "sun360": {},
+    "germs": {"dropout": 0.5, "view_dropout": 0.2},
+}
+
+
+def dataset_kind(meta: ViewGridMeta) -> str:
+    """"germs" for a one-axis grid (a turntable), "sun360" for a two-axis one.
+
+    A file may say so itself with ``extra["kind"]``; otherwise the grid's shape decides.
+    """
+    kind = meta.extra.get("kind")
+    if kind in KINDS:
+        return str(kind)
+    return "germs" if 1 in meta.grid.shape else "sun360"
+
+
+def neural_defaults(kind: str, memory: bool, policy: bool, lookahead: bool) -> dict[str, Any]:
+    """The defaults of one neural method: only the keys that mean something for it."""
+    config = dict(BASE)
+    for wanted, group in ((memory, MEMORY), (policy, POLICY), (lookahead, LOOKAHEAD)):
+        if wanted:
+            config.update(group)
+    config.update({k: v for k, v in PER_KIND.get(kind, {}).items() if k in config})
+    return config

@@ -1,0 +1,200 @@
+"""``train_run``: from a view-grid file and a method name to a finished run directory.
+
+The driver owns everything that is the same for every method: validating the data, resolving
+the config (defaults <- --config file <- --set overrides), deciding whether a run directory may
+be started, resumed or overwritten, recording provenance, and marking the run finished.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from lar_cli import __version__
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.errors import LarError, file_error
+from lar_cli.methods import get_method
+from lar_cli.methods.base import TrainContext
+from lar_cli.provenance import sha256_file, utc_now
+from lar_cli.runs import RunDir
+from lar_cli.training.defaults import dataset_kind
+
+# Keys of config.json that must agree for --resume to continue a run (not "created").
+_IDENTITY = ("method", "data_sha256", "seed", "T", "hparams")
+
+
+def parse_value(text: str, default: Any) -> Any:
+    """A --set value converted to the type of the key's default (bools accept true/false/1/0)."""
+    if isinstance(default, bool):
+        lowered = text.strip().lower()
+        if lowered in ("true", "1", "yes", "on"):
+            return True
+        if lowered in ("false", "0", "no", "off"):
+            return False
+        raise ValueError(f"expected true or false, got {text!r}")
+    if isinstance(default, (int, float)):
+        number = float(text)
+        if isinstance(default, int):
+            if not number.is_integer():
+                raise ValueError(f"expected an integer, got {text!r}")
+            return int(number)
+        return number
+    return text
+
+
+def resolve_config(
+    defaults: dict[str, Any], config_file: str | Path | None, overrides: Sequence[str]
+) -> dict[str, Any]:
+    """defaults <- JSON config file <- ``key=value`` overrides; unknown keys are an error."""
+    config = dict(defaults)
+    valid = ", ".join(sorted(defaults)) or "none"
+
+    def check(key: str, where: str) -> None:
+        if key not in defaults:
+            raise LarError(f"{where}: unknown config key '{key}' (valid keys: {valid})")
+
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            loaded = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise file_error(path, "no such file")
+        except json.JSONDecodeError as exc:
+            raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})")
+        if not isinstance(loaded, dict):
+            raise file_error(path, "must hold a JSON object of key: value pairs")
+        loaded = loaded.get("hparams", loaded)  # a run's config.json can be reused as is
+        for key, value in loaded.items():
+            check(key, str(path))
+            try:
+                config[key] = parse_value(str(value), defaults[key])
+            except ValueError as exc:
+                raise file_error(path, f"{key}: {exc}") from None
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise LarError(f"--set {item}: expected key=value")
+        key = key.strip()
+        check(key, f"--set {item}")
+        try:
+            config[key] = parse_value(text, defaults[key])
+        except ValueError as exc:
+            raise LarError(f"--set {item}: {exc}") from None
+    return config
+
+
+def check_T(T: int, grid_shape: tuple[int, int]) -> None:
+    """T must be at least 1 and at most the number of grid positions.
+
+    More steps than there are poses cannot show the agent anything new, and on a real grid
+    would only mean revisiting views; we treat it as a mistake in the command line.
+    """
+    positions = grid_shape[0] * grid_shape[1]
+    if not 1 <= T <= positions:
+        raise LarError(
+            f"T={T} is outside 1..{positions} (the {grid_shape[0]}x{grid_shape[1]} grid has"
+            f" {positions} poses)"
+        )
+
+
+def default_out(data_path: Path, method: str, T: int, seed: int) -> Path:
+    """Where a run goes without --out: runs/<data file stem>/<method>-T<T>-seed<seed>."""
+    return Path("runs") / data_path.stem / f"{method}-T{T}-seed{seed}"
+
+
+def _prepare_run_dir(run: RunDir, config: dict[str, Any], resume: bool, overwrite: bool) -> bool:
+    """Decide start / resume / overwrite; return True when the run is already finished."""
+    if overwrite and run.path.exists():
+        if run.config_path.is_file() or not any(run.path.iterdir()):
+            shutil.rmtree(run.path)
+        else:
+            raise file_error(run.path, "exists and is not a lar run directory; not overwriting it")
+    if run.config_path.is_file():
+        old = run.read_config()
+        if resume:
+            changed = [k for k in _IDENTITY if old.get(k) != config.get(k)]
+            if changed:
+                raise file_error(
+                    run.path,
+                    f"cannot resume: {', '.join(changed)} differ from this run's config.json"
+                    " (use --overwrite to start again)",
+                )
+            return run.is_finished()
+        state = "a finished" if run.is_finished() else "an unfinished"
+        raise file_error(
+            run.path, f"holds {state} run; pass --resume to continue it or --overwrite to start again"
+        )
+    if run.path.exists() and any(run.path.iterdir()):
+        raise file_error(run.path, "exists and is not empty; choose another --out")
+    run.write_config(config)
+    return False
+
+
+def _summary(run: RunDir) -> dict[str, Any]:
+    metrics = run.read_metrics()
+    summary: dict[str, Any] = {"finished": utc_now(), "epochs": len(metrics)}
+    if metrics and "val_acc" in metrics[0]:
+        best = max(metrics, key=lambda r: r["val_acc"][-1])
+        summary.update(best_epoch=best["epoch"], best_val_acc=best["val_acc"],
+                       train_seconds=sum(r["seconds"] for r in metrics))
+    return summary
+
+
+def train_run(
+    data_path: str | Path,
+    method: str,
+    out: str | Path | None = None,
+    seed: int = 0,
+    T: int | None = None,
+    config_file: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    resume: bool = False,
+    overwrite: bool = False,
+    device: str = "cpu",
+    quiet: bool = False,
+) -> RunDir:
+    """Train ``method`` on the view grid ``data_path`` into a run directory and return it."""
+    impl = get_method(method)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise LarError(f"--device {device}: no CUDA device is available here (use --device cpu)")
+    if impl.readout_of is not None:
+        raise LarError(
+            f"'{method}' is not trained on its own: train '{impl.readout_of}' and evaluate that run"
+            f" with --method {method}"
+        )
+    data_path = Path(data_path)
+    grid = open_viewgrid(data_path)
+    meta = grid.meta
+    T = meta.default_T if T is None else int(T)
+    check_T(T, meta.grid.shape)
+    for split in ("train", "val"):
+        if grid.sizes[split] < 2:
+            raise file_error(data_path, f"/{split}: {grid.sizes[split]} instances; training needs at least 2")
+    kind = dataset_kind(meta)
+    hparams = resolve_config(impl.default_config(kind), config_file, overrides)
+    config = {
+        "method": method,
+        "data": str(data_path.resolve()),
+        "data_sha256": sha256_file(data_path),
+        "dataset": meta.dataset,
+        "kind": kind,
+        "seed": int(seed),
+        "T": T,
+        "hparams": hparams,
+        "lar_version": __version__,
+        "created": utc_now(),
+    }
+    run = RunDir(out if out is not None else default_out(data_path, method, T, seed))
+    if _prepare_run_dir(run, config, resume, overwrite):
+        return run
+    context = TrainContext(
+        run=run, meta=meta, train=grid.load_split("train"), val=grid.load_split("val"),
+        config=hparams, seed=int(seed), T=T, device=device, quiet=quiet,
+    )
+    impl.train(context)
+    run.mark_finished(_summary(run))
+    return run

@@ -1,0 +1,206 @@
+"""The epoch loop every neural method shares: batches, the hybrid loss, SGD, early stopping.
+
+A run is resumable at epoch granularity: after every epoch the loop appends the epoch's
+metrics, then saves ``last.pt`` with the weights, the optimizer's momentum buffers, the
+early-stopping counters and both random number generators. A resumed run therefore replays
+exactly the epochs an uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from lar_cli.env import ViewGridEnv
+from lar_cli.models import ActiveRecognizer, ModelSpec, answer
+from lar_cli.progress import progress
+from lar_cli.runs import RunDir
+from lar_cli.training.objective import hybrid_loss
+
+if TYPE_CHECKING:  # the methods package imports this module; avoid the cycle at run time
+    from lar_cli.methods.base import TrainContext
+
+EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded memory)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """What distinguishes one neural method from another; fixed by the method, not by --set."""
+
+    policy: str  # "learned" (ACTOR + REINFORCE) or "random" (uniform random moves)
+    memory: bool  # a recurrent AGGREGATOR; False is the pose-agnostic single-view net
+    lookahead: bool  # train a LOOKAHEAD module with the look-ahead loss
+    readout: str = "step"  # how the agent reads per-step outputs (see lar_cli.models.answer)
+
+
+def build_spec(recipe: Recipe, hp: dict[str, Any], env: ViewGridEnv, T: int) -> ModelSpec:
+    """The architecture of ``recipe`` with hyper-parameters ``hp`` on ``env``'s data."""
+    return ModelSpec(
+        feature_dim=env.feature_dim,
+        n_moves=env.n_moves,
+        n_classes=env.n_classes,
+        proprio_dim=env.proprio_dim if hp.get("proprio", False) else 0,
+        n_steps=T if recipe.memory else 1,
+        hidden=int(hp["hidden"]),
+        motion_dim=int(hp["motion_dim"]) if recipe.memory else 0,
+        cell=str(hp["cell"]) if recipe.memory else "none",
+        dropout=float(hp["dropout"]),
+        view_dropout=float(hp["view_dropout"]),
+        policy=recipe.policy,
+        actor_head=str(hp.get("actor_head", "softmax")),
+        lookahead=recipe.lookahead,
+    )
+
+
+def fixed_episodes(
+    env: ViewGridEnv, per_instance: int, seed: int, device: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validation episodes drawn once per run, so epochs are compared on the same episodes."""
+    generator = torch.Generator(device).manual_seed(seed + 7919)
+    instances = torch.arange(env.n_instances, device=device).repeat(per_instance)
+    return instances, env.random_starts(instances, generator)
+
+
+def move_histogram(moves: torch.Tensor, n_moves: int) -> list[int]:
+    """How often each move was taken (a collapsed policy shows as one dominant bin)."""
+    return torch.bincount(moves.reshape(-1), minlength=n_moves).tolist()
+
+
+def episode_accuracy(
+    model: ActiveRecognizer,
+    env: ViewGridEnv,
+    instances: torch.Tensor,
+    starts: torch.Tensor,
+    T: int,
+    readout: str,
+    seed: int,
+) -> tuple[list[float], list[int]]:
+    """Greedy accuracy after every step over the given episodes, and the moves' histogram."""
+    generator = torch.Generator(env.device).manual_seed(seed)
+    correct = torch.zeros(T, device=env.device)
+    hist = torch.zeros(env.n_moves, dtype=torch.long)
+    for lo in range(0, len(instances), EVAL_BATCH):
+        idx, pose = instances[lo : lo + EVAL_BATCH], starts[lo : lo + EVAL_BATCH]
+        log_probs, _, moves = answer(model, env, idx, pose, T, True, generator, readout)
+        correct += (log_probs.argmax(dim=2) == env.labels[idx][:, None]).float().sum(dim=0)
+        hist += torch.bincount(moves.reshape(-1).cpu(), minlength=env.n_moves)
+    return (correct / max(len(instances), 1)).tolist(), hist.tolist()
+
+
+def train_epoch(
+    model: ActiveRecognizer,
+    optimizer: torch.optim.Optimizer,
+    env: ViewGridEnv,
+    hp: dict[str, Any],
+    T: int,
+    majority: int,
+    generator: torch.Generator,
+) -> dict[str, Any]:
+    """One pass over the training instances, each from a fresh random start pose."""
+    model.train()
+    order = torch.randperm(env.n_instances, generator=generator, device=env.device)
+    batch_size = int(hp["batch_size"])
+    sums = {"loss": 0.0, "softmax": 0.0, "reinforce": 0.0, "lookahead": 0.0, "reward": 0.0}
+    correct = torch.zeros(T, device=env.device)
+    entropy = torch.zeros(max(T - 1, 0), device=env.device)
+    moves = torch.zeros(env.n_moves, dtype=torch.long, device=env.device)
+    actor = list(model.actor.parameters()) if model.actor is not None else []
+    n_batches = 0
+    for lo in range(0, env.n_instances, batch_size):
+        instances = order[lo : lo + batch_size]
+        if len(instances) < 2:  # BatchNorm cannot normalise a batch of one
+            continue
+        starts = env.random_starts(instances, generator)
+        traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
+        losses = hybrid_loss(
+            model, traj, env.labels[instances], majority,
+            lam=float(hp.get("lambda", 0.0)), reward_scale=float(hp.get("reward_scale", 1.0)),
+        )
+        optimizer.zero_grad(set_to_none=True)
+        losses.total.backward()
+        if actor:
+            torch.nn.utils.clip_grad_norm_(actor, float(hp["policy_clip"]))
+        optimizer.step()
+        n_batches += 1
+        sums["loss"] += float(losses.total.detach())
+        for key in ("softmax", "reinforce", "lookahead", "reward"):
+            sums[key] += getattr(losses, key)
+        correct += losses.correct.float().mean(dim=0)
+        if traj.entropy is not None:
+            entropy += traj.entropy.mean(dim=0)
+        moves += torch.bincount(traj.moves.reshape(-1), minlength=env.n_moves)
+    n = max(n_batches, 1)
+    record: dict[str, Any] = {key: value / n for key, value in sums.items()}
+    record["train_acc"] = (correct / n).tolist()
+    if actor:
+        record["policy_entropy"] = (entropy / n).tolist()
+    record["move_hist"] = moves.tolist()
+    return record
+
+
+def _checkpoint(model, optimizer, state: dict[str, Any], generator: torch.Generator) -> dict[str, Any]:
+    return {
+        "model": model.state_dict(),
+        "spec": model.spec.to_dict(),
+        "optimizer": optimizer.state_dict(),
+        "state": dict(state),
+        "torch_rng": torch.get_rng_state(),
+        "generator_rng": generator.get_state(),
+    }
+
+
+def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRecognizer:
+    """Rebuild a trained model from a checkpoint of ``run`` (loaded with weights_only)."""
+    checkpoint = run.load_checkpoint(name, device)
+    model = ActiveRecognizer(ModelSpec(**checkpoint["spec"])).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval()
+
+
+def fit(context: "TrainContext", recipe: Recipe) -> None:
+    """Train a neural method into ``context.run``, continuing from its last checkpoint if any."""
+    hp, run, device, T = context.config, context.run, context.device, context.T
+    if int(hp["threads"]) > 0:
+        torch.set_num_threads(int(hp["threads"]))
+    torch.manual_seed(context.seed)
+    generator = torch.Generator(device).manual_seed(context.seed)
+    env = ViewGridEnv(context.train, context.meta, device=device)
+    val_env = ViewGridEnv(context.val, context.meta, device=device)
+    model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
+    optimizer = torch.optim.SGD(
+        model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
+        weight_decay=float(hp["weight_decay"]),
+    )
+    state: dict[str, Any] = {"epoch": 0, "best_val": -1.0, "best_epoch": -1, "bad_epochs": 0}
+    if run.has_checkpoint("last"):
+        checkpoint = run.load_checkpoint("last", device)
+        model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        state = dict(checkpoint["state"])
+        torch.set_rng_state(checkpoint["torch_rng"])
+        generator.set_state(checkpoint["generator_rng"])
+    run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
+    majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())
+    val_instances, val_starts = fixed_episodes(val_env, int(hp["val_starts"]), context.seed, device)
+    epochs = range(int(state["epoch"]), int(hp["max_epochs"]))
+    for epoch in progress(epochs, total=len(epochs), desc="train", quiet=context.quiet):
+        if state["bad_epochs"] >= int(hp["patience"]):
+            break
+        began = time.perf_counter()
+        record = train_epoch(model, optimizer, env, hp, T, majority, generator)
+        record["val_acc"], record["val_move_hist"] = episode_accuracy(
+            model, val_env, val_instances, val_starts, T, recipe.readout, context.seed
+        )
+        record["epoch"] = epoch + 1
+        record["seconds"] = time.perf_counter() - began
+        state["epoch"] = epoch + 1
+        if record["val_acc"][-1] > state["best_val"]:
+            state.update(best_val=record["val_acc"][-1], best_epoch=epoch + 1, bad_epochs=0)
+            run.save_checkpoint("best", {"model": model.state_dict(), "spec": model.spec.to_dict(), "epoch": epoch + 1})
+        else:
+            state["bad_epochs"] += 1
+        run.append_metrics(record)
+        run.save_checkpoint("last", _checkpoint(model, optimizer, state, generator))

@@ -1,0 +1,86 @@
+"""The hybrid objective of the paper: per-step softmax loss + REINFORCE + look-ahead loss.
+
+Three pitfalls of public REINFORCE-attention code are avoided here on purpose: the REINFORCE
+term sums log pi over the steps of an episode (not a mean that shrinks it by T-1); the log
+probability is that of the distribution actually sampled (the actor returns it after masking
+and normalisation); and the baseline is a fixed reward (the majority-class answer's), so no
+gradient can reach it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from lar_cli.models import ActiveRecognizer, Trajectory
+
+
+class _ScaleGrad(torch.autograd.Function):
+    """Identity forward; multiplies the gradient by ``scale`` on the way back."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, scale: float) -> torch.Tensor:  # noqa: D102
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # noqa: D102
+        return grad * ctx.scale, None
+
+
+def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """Let ``x`` pass unchanged but scale the gradient that flows back through it."""
+    return _ScaleGrad.apply(x, scale)
+
+
+@dataclass
+class Losses:
+    """One batch's losses (the total is what is back-propagated) and per-step correctness."""
+
+    total: torch.Tensor
+    softmax: float
+    reinforce: float
+    lookahead: float
+    reward: float  # mean REINFORCE reward of the batch
+    correct: torch.Tensor  # (B, T) bool: arg-max after each step equals the label
+
+
+def hybrid_loss(
+    model: ActiveRecognizer,
+    traj: Trajectory,
+    labels: torch.Tensor,
+    majority: int,
+    lam: float = 0.0,
+    reward_scale: float = 1.0,
+) -> Losses:
+    """SM + RL + lambda * LA for one batch of training episodes.
+
+    - SM: cross-entropy of each step's own classifier, summed over the T steps.
+    - RL (learned policy only): R = R_c(y_T) - R_c(majority) per episode, the loss
+      -sum_t log pi(m_t | a_{t-1}) * R; through a_{t-1} it also trains AGGREGATOR and SENSOR.
+    - LA (look-ahead only): cosine distance between LOOKAHEAD's forecast of a_{t+1} and the
+      actual a_{t+1}, t = 1..T-1, summed. LOOKAHEAD learns from it at full weight, while
+      AGGREGATOR and SENSOR receive it scaled by lambda (the paper's Delta W = ... + lambda
+      Delta W^LA), done with a gradient-scaling op rather than by scaling the loss. The target
+      is not detached (as in the group's later code).
+    """
+    logits = model.classify(traj)  # (B, T, C)
+    steps = logits.shape[1]
+    softmax = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.repeat_interleave(steps), reduction="sum") / len(labels)
+    correct = logits.detach().argmax(dim=2) == labels[:, None]
+    total = softmax
+    reinforce = lookahead = reward_mean = 0.0
+    if traj.move_log_probs is not None:
+        reward = (correct[:, -1].float() - (labels == majority).float()) * reward_scale
+        rl = -(traj.move_log_probs.sum(dim=1) * reward).mean()
+        total = total + rl
+        reinforce, reward_mean = float(rl.detach()), float(reward.mean())
+    if model.lookahead is not None and steps > 1:
+        trunk = scale_grad(traj.aggregates, lam)
+        forecast = model.forecast(traj, trunk)
+        la = (1.0 - F.cosine_similarity(forecast, trunk[:, 1:], dim=-1)).sum(dim=1).mean()
+        total = total + la
+        lookahead = float(la.detach())
+    return Losses(total, float(softmax.detach()), reinforce, lookahead, reward_mean, correct)

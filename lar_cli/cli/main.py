@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from lar_cli import __version__
-from lar_cli.cli import info, prepare
+from lar_cli.cli import info, prepare, train
 from lar_cli.cli.common import LarGroup
 
 
@@ -17,6 +17,7 @@ def cli() -> None:
 
 cli.add_command(info.command)
 cli.add_command(prepare.group)
+cli.add_command(train.command)
 
 
 def main() -> None:

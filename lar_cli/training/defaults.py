@@ -37,7 +37,8 @@ POLICY: dict[str, Any] = {
     "actor_head": "softmax",
     "proprio": True,  # append proprioception to ACTOR's (and LOOKAHEAD's) input
     "policy_clip": 10.0,  # gradient-norm clip on the actor's weights
-    "reward_scale": 1.0,  # multiplies the REINFORCE reward R = R_c(y_T) - R_c(majority class)
+    "reward_scale": 1.0,
+    "baseline": "majority",  # "majority": the paper's R_c(majority class); "batch": leave-one-out mean  # multiplies the REINFORCE reward R = R_c(y_T) - R_c(majority class)
 }
 # The look-ahead variant.
 LOOKAHEAD: dict[str, Any] = {"lambda": 1.5}

@@ -118,6 +118,7 @@ def train_epoch(
         losses = hybrid_loss(
             model, traj, env.labels[instances], majority,
             lam=float(hp.get("lambda", 0.0)), reward_scale=float(hp.get("reward_scale", 1.0)),
+            baseline=str(hp.get("baseline", "majority")),
         )
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()

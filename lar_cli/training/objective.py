@@ -35,6 +35,19 @@ def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
     return _ScaleGrad.apply(x, scale)
 
 
+BASELINES = ("majority", "batch")
+
+
+def reward_baseline(correct: torch.Tensor, labels: torch.Tensor, majority: int, kind: str) -> torch.Tensor:
+    """The per-episode baseline b subtracted from the 0/1 reward (never receives gradients)."""
+    if kind == "majority":
+        return (labels == majority).float()
+    if kind == "batch":
+        hits = correct.float()
+        return (hits.sum() - hits) / max(len(hits) - 1, 1)
+    raise ValueError(f"baseline must be one of {BASELINES}, not {kind!r}")
+
+
 @dataclass
 class Losses:
     """One batch's losses (the total is what is back-propagated) and per-step correctness."""
@@ -54,12 +67,17 @@ def hybrid_loss(
     majority: int,
     lam: float = 0.0,
     reward_scale: float = 1.0,
+    baseline: str = "majority",
 ) -> Losses:
     """SM + RL + lambda * LA for one batch of training episodes.
 
     - SM: cross-entropy of each step's own classifier, summed over the T steps.
-    - RL (learned policy only): R = R_c(y_T) - R_c(majority) per episode, the loss
+    - RL (learned policy only): R = R_c(y_T) - b per episode, the loss
       -sum_t log pi(m_t | a_{t-1}) * R; through a_{t-1} it also trains AGGREGATOR and SENSOR.
+      ``baseline`` "majority" is the paper's b = R_c(majority class); "batch" is the mean
+      reward of the *other* episodes of the batch (leave-one-out, so still unbiased), which
+      keeps R centred once the agent is far better than the majority class (see
+      docs/training.md: with the fixed baseline nearly every sampled move is reinforced).
     - LA (look-ahead only): cosine distance between LOOKAHEAD's forecast of a_{t+1} and the
       actual a_{t+1}, t = 1..T-1, summed. LOOKAHEAD learns from it at full weight, while
       AGGREGATOR and SENSOR receive it scaled by lambda (the paper's Delta W = ... + lambda
@@ -73,7 +91,7 @@ def hybrid_loss(
     total = softmax
     reinforce = lookahead = reward_mean = 0.0
     if traj.move_log_probs is not None:
-        reward = (correct[:, -1].float() - (labels == majority).float()) * reward_scale
+        reward = (correct[:, -1].float() - reward_baseline(correct[:, -1], labels, majority, baseline)) * reward_scale
         rl = -(traj.move_log_probs.sum(dim=1) * reward).mean()
         total = total + rl
         reinforce, reward_mean = float(rl.detach()), float(reward.mean())

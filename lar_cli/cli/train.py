@@ -1,0 +1,41 @@
+"""``lar train DATA.h5 --method NAME``: train one method into a run directory."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from lar_cli.cli.common import quiet_option
+from lar_cli.methods import method_names
+from lar_cli.training import train_run
+
+
+@click.command("train")
+@click.argument("data", type=click.Path(dir_okay=False))
+@click.option("--method", required=True, help=f"One of: {', '.join(method_names())}.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Fixes every random choice.")
+@click.option("--T", "T", type=int, default=None, help="Episode length [default: the file's default_T].")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Run directory [default: runs/<data stem>/<method>-T<T>-seed<seed>].")  # fmt: skip
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="JSON file of hyper-parameters (a run's config.json works too).")  # fmt: skip
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override one hyper-parameter (repeatable); see the run's config.json for keys.")  # fmt: skip
+@click.option("--resume", is_flag=True, help="Continue an interrupted run from its last checkpoint.")
+@click.option("--overwrite", is_flag=True, help="Delete an existing run in --out and start again.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
+@quiet_option
+def command(data: str, method: str, seed: int, T: int | None, out: str | None, config_file: str | None,
+            overrides: tuple[str, ...], resume: bool, overwrite: bool, device: str, quiet: bool) -> None:  # fmt: skip
+    """Train METHOD on the view grid DATA; early stopping on validation accuracy at step T."""
+    run = train_run(data, method, out=out, seed=seed, T=T, config_file=config_file,
+                    overrides=overrides, resume=resume, overwrite=overwrite, device=device,
+                    quiet=quiet)  # fmt: skip
+    if quiet:
+        return
+    click.echo(f"run: {run.path}")
+    best = json.loads(run.finished_path.read_text(encoding="utf-8"))
+    if "best_val_acc" in best:
+        accs = " ".join(f"{a:.3f}" for a in best["best_val_acc"])
+        click.echo(f"best epoch {best['best_epoch']} of {best['epochs']}: val accuracy per step {accs}")

@@ -1,0 +1,166 @@
+"""The network's modules and the batched rollout: shapes, options, masks, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
+from lar_cli.env import ViewGridEnv, block_motions
+from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, answer
+from lar_cli.training.objective import hybrid_loss, scale_grad
+
+
+def toy_env(n: int = 6, valid: np.ndarray | None = None, F: int = 5) -> ViewGridEnv:
+    meta = ViewGridMeta(
+        dataset="toy", grid=GridSpec((0, 30, 60), (0, 90, 180, 270), False, True),
+        classes=["a", "b", "c"], feature_dim=F, motions=block_motions(1, 1), default_T=3,
+    )  # fmt: skip
+    feats = np.random.default_rng(0).normal(size=(n, 3, 4, F)).astype(np.float16)
+    labs = np.arange(n) % 3
+    return ViewGridEnv(SplitData(feats, labs, [str(i) for i in range(n)], valid=valid), meta)
+
+
+def toy_model(env: ViewGridEnv, **kw) -> ActiveRecognizer:
+    torch.manual_seed(0)
+    spec = dict(feature_dim=env.feature_dim, n_moves=env.n_moves, n_classes=env.n_classes,
+                proprio_dim=env.proprio_dim, n_steps=3, hidden=8, motion_dim=4)  # fmt: skip
+    spec.update(kw)
+    return ActiveRecognizer(ModelSpec(**spec))
+
+
+def test_rnn_cell_is_the_papers_recurrence():
+    agg = Aggregator(4, "rnn")
+    s, prev = torch.randn(3, 4), torch.randn(3, 4)
+    a, _ = agg(s, (prev,))
+    torch.testing.assert_close(a, torch.relu(s + agg.recur(prev)))
+    lstm = Aggregator(4, "lstm")
+    h, state = lstm(s, lstm.initial(3, torch.device("cpu")))
+    assert h.shape == (3, 4) and len(state) == 2
+    none = Aggregator(4, "none")
+    assert torch.equal(none(s, none.initial(3, torch.device("cpu")))[0], s)
+    with pytest.raises(ValueError):
+        Aggregator(4, "gru")
+
+
+@pytest.mark.parametrize("head", ["softmax", "clamp"])
+def test_actor_is_a_distribution_over_allowed_moves(head):
+    actor = Actor(6, 1, 5, head)
+    mask = torch.tensor([[True, False, True, True, False]] * 4)
+    logp = actor(torch.randn(4, 6), torch.zeros(4, 1), mask)
+    probs = logp.exp()
+    torch.testing.assert_close(probs.sum(dim=1), torch.ones(4))
+    assert (probs[~mask] == 0).all() and (probs[mask] > 0).all()
+
+
+def test_classifier_bank_has_separate_heads_and_reuses_the_last_beyond_T():
+    bank = ClassifierBank(4, 3, 2)
+    assert bank.heads[0][1].weight.data_ptr() != bank.heads[1][1].weight.data_ptr()
+    bank.eval()
+    a = torch.randn(5, 1, 4).expand(5, 3, 4).contiguous()  # same aggregate at every step
+    out = bank(a)
+    assert out.shape == (5, 3, 3)
+    assert not torch.allclose(out[:, 0], out[:, 1])  # different weights per step
+    torch.testing.assert_close(out[:, 2], out[:, 1])  # step 3 reuses the last classifier
+
+
+def test_rollout_is_batched_deterministic_and_follows_its_moves():
+    env = toy_env()
+    model = toy_model(env)
+    inst = torch.arange(6)
+    starts = env.random_starts(inst, torch.Generator().manual_seed(1))
+    one = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(5))
+    two = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(5))
+    assert torch.equal(one.moves, two.moves) and torch.equal(one.poses, two.poses)
+    assert torch.equal(one.poses[:, 0], starts)
+    for t in range(2):
+        assert torch.equal(one.poses[:, t + 1], env.move(one.poses[:, t], one.moves[:, t]))
+    assert one.aggregates.shape == (6, 3, 8) and one.move_log_probs.shape == (6, 2)
+    # greedy moves are the arg-max of the policy at the previous aggregate
+    model.eval()
+    greedy = model.rollout(env, inst, starts, 2, True, torch.Generator())
+    logp = model.actor(greedy.aggregates[:, 0], greedy.proprio[:, 0], None)
+    assert torch.equal(greedy.moves[:, 0], logp.argmax(dim=1))
+
+
+def test_masked_views_are_never_visited_by_the_learned_policy():
+    valid = np.zeros((6, 3, 4), dtype=bool)
+    valid[:, 1, :2] = True
+    env = toy_env(valid=valid)
+    model = toy_model(env)
+    inst = torch.arange(6).repeat(20)
+    starts = env.random_starts(inst, torch.Generator().manual_seed(0))
+    traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
+    assert set(map(tuple, traj.poses.reshape(-1, 2).tolist())) <= {(1, 0), (1, 1)}
+
+
+def test_proprioception_can_be_switched_off():
+    env = toy_env()
+    with_p, without = toy_model(env), toy_model(env, proprio_dim=0)
+    assert with_p.actor.linear.in_features == 8 + 1 and without.actor.linear.in_features == 8
+
+
+def test_readouts_first_and_average():
+    env = toy_env()
+    model = toy_model(env, policy="random", n_steps=1, cell="none", motion_dim=0)
+    inst, starts = torch.arange(6), torch.zeros(6, 2, dtype=torch.long)
+    step, poses, _ = answer(model, env, inst, starts, 3, True, torch.Generator().manual_seed(2), "step")
+    avg, poses_avg, _ = answer(model, env, inst, starts, 3, True, torch.Generator().manual_seed(2), "average")
+    assert torch.equal(poses, poses_avg)
+    mean_probs = step.exp().cumsum(dim=1) / torch.arange(1, 4)[None, :, None]
+    torch.testing.assert_close(avg.exp(), mean_probs)
+    first, fposes, _ = answer(model, env, inst, starts, 3, True, torch.Generator(), "first")
+    torch.testing.assert_close(first, step[:, :1].expand(-1, 3, -1))
+    assert (fposes == starts[:, None]).all()
+
+
+def test_scale_grad_scales_only_the_gradient():
+    x = torch.ones(3, requires_grad=True)
+    y = scale_grad(x, 0.25)
+    assert torch.equal(y, x)
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, torch.full((3,), 0.25))
+
+
+def _grads(model, lam, env, part):
+    torch.manual_seed(0)
+    inst = torch.arange(6)
+    starts = torch.zeros(6, 2, dtype=torch.long)
+    traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
+    losses = hybrid_loss(model, traj, env.labels, majority=0, lam=lam)
+    model.zero_grad()
+    losses.total.backward()
+    return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None and n.startswith(part)}
+
+
+def test_lookahead_loss_weights_the_trunk_by_lambda_but_not_lookahead():
+    env = toy_env()
+    model = toy_model(env, lookahead=True, policy="random")  # no REINFORCE term in the way
+    base = {k: v for k, v in _grads(model, 0.0, env, "").items()}
+    one, two = _grads(model, 1.0, env, ""), _grads(model, 2.0, env, "")
+    for name in one:
+        if name.startswith("lookahead"):
+            torch.testing.assert_close(one[name], two[name])  # LOOKAHEAD learns at full weight
+        elif name.startswith("sensor.merge.0"):
+            # trunk gradient = SM part + lambda * LA part
+            torch.testing.assert_close(two[name] - base[name], 2 * (one[name] - base[name]))
+            assert not torch.allclose(one[name], base[name])
+
+
+def test_reinforce_sums_over_steps_and_reaches_actor_and_sensor():
+    env = toy_env()
+    model = toy_model(env)
+    inst, starts = torch.arange(6), torch.zeros(6, 2, dtype=torch.long)
+    traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
+    losses = hybrid_loss(model, traj, env.labels, majority=0)
+    correct_T = losses.correct[:, -1].float()
+    reward = correct_T - (env.labels == 0).float()
+    expected = -(traj.move_log_probs.sum(dim=1) * reward).mean()
+    assert losses.reinforce == pytest.approx(float(expected.detach()), rel=1e-5)
+    # the REINFORCE term alone trains the actor and, through a_{t-1}, the sensor
+    model.zero_grad()
+    expected.backward()
+    assert model.actor.linear.weight.grad.abs().sum() > 0
+    assert model.sensor.merge[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.classifier.parameters())

@@ -1,0 +1,129 @@
+"""The training driver and loop: config resolution, errors, determinism, early stopping."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from lar_cli.errors import LarError
+from lar_cli.methods import get_method
+from lar_cli.runs import RunDir
+from lar_cli.training import train_run
+from lar_cli.training.defaults import dataset_kind, neural_defaults
+from lar_cli.training.driver import check_T, resolve_config
+from tests._train_data import FAST, tiny_benchmark
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_benchmark(tmp_path_factory.mktemp("data"))
+
+
+def numbers(run: RunDir) -> list[dict]:
+    """The metrics without wall-clock seconds (the only field allowed to differ)."""
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in run.read_metrics()]
+
+
+def weights(run: RunDir, name: str = "last") -> dict[str, torch.Tensor]:
+    return run.load_checkpoint(name)["model"]
+
+
+def test_config_resolution_order_types_and_unknown_keys(tmp_path):
+    defaults = {"lr": 0.1, "batch_size": 32, "proprio": True, "cell": "rnn"}
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"lr": 0.5, "batch_size": 8}))
+    got = resolve_config(defaults, path, ["batch_size=4", "proprio=false", "cell=lstm"])
+    assert got == {"lr": 0.5, "batch_size": 4, "proprio": False, "cell": "lstm"}
+    with pytest.raises(LarError, match="unknown config key 'lrr'.*valid keys: batch_size, cell, lr"):
+        resolve_config(defaults, None, ["lrr=1"])
+    with pytest.raises(LarError, match="expected an integer"):
+        resolve_config(defaults, None, ["batch_size=2.5"])
+    path.write_text(json.dumps({"nope": 1}))
+    with pytest.raises(LarError, match="c.json: unknown config key 'nope'"):
+        resolve_config(defaults, path, [])
+
+
+def test_methods_only_expose_the_keys_they_use():
+    single = get_method("single-view").default_config("sun360")
+    active = get_method("active-rnn").default_config("sun360")
+    look = get_method("lookahead-active-rnn").default_config("sun360")
+    assert "cell" not in single and "baseline" not in single
+    assert "lambda" not in active and active["baseline"] == "majority"
+    assert look["lambda"] == 1.5 and set(active) < set(look)
+    assert neural_defaults("germs", True, True, False)["dropout"] > active["dropout"]
+
+
+def test_T_beyond_the_grid_is_refused():
+    check_T(24, (4, 6))
+    with pytest.raises(LarError, match="T=25 is outside 1..24"):
+        check_T(25, (4, 6))
+    with pytest.raises(LarError, match="T=0"):
+        check_T(0, (4, 6))
+
+
+def test_dataset_kind_from_the_grid(data):
+    from lar_cli.data.viewgrid import open_viewgrid
+
+    assert dataset_kind(open_viewgrid(data).meta) == "sun360"
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers(data, tmp_path):
+    a = train_run(data, "active-rnn", tmp_path / "a", seed=3, T=3, overrides=FAST, quiet=True)
+    b = train_run(data, "active-rnn", tmp_path / "b", seed=3, T=3, overrides=FAST, quiet=True)
+    c = train_run(data, "active-rnn", tmp_path / "c", seed=4, T=3, overrides=FAST, quiet=True)
+    assert numbers(a) == numbers(b) and len(numbers(a)) == 4
+    assert all(torch.equal(weights(a)[k], weights(b)[k]) for k in weights(a))
+    assert numbers(a) != numbers(c)
+
+
+def test_metrics_show_losses_accuracies_and_the_policy(data, tmp_path):
+    run = train_run(data, "lookahead-active-rnn", tmp_path / "r", T=3, overrides=FAST, quiet=True)
+    record = run.read_metrics()[-1]
+    assert len(record["train_acc"]) == 3 and len(record["val_acc"]) == 3
+    assert len(record["policy_entropy"]) == 2 and all(0 < h <= 3.56 for h in record["policy_entropy"])
+    n_moves = 35
+    assert len(record["move_hist"]) == n_moves and sum(record["move_hist"]) == 42 * 2  # 42 train instances
+    assert record["lookahead"] > 0 and record["softmax"] > 0
+    config = json.loads(run.config_path.read_text())
+    assert config["hparams"]["lambda"] == 1.5 and config["kind"] == "sun360"
+    summary = json.loads(run.finished_path.read_text())
+    assert summary["epochs"] == 4 and summary["best_val_acc"] == max(
+        (r["val_acc"] for r in run.read_metrics()), key=lambda v: v[-1]
+    )
+
+
+def test_early_stopping_stops_when_validation_stalls(data, tmp_path):
+    # lr 0: the weights never change, so validation never improves after the first epoch
+    run = train_run(data, "random-recurrent", tmp_path / "r", T=2, quiet=True,
+                    overrides=[*FAST, "max_epochs=20", "patience=2", "lr=0"])  # fmt: skip
+    assert len(run.read_metrics()) == 3
+    assert run.load_checkpoint("best")["epoch"] == 1
+
+
+def test_the_optimizer_keeps_momentum_across_epochs(data, tmp_path):
+    run = train_run(data, "single-view", tmp_path / "r", T=2, quiet=True, overrides=FAST)
+    state = run.load_checkpoint("last")["optimizer"]["state"]
+    assert state and all("momentum_buffer" in s for s in state.values())
+
+
+def test_readout_methods_are_not_trained(data, tmp_path):
+    with pytest.raises(LarError, match="train 'single-view'"):
+        train_run(data, "random-average", tmp_path / "r")
+
+
+def test_random_average_reads_the_single_view_run(data, tmp_path):
+    from lar_cli.data.viewgrid import open_viewgrid
+    from lar_cli.env import ViewGridEnv
+
+    run = train_run(data, "single-view", tmp_path / "r", T=3, quiet=True, overrides=FAST)
+    grid = open_viewgrid(data)
+    env = ViewGridEnv(grid.load_split("test"), grid.meta)
+    inst = torch.arange(env.n_instances)
+    starts = env.random_starts(inst, torch.Generator().manual_seed(0))
+    single = get_method("single-view").load_agent(run).rollout(env, inst, starts, 3)
+    average = get_method("random-average").load_agent(run).rollout(env, inst, starts, 3)
+    assert (single.poses == starts[:, None]).all()  # the single view never moves
+    assert not (average.poses[:, 1:] == starts[:, None]).all()  # the average looks around
+    torch.testing.assert_close(single.log_probs[:, 0], average.log_probs[:, 0])

@@ -164,3 +164,51 @@ def test_reinforce_sums_over_steps_and_reaches_actor_and_sensor():
     assert model.actor.linear.weight.grad.abs().sum() > 0
     assert model.sensor.merge[0].weight.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.classifier.parameters())
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_detached_lookahead_target_gets_no_lookahead_gradient(detach):
+    env = toy_env()
+    model = toy_model(env, lookahead=True, policy="random")
+    inst, starts = torch.arange(6), torch.zeros(6, 2, dtype=torch.long)
+
+    def grad_at_last_aggregate(lam: float) -> torch.Tensor:
+        traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
+        traj.aggregates.retain_grad()
+        hybrid_loss(model, traj, env.labels, 0, lam=lam, detach_target=detach).total.backward()
+        return traj.aggregates.grad[:, -1].clone()
+
+    # a_T is only ever a forecast target, so the look-ahead part of its gradient shows detaching
+    la_part = grad_at_last_aggregate(1.0) - grad_at_last_aggregate(0.0)
+    assert (la_part.abs().max() == 0) == detach
+
+
+def test_batch_baseline_is_the_mean_of_the_other_episodes():
+    from lar_cli.training.objective import reward_baseline
+
+    correct = torch.tensor([True, False, True, True])
+    labels = torch.tensor([0, 1, 0, 2])
+    torch.testing.assert_close(reward_baseline(correct, labels, 0, "batch"), torch.tensor([2, 3, 2, 2]) / 3)
+    torch.testing.assert_close(reward_baseline(correct, labels, 0, "majority"), torch.tensor([1.0, 0, 1, 0]))
+    with pytest.raises(ValueError):
+        reward_baseline(correct, labels, 0, "learned")
+
+
+def test_actor_norm_makes_the_policy_independent_of_the_aggregate_scale():
+    actor = Actor(6, 0, 5, "softmax", normalize=True)
+    a = torch.relu(torch.randn(4, 6)) + 0.1
+    empty = torch.zeros(4, 0)
+    torch.testing.assert_close(actor(a, empty, None), actor(10 * a, empty, None), atol=1e-4, rtol=1e-4)
+    plain = Actor(6, 0, 5, "softmax")
+    assert not torch.allclose(plain(a, empty, None), plain(10 * a, empty, None))
+
+
+def test_gumbel_sampling_follows_the_distribution_and_the_generator():
+    from lar_cli.models.recognizer import sample
+
+    probs = torch.tensor([0.5, 0.3, 0.2, 0.0])
+    logp = probs.log().expand(20000, 4)
+    draws = sample(logp, torch.Generator().manual_seed(0))
+    freq = torch.bincount(draws, minlength=4).float() / len(draws)
+    torch.testing.assert_close(freq, probs, atol=0.015, rtol=0)
+    assert torch.equal(draws, sample(logp, torch.Generator().manual_seed(0)))

@@ -50,7 +50,7 @@ def test_methods_only_expose_the_keys_they_use():
     active = get_method("active-rnn").default_config("sun360")
     look = get_method("lookahead-active-rnn").default_config("sun360")
     assert "cell" not in single and "baseline" not in single
-    assert "lambda" not in active and active["baseline"] == "majority"
+    assert "lambda" not in active and active["baseline"] == "batch"
     assert look["lambda"] == 1.5 and set(active) < set(look)
     assert neural_defaults("germs", True, True, False)["dropout"] > active["dropout"]
 

@@ -79,19 +79,26 @@ class Actor(nn.Module):
     the allowed moves, so REINFORCE differentiates exactly what was sampled. ``softmax`` is the
     usual head; ``clamp`` is the paper figure's clamp-to-[0,1] then L1-normalise (a small floor
     keeps every allowed move possible so its log-probability stays finite).
+
+    ``normalize`` puts a LayerNorm on a_{t-1} first. The ReLU recurrence lets |a_t| grow from
+    step to step (look-ahead training makes it grow fastest), and a linear policy on a growing
+    input gets sharper at every step until it is deterministic: the collapse seen on the
+    built-in benchmark (docs/training.md). Normalising makes the policy's sharpness a learned
+    quantity instead of a side effect of the aggregate's scale.
     """
 
     FLOOR = 1e-4
 
-    def __init__(self, hidden: int, proprio_dim: int, n_moves: int, head: str):
+    def __init__(self, hidden: int, proprio_dim: int, n_moves: int, head: str, normalize: bool = False):
         super().__init__()
         if head not in ACTOR_HEADS:
             raise ValueError(f"actor head must be one of {ACTOR_HEADS}, not {head!r}")
         self.head = head
+        self.norm = nn.LayerNorm(hidden) if normalize else nn.Identity()
         self.linear = nn.Linear(hidden + proprio_dim, n_moves)
 
     def forward(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        scores = self.linear(torch.cat([a, proprio], dim=1))
+        scores = self.linear(torch.cat([self.norm(a), proprio], dim=1))
         if self.head == "softmax":
             if mask is not None:
                 scores = scores.masked_fill(~mask, float("-inf"))

@@ -20,6 +20,17 @@ POLICIES = ("learned", "random")
 READOUTS = ("step", "average", "first")
 
 
+def sample(log_probs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """One draw per row from categorical log-probabilities, by the Gumbel-max trick.
+
+    Exact sampling like ``torch.multinomial``, but a handful of elementwise ops: several times
+    cheaper for the small (batch x moves) matrices of a training step.
+    """
+    uniform = torch.rand(log_probs.shape, generator=generator, device=log_probs.device)
+    gumbel = -torch.log(-torch.log(uniform.clamp_min(1e-20)))
+    return (log_probs + gumbel).argmax(dim=1)
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """The architecture; stored in every checkpoint so a run can be rebuilt without its data."""
@@ -36,6 +47,7 @@ class ModelSpec:
     view_dropout: float = 0.0
     policy: str = "learned"
     actor_head: str = "softmax"
+    actor_norm: bool = False  # LayerNorm on the actor's input (see parts.Actor)
     lookahead: bool = False
 
     def to_dict(self) -> dict[str, Any]:
@@ -65,7 +77,7 @@ class ActiveRecognizer(nn.Module):
         self.aggregator = Aggregator(spec.hidden, spec.cell)
         self.classifier = ClassifierBank(spec.hidden, spec.n_classes, spec.n_steps)
         self.actor = (
-            Actor(spec.hidden, spec.proprio_dim, spec.n_moves, spec.actor_head)
+            Actor(spec.hidden, spec.proprio_dim, spec.n_moves, spec.actor_head, spec.actor_norm)
             if spec.policy == "learned"
             else None
         )
@@ -97,11 +109,7 @@ class ActiveRecognizer(nn.Module):
                 if policy == "learned":
                     mask = env.move_mask(instances, pose) if masked else None
                     logp = self.actor(a, proprios[-1], mask)
-                    move = (
-                        logp.argmax(dim=1)
-                        if greedy
-                        else torch.multinomial(logp.exp(), 1, generator=generator).squeeze(1)
-                    )
+                    move = logp.argmax(dim=1) if greedy else sample(logp, generator)
                     log_probs.append(logp.gather(1, move[:, None]).squeeze(1))
                     entropies.append(torch.special.entr(logp.detach().exp()).sum(dim=1))
                 else:

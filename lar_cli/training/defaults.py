@@ -35,13 +35,17 @@ MEMORY: dict[str, Any] = {"cell": "rnn"}
 # Methods with a learned policy (ACTOR + REINFORCE).
 POLICY: dict[str, Any] = {
     "actor_head": "softmax",
+    "actor_norm": True,  # LayerNorm on the actor's input; False is the paper's plain linear actor
     "proprio": True,  # append proprioception to ACTOR's (and LOOKAHEAD's) input
     "policy_clip": 10.0,  # gradient-norm clip on the actor's weights
-    "reward_scale": 1.0,
-    "baseline": "majority",  # "majority": the paper's R_c(majority class); "batch": leave-one-out mean  # multiplies the REINFORCE reward R = R_c(y_T) - R_c(majority class)
+    "reward_scale": 1.0,  # multiplies the REINFORCE reward R = R_c(y_T) - baseline
+    "baseline": "batch",  # leave-one-out batch mean (see objective.py); "majority": the paper's
 }
 # The look-ahead variant.
-LOOKAHEAD: dict[str, Any] = {"lambda": 1.5}
+LOOKAHEAD: dict[str, Any] = {
+    "lambda": 1.5,
+    "detach_target": True,  # stop-gradient on the forecast's target a_{t+1} (see objective.py)
+}
 
 PER_KIND: dict[str, dict[str, Any]] = {
     "sun360": {},

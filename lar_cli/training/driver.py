@@ -120,7 +120,7 @@ def _prepare_run_dir(run: RunDir, config: dict[str, Any], resume: bool, overwrit
             if changed:
                 raise file_error(
                     run.path,
-                    f"cannot resume: {', '.join(changed)} differ from this run's config.json"
+                    f"cannot resume: {', '.join(changed)} changed since this run began"
                     " (use --overwrite to start again)",
                 )
             return run.is_finished()

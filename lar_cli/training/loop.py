@@ -51,6 +51,7 @@ def build_spec(recipe: Recipe, hp: dict[str, Any], env: ViewGridEnv, T: int) -> 
         view_dropout=float(hp["view_dropout"]),
         policy=recipe.policy,
         actor_head=str(hp.get("actor_head", "softmax")),
+        actor_norm=bool(hp.get("actor_norm", False)),
         lookahead=recipe.lookahead,
     )
 
@@ -119,6 +120,7 @@ def train_epoch(
             model, traj, env.labels[instances], majority,
             lam=float(hp.get("lambda", 0.0)), reward_scale=float(hp.get("reward_scale", 1.0)),
             baseline=str(hp.get("baseline", "majority")),
+            detach_target=bool(hp.get("detach_target", True)),
         )
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
@@ -173,7 +175,7 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
     model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
     optimizer = torch.optim.SGD(
         model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
-        weight_decay=float(hp["weight_decay"]),
+        weight_decay=float(hp["weight_decay"]), foreach=True,
     )
     state: dict[str, Any] = {"epoch": 0, "best_val": -1.0, "best_epoch": -1, "bad_epochs": 0}
     if run.has_checkpoint("last"):

@@ -68,6 +68,7 @@ def hybrid_loss(
     lam: float = 0.0,
     reward_scale: float = 1.0,
     baseline: str = "majority",
+    detach_target: bool = True,
 ) -> Losses:
     """SM + RL + lambda * LA for one batch of training episodes.
 
@@ -81,8 +82,11 @@ def hybrid_loss(
     - LA (look-ahead only): cosine distance between LOOKAHEAD's forecast of a_{t+1} and the
       actual a_{t+1}, t = 1..T-1, summed. LOOKAHEAD learns from it at full weight, while
       AGGREGATOR and SENSOR receive it scaled by lambda (the paper's Delta W = ... + lambda
-      Delta W^LA), done with a gradient-scaling op rather than by scaling the loss. The target
-      is not detached (as in the group's later code).
+      Delta W^LA), done with a gradient-scaling op rather than by scaling the loss.
+      ``detach_target`` stops the gradient at the target a_{t+1}. The group's later code did
+      not, but then the cheapest way to lower the loss is to make every aggregate point the
+      same way (a self-prediction collapse, as in BYOL without its stop-gradient): on the
+      built-in benchmark the aggregates stopped carrying new views and accuracy at T fell.
     """
     logits = model.classify(traj)  # (B, T, C)
     steps = logits.shape[1]
@@ -98,7 +102,8 @@ def hybrid_loss(
     if model.lookahead is not None and steps > 1:
         trunk = scale_grad(traj.aggregates, lam)
         forecast = model.forecast(traj, trunk)
-        la = (1.0 - F.cosine_similarity(forecast, trunk[:, 1:], dim=-1)).sum(dim=1).mean()
+        target = traj.aggregates[:, 1:].detach() if detach_target else trunk[:, 1:]
+        la = (1.0 - F.cosine_similarity(forecast, target, dim=-1)).sum(dim=1).mean()
         total = total + la
         lookahead = float(la.detach())
     return Losses(total, float(softmax.detach()), reinforce, lookahead, reward_mean, correct)

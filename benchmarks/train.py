@@ -1,0 +1,99 @@
+"""Training speed and memory of the look-ahead active RNN on a SUN360-scale view grid.
+
+Prints one table: seconds per epoch, episodes per second and the fraction of the machine's
+dense matmul rate that a training step reaches, for each (threads, batch size), plus the peak
+resident memory against the float16 feature bytes that training holds (train + val splits).
+The matmul rate is measured in the same run, right before each configuration, so the ratio
+stays meaningful on a shared machine.
+
+    PYTHONPATH=. python benchmarks/train.py --data /tmp/sun360-scale.h5   # writes it if missing
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from lar_cli.data.synthetic import write_synthetic_viewgrid
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.env import ViewGridEnv
+from lar_cli.models import ActiveRecognizer
+from lar_cli.training.defaults import neural_defaults
+from lar_cli.training.loop import Recipe, build_spec, train_epoch
+
+RECIPE = Recipe(policy="learned", memory=True, lookahead=True)  # the look-ahead active RNN
+
+
+def matmul_rate(size: int = 1024, seconds: float = 0.5) -> float:
+    """Dense float32 matmul rate in FLOP/s at the current thread count."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    n, began = 0, time.perf_counter()
+    while time.perf_counter() - began < seconds:
+        a @ b
+        n += 1
+    return 2 * size**3 * n / (time.perf_counter() - began)
+
+
+def step_flops(model, env, hp, batch: int, majority: int) -> int:
+    """FLOPs of one training step (rollout, losses, backward), counted by torch."""
+    from lar_cli.training.objective import hybrid_loss
+
+    gen = torch.Generator().manual_seed(0)
+    inst = torch.arange(batch) % env.n_instances
+    with FlopCounterMode(display=False) as counter:
+        traj = model.rollout(env, inst, env.random_starts(inst, gen), 5, False, gen)
+        hybrid_loss(model, traj, env.labels[inst], majority, lam=1.5).total.backward()
+    model.zero_grad(set_to_none=True)
+    return counter.get_total_flops()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("/tmp/lar-sun360-scale.h5"))
+    parser.add_argument("--batches", default="32,256")
+    parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--epochs", type=int, default=1, help="epochs timed per configuration")
+    args = parser.parse_args()
+    if not args.data.is_file():
+        print(f"writing {args.data} (8992 x 12 x 12 x 1024 float16) ...", flush=True)
+        write_synthetic_viewgrid(args.data, instances=8992, classes=26, grid=(12, 12), dim=1024)
+    grid = open_viewgrid(args.data)
+    train, val = grid.load_split("train"), grid.load_split("val")
+    feature_bytes = train.feats.nbytes + val.feats.nbytes
+    env = ViewGridEnv(train, grid.meta)
+    majority = int(torch.bincount(env.labels).argmax())
+    print(f"data: {args.data} train {len(train)} val {len(val)}; T=5; features held {feature_bytes / 2**30:.2f} GiB")
+    print("| threads | batch | s/epoch | episodes/s | step GFLOP | achieved GFLOP/s | matmul GFLOP/s | fraction |")
+    print("|---|---|---|---|---|---|---|---|")
+    for threads in (int(x) for x in args.threads.split(",")):
+        torch.set_num_threads(threads)
+        for batch in (int(x) for x in args.batches.split(",")):
+            torch.manual_seed(0)
+            hp = dict(neural_defaults("sun360", True, True, True), batch_size=batch)
+            model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
+            opt = torch.optim.SGD(model.parameters(), lr=hp["lr"], momentum=0.9, weight_decay=5e-3)
+            flops = step_flops(model, env, hp, batch, majority)
+            rate = matmul_rate()
+            gen = torch.Generator().manual_seed(0)
+            began = time.perf_counter()
+            for _ in range(args.epochs):
+                train_epoch(model, opt, env, hp, 5, majority, gen)
+            per_epoch = (time.perf_counter() - began) / args.epochs
+            achieved = flops * math.ceil(env.n_instances / batch) / per_epoch
+            print(f"| {threads} | {batch} | {per_epoch:.2f} | {env.n_instances / per_epoch:.0f} |"
+                  f" {flops / 1e9:.3f} | {achieved / 1e9:.1f} | {rate / 1e9:.1f} | {achieved / rate:.2f} |",
+                  flush=True)  # fmt: skip
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(f"peak resident memory {peak / 2**30:.2f} GiB = {peak / feature_bytes:.2f} x the float16 features held"
+          f" (target <= 1.3)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""``lar train`` end to end: run directory contents, refusals, errors, kill and resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import pytest
+import torch
+
+from lar_cli.provenance import sha256_file
+from lar_cli.runs import RunDir
+from tests._train_data import FAST, tiny_benchmark
+from tests.conftest import lar_subprocess, run_cli
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_benchmark(tmp_path_factory.mktemp("data"))
+
+
+def _sets(*pairs: str) -> list[str]:
+    return [arg for pair in pairs for arg in ("--set", pair)]
+
+
+def test_train_writes_a_complete_run_directory(data, tmp_path):
+    out = tmp_path / "run"
+    result = run_cli("train", data, "--method", "random-recurrent", "--T", "3", "--out", out, *_sets(*FAST))
+    assert "best epoch" in result.output
+    run = RunDir(out)
+    config = json.loads(run.config_path.read_text())
+    assert config["method"] == "random-recurrent" and config["T"] == 3 and config["seed"] == 0
+    assert config["data_sha256"] == sha256_file(data) and config["dataset"] == "synthetic-sun360"
+    assert config["hparams"]["max_epochs"] == 4 and config["lar_version"]
+    assert len(run.read_metrics()) == 4 and run.has_checkpoint("best") and run.has_checkpoint("last")
+    assert run.is_finished()
+    # a finished run is not overwritten by accident ...
+    again = run_cli("train", data, "--method", "random-recurrent", "--T", "3", "--out", out, expect=2)
+    assert "holds a finished run" in again.output and "Traceback" not in again.output
+    # ... but is on request
+    run_cli("train", data, "--method", "random-recurrent", "--T", "2", "--out", out, "--overwrite",
+            *_sets(*FAST, "max_epochs=1"))  # fmt: skip
+    assert json.loads(run.config_path.read_text())["T"] == 2 and len(run.read_metrics()) == 1
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--method", "nope"], "unknown method 'nope' (choose from: chance, single-view"),
+        (["--method", "active-rnn", "--set", "lambda=1"], "unknown config key 'lambda'"),
+        (["--method", "active-rnn", "--set", "lr"], "expected key=value"),
+        (["--method", "active-rnn", "--T", "25"], "T=25 is outside 1..24"),
+        (["--method", "lookahead-active-rnn-average"], "train 'lookahead-active-rnn'"),
+    ],
+)
+def test_bad_options_give_one_line_errors(data, tmp_path, args, message):
+    result = run_cli("train", data, *args, "--out", tmp_path / "r", expect=2)
+    assert message in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_a_bad_data_file_is_named(tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    result = run_cli("train", bad, "--method", "single-view", "--out", tmp_path / "r", expect=2)
+    assert "bad.h5: not a readable HDF5 file" in result.output
+
+
+def _logged(run: RunDir) -> int:
+    """Complete metric lines so far (a line may be half-written while we look)."""
+    if not run.metrics_path.is_file():
+        return 0
+    return run.metrics_path.read_text(encoding="utf-8").count("\n")
+
+
+def _numbers(run: RunDir) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in run.read_metrics()]
+
+
+def test_resume_after_sigkill_matches_an_uninterrupted_run(data, tmp_path):
+    args = ["--method", "lookahead-active-rnn", "--T", "3", "--seed", "5", "--quiet",
+            *_sets(*FAST, "max_epochs=40", "patience=100", "val_starts=8")]  # fmt: skip
+    killed = RunDir(tmp_path / "killed")
+    proc = lar_subprocess("train", data, "--out", killed.path, *args)
+    deadline = time.monotonic() + 60
+    while _logged(killed) < 3 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
+    before = killed.read_metrics()
+    assert 3 <= len(before) < 40 and not killed.is_finished()
+    run_cli("train", data, "--out", killed.path, *args, "--resume")
+    # the epochs finished before the kill were kept, not recomputed (their timings survive)
+    kept = len(before) - 1  # the last line may have been logged after the last checkpoint
+    assert [r["seconds"] for r in killed.read_metrics()[:kept]] == [r["seconds"] for r in before[:kept]]
+    clean = RunDir(tmp_path / "clean")
+    run_cli("train", data, "--out", clean.path, *args)
+    assert killed.is_finished() and len(_numbers(killed)) == 40
+    assert _numbers(killed) == _numbers(clean)
+    for name in ("last", "best"):
+        a, b = killed.load_checkpoint(name)["model"], clean.load_checkpoint(name)["model"]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_refuses_a_changed_config(data, tmp_path):
+    out = tmp_path / "r"
+    run_cli("train", data, "--method", "single-view", "--out", out, *_sets(*FAST, "max_epochs=1"))
+    result = run_cli("train", data, "--method", "single-view", "--out", out, "--resume", "--seed", "9",
+                     *_sets(*FAST, "max_epochs=1"), expect=2)  # fmt: skip
+    assert "cannot resume: seed changed" in result.output

@@ -4,7 +4,8 @@ Prints one table: seconds per epoch, episodes per second and the fraction of the
 dense matmul rate that a training step reaches, for each (threads, batch size), plus the peak
 resident memory against the float16 feature bytes that training holds (train + val splits).
 The matmul rate is measured in the same run, right before each configuration, so the ratio
-stays meaningful on a shared machine.
+stays meaningful on a shared machine; CPU seconds (process time) are printed beside wall
+seconds because on a busy machine the process gets only part of a core.
 
     PYTHONPATH=. python benchmarks/train.py --data /tmp/sun360-scale.h5   # writes it if missing
 """
@@ -61,6 +62,7 @@ def main() -> None:
     parser.add_argument("--threads", default="1,2")
     parser.add_argument("--epochs", type=int, default=1, help="epochs timed per configuration")
     args = parser.parse_args()
+    baseline_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # python + torch
     if not args.data.is_file():
         print(f"writing {args.data} (8992 x 12 x 12 x 1024 float16) ...", flush=True)
         write_synthetic_viewgrid(args.data, instances=8992, classes=26, grid=(12, 12), dim=1024)
@@ -70,8 +72,9 @@ def main() -> None:
     env = ViewGridEnv(train, grid.meta)
     majority = int(torch.bincount(env.labels).argmax())
     print(f"data: {args.data} train {len(train)} val {len(val)}; T=5; features held {feature_bytes / 2**30:.2f} GiB")
-    print("| threads | batch | s/epoch | episodes/s | step GFLOP | achieved GFLOP/s | matmul GFLOP/s | fraction |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes | episodes/s | step GFLOP |"
+          " achieved GFLOP/s | matmul GFLOP/s | fraction |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for threads in (int(x) for x in args.threads.split(",")):
         torch.set_num_threads(threads)
         for batch in (int(x) for x in args.batches.split(",")):
@@ -82,17 +85,20 @@ def main() -> None:
             flops = step_flops(model, env, hp, batch, majority)
             rate = matmul_rate()
             gen = torch.Generator().manual_seed(0)
-            began = time.perf_counter()
+            began, cpu_began = time.perf_counter(), time.process_time()
             for _ in range(args.epochs):
                 train_epoch(model, opt, env, hp, 5, majority, gen)
             per_epoch = (time.perf_counter() - began) / args.epochs
+            cpu_per_epoch = (time.process_time() - cpu_began) / args.epochs
             achieved = flops * math.ceil(env.n_instances / batch) / per_epoch
-            print(f"| {threads} | {batch} | {per_epoch:.2f} | {env.n_instances / per_epoch:.0f} |"
+            print(f"| {threads} | {batch} | {per_epoch:.2f} | {cpu_per_epoch:.2f} |"
+                  f" {7200 * per_epoch / env.n_instances:.2f} | {env.n_instances / per_epoch:.0f} |"
                   f" {flops / 1e9:.3f} | {achieved / 1e9:.1f} | {rate / 1e9:.1f} | {achieved / rate:.2f} |",
                   flush=True)  # fmt: skip
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(f"peak resident memory {peak / 2**30:.2f} GiB = {peak / feature_bytes:.2f} x the float16 features held"
-          f" (target <= 1.3)")
+          f" (target <= 1.3); python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest"
+          f" {(peak - baseline_rss) / feature_bytes:.2f} x the features")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -95,6 +95,17 @@ def test_masked_views_are_never_visited_by_the_learned_policy():
     assert set(map(tuple, traj.poses.reshape(-1, 2).tolist())) <= {(1, 0), (1, 1)}
 
 
+def test_sensor_merge_is_a_linear_map_of_view_and_motion_together():
+    from lar_cli.models import Sensor
+
+    sensor = Sensor(5, 8, 4, 0.0, 0.0).eval()
+    view, motion = torch.randn(3, 5), torch.randn(3, 2)
+    joint = torch.cat([sensor.view.weight, sensor.motion[2].weight], dim=1)  # Linear(concat)
+    pre = torch.cat([view, sensor.motion[:2](motion)], dim=1) @ joint.T + sensor.view.bias
+    torch.testing.assert_close(sensor(view, motion), sensor.merge(pre))
+    assert Sensor(5, 8, 0, 0.0, 0.0).motion is None  # the single-view net ignores motion
+
+
 def test_proprioception_can_be_switched_off():
     env = toy_env()
     with_p, without = toy_model(env), toy_model(env, proprio_dim=0)
@@ -142,7 +153,7 @@ def test_lookahead_loss_weights_the_trunk_by_lambda_but_not_lookahead():
     for name in one:
         if name.startswith("lookahead"):
             torch.testing.assert_close(one[name], two[name])  # LOOKAHEAD learns at full weight
-        elif name.startswith("sensor.merge.0"):
+        elif name.startswith("sensor.view."):
             # trunk gradient = SM part + lambda * LA part
             torch.testing.assert_close(two[name] - base[name], 2 * (one[name] - base[name]))
             assert not torch.allclose(one[name], base[name])
@@ -162,7 +173,7 @@ def test_reinforce_sums_over_steps_and_reaches_actor_and_sensor():
     model.zero_grad()
     expected.backward()
     assert model.actor.linear.weight.grad.abs().sum() > 0
-    assert model.sensor.merge[0].weight.grad.abs().sum() > 0
+    assert model.sensor.view.weight.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.classifier.parameters())
 
 

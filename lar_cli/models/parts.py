@@ -18,25 +18,31 @@ class Sensor(nn.Module):
 
     The motion pipeline is what lets a pose-agnostic feature vector be placed relative to the
     previous views; a single-view classifier builds the sensor without it (``motion_dim=0``).
+    The paper's merge, Linear(concat(view, motion)), is computed as Linear_v(view) +
+    Linear_m(motion) (the same function): the view needs no gradient, so this skips the
+    backward product into the 1024-wide input, about a fifth of a training step's FLOPs.
     """
 
     def __init__(self, feature_dim: int, hidden: int, motion_dim: int, dropout: float, view_dropout: float):
         super().__init__()
-        self.view_dropout = nn.Dropout(view_dropout)
-        self.motion = nn.Sequential(nn.Linear(2, motion_dim), nn.ReLU()) if motion_dim else None
+        self.view_dropout = nn.Dropout(view_dropout) if view_dropout else nn.Identity()
+        self.view = nn.Linear(feature_dim, hidden)
+        if motion_dim:
+            self.motion = nn.Sequential(nn.Linear(2, motion_dim), nn.ReLU(), nn.Linear(motion_dim, hidden, bias=False))
+        else:
+            self.motion = None
         self.merge = nn.Sequential(
-            nn.Linear(feature_dim + motion_dim, hidden),
             nn.ReLU(),
             nn.Linear(hidden, hidden),
             nn.BatchNorm1d(hidden),
-            nn.Dropout(dropout),
+            nn.Dropout(dropout) if dropout else nn.Identity(),
         )
 
     def forward(self, view: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
-        parts = [self.view_dropout(view)]
+        merged = self.view(self.view_dropout(view))
         if self.motion is not None:
-            parts.append(self.motion(motion))
-        return self.merge(torch.cat(parts, dim=1))
+            merged = merged + self.motion(motion)
+        return self.merge(merged)
 
 
 class Aggregator(nn.Module):

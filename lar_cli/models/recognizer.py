@@ -31,6 +31,11 @@ def sample(log_probs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     return (log_probs + gumbel).argmax(dim=1)
 
 
+def _over_time(per_step: list[torch.Tensor]) -> torch.Tensor | None:
+    """Stack per-step (B, ...) tensors into (B, T, ...); None when there were no steps."""
+    return torch.stack(per_step, dim=1) if per_step else None
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """The architecture; stored in every checkpoint so a run can be rebuilt without its data."""
@@ -103,15 +108,16 @@ class ActiveRecognizer(nn.Module):
         pose, motion = starts, env.motion_vectors(None, batch)
         masked = env.valid is not None
         aggregates, poses, moves, motions, proprios, log_probs, entropies = [], [], [], [], [], [], []
+        proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
         for t in range(T):
-            proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
             if t:
                 if policy == "learned":
                     mask = env.move_mask(instances, pose) if masked else None
                     logp = self.actor(a, proprios[-1], mask)
-                    move = logp.argmax(dim=1) if greedy else sample(logp, generator)
+                    choice = logp.detach()  # the choice itself is not differentiated
+                    move = choice.argmax(dim=1) if greedy else sample(choice, generator)
                     log_probs.append(logp.gather(1, move[:, None]).squeeze(1))
-                    entropies.append(torch.special.entr(logp.detach().exp()).sum(dim=1))
+                    entropies.append(torch.special.entr(choice.exp()).sum(dim=1))
                 else:
                     move = env.random_moves(instances, pose, generator)
                 pose = env.move(pose, move)
@@ -123,16 +129,15 @@ class ActiveRecognizer(nn.Module):
             poses.append(pose)
             motions.append(motion)
             proprios.append(proprio)
-        stack = lambda xs: torch.stack(xs, dim=1) if xs else None  # noqa: E731
         empty_moves = torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         return Trajectory(
-            aggregates=stack(aggregates),
-            poses=stack(poses),
-            moves=stack(moves) if moves else empty_moves,
-            motions=stack(motions),
-            proprio=stack(proprios),
-            move_log_probs=stack(log_probs),
-            entropy=stack(entropies),
+            aggregates=_over_time(aggregates),
+            poses=_over_time(poses),
+            moves=_over_time(moves) if moves else empty_moves,
+            motions=_over_time(motions),
+            proprio=_over_time(proprios),
+            move_log_probs=_over_time(log_probs),
+            entropy=_over_time(entropies),
         )
 
     def classify(self, trajectory: Trajectory) -> torch.Tensor:

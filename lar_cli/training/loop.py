@@ -144,7 +144,13 @@ def train_epoch(
     return record
 
 
-def _checkpoint(model, optimizer, state: dict[str, Any], generator: torch.Generator) -> dict[str, Any]:
+def _checkpoint(
+    model: ActiveRecognizer,
+    optimizer: torch.optim.Optimizer,
+    state: dict[str, Any],
+    generator: torch.Generator,
+) -> dict[str, Any]:
+    """Everything a resumed run needs to replay the next epoch exactly."""
     return {
         "model": model.state_dict(),
         "spec": model.spec.to_dict(),

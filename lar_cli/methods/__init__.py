@@ -34,7 +34,7 @@ from lar_cli.methods import chance  # noqa: E402,F401
 from lar_cli.methods import single_view  # noqa: E402,F401
 from lar_cli.methods import random_average  # noqa: E402,F401
 from lar_cli.methods import random_recurrent  # noqa: E402,F401
-# (the prior methods' imports go here: transinformation, seqdp, transinformation_seqdp)
+from lar_cli.methods import prior  # noqa: E402,F401
 from lar_cli.methods import active_rnn  # noqa: E402,F401
 from lar_cli.methods import lookahead_active_rnn  # noqa: E402,F401
 from lar_cli.methods import lookahead_active_rnn_average  # noqa: E402,F401

@@ -76,6 +76,8 @@ def test_rollout_is_batched_deterministic_and_follows_its_moves():
     assert torch.equal(one.poses[:, 0], starts)
     for t in range(2):
         assert torch.equal(one.poses[:, t + 1], env.move(one.poses[:, t], one.moves[:, t]))
+        assert torch.equal(one.motions[:, t + 1], env.motions[one.moves[:, t]].float())
+    assert (one.motions[:, 0] == 0).all()
     assert one.aggregates.shape == (6, 3, 8) and one.move_log_probs.shape == (6, 2)
     # greedy moves are the arg-max of the policy at the previous aggregate
     model.eval()
@@ -99,11 +101,14 @@ def test_sensor_merge_is_a_linear_map_of_view_and_motion_together():
     from lar_cli.models import Sensor
 
     sensor = Sensor(5, 8, 4, 0.0, 0.0).eval()
-    view, motion = torch.randn(3, 5), torch.randn(3, 2)
+    moves = torch.tensor([[0, 1], [-2, 3], [1, 0]])
+    table = sensor.motion_table(moves)
+    torch.testing.assert_close(table[0], sensor.motion(torch.zeros(2)))  # row 0: no motion
+    view = torch.randn(3, 5)
     joint = torch.cat([sensor.view.weight, sensor.motion[2].weight], dim=1)  # Linear(concat)
-    pre = torch.cat([view, sensor.motion[:2](motion)], dim=1) @ joint.T + sensor.view.bias
-    torch.testing.assert_close(sensor(view, motion), sensor.merge(pre))
-    assert Sensor(5, 8, 0, 0.0, 0.0).motion is None  # the single-view net ignores motion
+    pre = torch.cat([view, sensor.motion[:2](moves.float())], dim=1) @ joint.T + sensor.view.bias
+    torch.testing.assert_close(sensor(view, table[1:]), sensor.merge(pre))
+    assert Sensor(5, 8, 0, 0.0, 0.0).motion_table(moves) is None  # the single-view net ignores motion
 
 
 def test_proprioception_can_be_switched_off():

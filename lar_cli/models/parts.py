@@ -21,6 +21,8 @@ class Sensor(nn.Module):
     The paper's merge, Linear(concat(view, motion)), is computed as Linear_v(view) +
     Linear_m(motion) (the same function): the view needs no gradient, so this skips the
     backward product into the 1024-wide input, about a fifth of a training step's FLOPs.
+    Motions come from a small discrete set, so a rollout computes the motion pipeline once
+    for every move (:meth:`motion_table`) and each step looks its row up.
     """
 
     def __init__(self, feature_dim: int, hidden: int, motion_dim: int, dropout: float, view_dropout: float):
@@ -38,10 +40,18 @@ class Sensor(nn.Module):
             nn.Dropout(dropout) if dropout else nn.Identity(),
         )
 
-    def forward(self, view: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+    def motion_table(self, motions: torch.Tensor) -> torch.Tensor | None:
+        """The motion pipeline's output for "no motion" (row 0) and every move (rows 1..M)."""
+        if self.motion is None:
+            return None
+        vectors = torch.cat([motions.new_zeros((1, 2)), motions], dim=0).float()
+        return self.motion(vectors)
+
+    def forward(self, view: torch.Tensor, motion_features: torch.Tensor | None) -> torch.Tensor:
+        """s_t from the view (B, F) and the motion's row of :meth:`motion_table` (B, hidden)."""
         merged = self.view(self.view_dropout(view))
-        if self.motion is not None:
-            merged = merged + self.motion(motion)
+        if motion_features is not None:
+            merged = merged + motion_features
         return self.merge(merged)
 
 

@@ -105,9 +105,11 @@ class ActiveRecognizer(nn.Module):
         batch = len(instances)
         state = self.aggregator.initial(batch, env.device)
         a = state[0]
-        pose, motion = starts, env.motion_vectors(None, batch)
+        pose = starts
+        table = self.sensor.motion_table(env.motions)  # row 0: the first view's "no motion"
+        motion = None if table is None else table[0].expand(batch, -1)
         masked = env.valid is not None
-        aggregates, poses, moves, motions, proprios, log_probs, entropies = [], [], [], [], [], [], []
+        aggregates, poses, moves, proprios, log_probs, entropies = [], [], [], [], [], []
         proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
         for t in range(T):
             if t:
@@ -121,20 +123,20 @@ class ActiveRecognizer(nn.Module):
                 else:
                     move = env.random_moves(instances, pose, generator)
                 pose = env.move(pose, move)
-                motion = env.motion_vectors(move, batch)
+                motion = None if table is None else table[move + 1]
                 proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
                 moves.append(move)
             a, state = self.aggregator(self.sensor(env.observe(instances, pose), motion), state)
             aggregates.append(a)
             poses.append(pose)
-            motions.append(motion)
             proprios.append(proprio)
-        empty_moves = torch.zeros((batch, 0), dtype=torch.long, device=env.device)
+        taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
+        motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
         return Trajectory(
             aggregates=_over_time(aggregates),
             poses=_over_time(poses),
-            moves=_over_time(moves) if moves else empty_moves,
-            motions=_over_time(motions),
+            moves=taken,
+            motions=motions,
             proprio=_over_time(proprios),
             move_log_probs=_over_time(log_probs),
             entropy=_over_time(entropies),

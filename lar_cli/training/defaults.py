@@ -27,7 +27,7 @@ BASE: dict[str, Any] = {
     "batch_size": 32,
     "max_epochs": 60,
     "patience": 12,  # stop after this many epochs without a better validation accuracy at T
-    "val_starts": 4,  # random start poses per validation instance (fixed for the whole run)
+    "val_starts": 16,  # random start poses per validation instance (fixed for the whole run)
     "threads": 1,  # torch intra-op threads (0: torch's default); see benchmarks/README_train.md
 }
 # Methods with a recurrent memory.

@@ -52,11 +52,15 @@ def test_train_writes_a_complete_run_directory(data, tmp_path):
         (["--method", "active-rnn", "--set", "lr"], "expected key=value"),
         (["--method", "active-rnn", "--T", "25"], "T=25 is outside 1..24"),
         (["--method", "lookahead-active-rnn-average"], "train 'lookahead-active-rnn'"),
+        (["--method", "active-rnn", "--set", "cell=gru"], "bad option cell='gru' (choose from rnn, lstm)"),
+        (["--method", "random-recurrent", "--set", "hidden=0", "--set", "dropout=1"],
+         "bad option hidden=0 (must be > 0), dropout=1.0 (must be in [0, 1))"),
     ],
 )
 def test_bad_options_give_one_line_errors(data, tmp_path, args, message):
     result = run_cli("train", data, *args, "--out", tmp_path / "r", expect=2)
     assert message in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()  # nothing half-started is left behind
 
 
 def test_a_bad_data_file_is_named(tmp_path):

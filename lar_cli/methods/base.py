@@ -70,6 +70,13 @@ class Method:
         """Hyper-parameters for a dataset kind ("sun360", "germs", ...), overridable by --set."""
         return {}
 
+    def check_config(self, hparams: dict[str, Any]) -> None:
+        """Raise a one-line LarError for option values the method cannot use.
+
+        The training driver calls it before it writes anything, so a bad --set never leaves a
+        half-started run directory behind.
+        """
+
     def train(self, context: TrainContext) -> None:
         """Train into ``context.run``, resumable from its last checkpoint."""
         raise NotImplementedError

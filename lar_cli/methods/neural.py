@@ -16,7 +16,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.methods.base import Method, Rollout, TrainContext
 from lar_cli.models import ActiveRecognizer, answer
 from lar_cli.runs import RunDir
-from lar_cli.training.defaults import neural_defaults
+from lar_cli.training.defaults import check_neural_config, neural_defaults
 from lar_cli.training.loop import Recipe, fit, load_model
 
 
@@ -56,6 +56,9 @@ class NeuralMethod(Method):
     def default_config(self, dataset_kind: str) -> dict[str, Any]:
         r = self.recipe
         return neural_defaults(dataset_kind, r.memory, r.policy == "learned", r.lookahead)
+
+    def check_config(self, hparams: dict[str, Any]) -> None:
+        check_neural_config(hparams)
 
     def train(self, context: TrainContext) -> None:
         fit(context, self.recipe)

@@ -12,6 +12,9 @@ from __future__ import annotations
 from typing import Any
 
 from lar_cli.data.viewgrid import ViewGridMeta
+from lar_cli.errors import LarError
+from lar_cli.models.parts import ACTOR_HEADS, CELLS
+from lar_cli.training.objective import BASELINES
 
 KINDS = ("sun360", "germs")
 
@@ -72,3 +75,27 @@ def neural_defaults(kind: str, memory: bool, policy: bool, lookahead: bool) -> d
             config.update(group)
     config.update({k: v for k, v in PER_KIND.get(kind, {}).items() if k in config})
     return config
+
+
+# Options whose value must be one of a few names; "none" is the single-view net's own cell.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "cell": tuple(c for c in CELLS if c != "none"),
+    "actor_head": ACTOR_HEADS,
+    "baseline": BASELINES,
+}
+POSITIVE = ("hidden", "batch_size", "max_epochs", "val_starts", "policy_clip")
+NON_NEGATIVE = ("lr", "motion_dim", "momentum", "weight_decay", "patience", "threads", "lambda")
+PROBABILITIES = ("dropout", "view_dropout")
+
+
+def check_neural_config(hparams: dict[str, Any]) -> None:
+    """A one-line error listing every option value the network or the loop cannot use."""
+    bad = [f"{k}={hparams[k]!r} (choose from {', '.join(v)})"
+           for k, v in CHOICES.items() if k in hparams and hparams[k] not in v]  # fmt: skip
+    bad += [f"{k}={hparams[k]} (must be > 0)" for k in POSITIVE if k in hparams and not hparams[k] > 0]
+    bad += [f"{k}={hparams[k]} (must be >= 0)" for k in NON_NEGATIVE if k in hparams and not hparams[k] >= 0]
+    bad += [f"{k}={hparams[k]} (must be in [0, 1))" for k in PROBABILITIES if not 0 <= hparams[k] < 1]
+    if "batch_size" in hparams and hparams["batch_size"] == 1:
+        bad.append("batch_size=1 (BatchNorm needs at least 2 episodes per batch)")
+    if bad:
+        raise LarError(f"bad option {', '.join(bad)}")

@@ -176,6 +176,7 @@ def train_run(
             raise file_error(data_path, f"/{split}: {grid.sizes[split]} instances; training needs at least 2")
     kind = dataset_kind(meta)
     hparams = resolve_config(impl.default_config(kind), config_file, overrides)
+    impl.check_config(hparams)
     config = {
         "method": method,
         "data": str(data_path.resolve()),

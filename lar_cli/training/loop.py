@@ -161,6 +161,24 @@ def _checkpoint(
     }
 
 
+def _restore(
+    run: RunDir,
+    model: ActiveRecognizer,
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+    device: str,
+) -> dict[str, Any]:
+    """Load ``last.pt`` into the model, optimizer and RNGs if there is one; return the counters."""
+    if not run.has_checkpoint("last"):
+        return {"epoch": 0, "best_val": -1.0, "best_epoch": -1, "bad_epochs": 0}
+    checkpoint = run.load_checkpoint("last", device)
+    model.load_state_dict(checkpoint["model"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    torch.set_rng_state(checkpoint["torch_rng"])
+    generator.set_state(checkpoint["generator_rng"])
+    return dict(checkpoint["state"])
+
+
 def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRecognizer:
     """Rebuild a trained model from a checkpoint of ``run`` (loaded with weights_only)."""
     checkpoint = run.load_checkpoint(name, device)
@@ -183,14 +201,7 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
         model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
         weight_decay=float(hp["weight_decay"]), foreach=True,
     )
-    state: dict[str, Any] = {"epoch": 0, "best_val": -1.0, "best_epoch": -1, "bad_epochs": 0}
-    if run.has_checkpoint("last"):
-        checkpoint = run.load_checkpoint("last", device)
-        model.load_state_dict(checkpoint["model"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        state = dict(checkpoint["state"])
-        torch.set_rng_state(checkpoint["torch_rng"])
-        generator.set_state(checkpoint["generator_rng"])
+    state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())
     val_instances, val_starts = fixed_episodes(val_env, int(hp["val_starts"]), context.seed, device)

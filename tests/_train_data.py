@@ -7,7 +7,7 @@ from pathlib import Path
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
-FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2")
+FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2", "min_epoch_episodes=1")
 
 
 def tiny_benchmark(folder: Path) -> Path:

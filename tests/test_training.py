@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -127,3 +129,51 @@ def test_random_average_reads_the_single_view_run(data, tmp_path):
     assert (single.poses == starts[:, None]).all()  # the single view never moves
     assert not (average.poses[:, 1:] == starts[:, None]).all()  # the average looks around
     torch.testing.assert_close(single.log_probs[:, 0], average.log_probs[:, 0])
+
+
+def test_a_small_dataset_gets_several_shuffled_passes_per_epoch():
+    from lar_cli.training.loop import epoch_order
+
+    order = epoch_order(42, 100, torch.Generator().manual_seed(0), "cpu")
+    assert len(order) == 126  # three passes: the fewest that reach 100 episodes
+    for k in range(3):
+        assert sorted(order[42 * k : 42 * (k + 1)].tolist()) == list(range(42))
+    assert len(epoch_order(500, 100, torch.Generator().manual_seed(0), "cpu")) == 500
+
+
+def test_views_are_standardised_with_the_training_statistics_of_existing_views():
+    from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
+    from lar_cli.env import ViewGridEnv, block_motions
+    from lar_cli.training.loop import feature_statistics
+
+    rng = np.random.default_rng(0)
+    feats = (rng.normal(3.0, 0.5, size=(20, 2, 3, 4))).astype(np.float16)
+    valid = np.ones((20, 2, 3), dtype=bool)
+    valid[:, 0, 0] = False
+    feats[:, 0, 0] = 1000.0  # a missing view's placeholder must not count
+    meta = ViewGridMeta("toy", GridSpec((0.0, 30.0), (0.0, 120.0, 240.0), False, True), ["a", "b"], 4,
+                        block_motions(1, 1), 2)  # fmt: skip
+    env = ViewGridEnv(SplitData(feats, np.zeros(20, dtype=np.int64), [""] * 20, valid=valid), meta)
+    mean, std = feature_statistics(env)
+    kept = feats.astype(np.float64)[valid]
+    np.testing.assert_allclose(mean.numpy(), kept.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(std.numpy(), kept.std(0), rtol=1e-4)
+
+
+def test_training_does_not_depend_on_the_scale_of_the_features(data, tmp_path):
+    """HOG cells (~0.1) and CNN pools (~1) train alike: the sensor standardises its input."""
+    from lar_cli.data.viewgrid import open_viewgrid, write_viewgrid
+
+    grid = open_viewgrid(data)
+    scaled = tmp_path / "scaled.h5"
+    splits = {}
+    for name in ("train", "val", "test"):
+        split = grid.load_split(name)
+        split.feats = (split.feats.astype(np.float32) * 4.0).astype(np.float16)  # exact in float16
+        splits[name] = split
+    write_viewgrid(scaled, grid.meta, splits)
+    a = train_run(data, "random-recurrent", tmp_path / "a", seed=1, T=3, overrides=FAST, quiet=True)
+    b = train_run(scaled, "random-recurrent", tmp_path / "b", seed=1, T=3, overrides=FAST, quiet=True)
+    acc_a = np.array([r["val_acc"] for r in a.read_metrics()])
+    acc_b = np.array([r["val_acc"] for r in b.read_metrics()])
+    np.testing.assert_allclose(acc_a, acc_b, atol=1e-6)

@@ -23,10 +23,16 @@ class Sensor(nn.Module):
     backward product into the 1024-wide input, about a fifth of a training step's FLOPs.
     Motions come from a small discrete set, so a rollout computes the motion pipeline once
     for every move (:meth:`motion_table`) and each step looks its row up.
+
+    Views are standardised first with the training split's per-dimension mean and spread
+    (buffers, saved with the weights): backbones differ wildly in scale (HOG cells are ~0.1,
+    CNN pool outputs ~1), and plain SGD with one learning rate only works on a known scale.
     """
 
     def __init__(self, feature_dim: int, hidden: int, motion_dim: int, dropout: float, view_dropout: float):
         super().__init__()
+        self.register_buffer("feat_mean", torch.zeros(feature_dim))
+        self.register_buffer("feat_scale", torch.ones(feature_dim))
         self.view_dropout = nn.Dropout(view_dropout) if view_dropout else nn.Identity()
         self.view = nn.Linear(feature_dim, hidden)
         if motion_dim:
@@ -40,6 +46,11 @@ class Sensor(nn.Module):
             nn.Dropout(dropout) if dropout else nn.Identity(),
         )
 
+    def set_standardisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Use these per-dimension statistics of the training views from now on."""
+        self.feat_mean.copy_(mean)
+        self.feat_scale.copy_(1.0 / std.clamp_min(1e-6))
+
     def motion_table(self, motions: torch.Tensor) -> torch.Tensor | None:
         """The motion pipeline's output for "no motion" (row 0) and every move (rows 1..M)."""
         if self.motion is None:
@@ -49,6 +60,7 @@ class Sensor(nn.Module):
 
     def forward(self, view: torch.Tensor, motion_features: torch.Tensor | None) -> torch.Tensor:
         """s_t from the view (B, F) and the motion's row of :meth:`motion_table` (B, hidden)."""
+        view = (view - self.feat_mean) * self.feat_scale
         merged = self.view(self.view_dropout(view))
         if motion_features is not None:
             merged = merged + motion_features

@@ -29,6 +29,8 @@ BASE: dict[str, Any] = {
     "weight_decay": 5e-3,
     "batch_size": 32,
     "max_epochs": 60,
+    "min_epoch_episodes": 2048,  # small datasets repeat passes (fresh starts) up to this per epoch
+    "standardise": True,  # standardise views with the training split's statistics (see Sensor)
     "patience": 12,  # stop after this many epochs without a better validation accuracy at T
     "val_starts": 16,  # random start poses per validation instance (fixed for the whole run)
     "threads": 1,  # torch intra-op threads (0: torch's default); see benchmarks/README_train.md
@@ -83,7 +85,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "actor_head": ACTOR_HEADS,
     "baseline": BASELINES,
 }
-POSITIVE = ("hidden", "batch_size", "max_epochs", "val_starts", "policy_clip")
+POSITIVE = ("hidden", "batch_size", "max_epochs", "min_epoch_episodes", "val_starts", "policy_clip")
 NON_NEGATIVE = ("lr", "motion_dim", "momentum", "weight_decay", "patience", "threads", "lambda")
 PROBABILITIES = ("dropout", "view_dropout")
 

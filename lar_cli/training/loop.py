@@ -91,6 +91,37 @@ def episode_accuracy(
     return (correct / max(len(instances), 1)).tolist(), hist.tolist()
 
 
+def feature_statistics(env: ViewGridEnv, chunk: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension mean and standard deviation over every existing training view.
+
+    Accumulated in float64 a chunk of instances at a time, so no float32 copy of the split is made.
+    """
+    total = torch.zeros(env.feature_dim, dtype=torch.float64, device=env.device)
+    squares = torch.zeros_like(total)
+    count = 0
+    for lo in range(0, env.n_instances, chunk):
+        views = env.feats[lo : lo + chunk].reshape(-1, env.feature_dim)
+        if env.valid is not None:
+            views = views[env.valid[lo : lo + chunk].reshape(-1)]
+        views = views.double()
+        total += views.sum(dim=0)
+        squares += (views * views).sum(dim=0)
+        count += len(views)
+    mean = total / max(count, 1)
+    std = (squares / max(count, 1) - mean * mean).clamp_min(0).sqrt()
+    return mean.float(), std.float()
+
+
+def epoch_order(n_instances: int, min_episodes: int, generator: torch.Generator, device: str) -> torch.Tensor:
+    """The training instances of one epoch: shuffled passes until at least ``min_episodes``.
+
+    A small dataset (a few hundred scenes) would otherwise give an epoch of a handful of SGD
+    steps, too few between two validations; every pass draws fresh start poses anyway.
+    """
+    passes = max(1, -(-min_episodes // max(n_instances, 1)))
+    return torch.cat([torch.randperm(n_instances, generator=generator, device=device) for _ in range(passes)])
+
+
 def train_epoch(
     model: ActiveRecognizer,
     optimizer: torch.optim.Optimizer,
@@ -100,9 +131,9 @@ def train_epoch(
     majority: int,
     generator: torch.Generator,
 ) -> dict[str, Any]:
-    """One pass over the training instances, each from a fresh random start pose."""
+    """One epoch over the training instances (see :func:`epoch_order`), fresh random starts."""
     model.train()
-    order = torch.randperm(env.n_instances, generator=generator, device=env.device)
+    order = epoch_order(env.n_instances, int(hp["min_epoch_episodes"]), generator, str(env.device))
     batch_size = int(hp["batch_size"])
     sums = {"loss": 0.0, "softmax": 0.0, "reinforce": 0.0, "lookahead": 0.0, "reward": 0.0}
     correct = torch.zeros(T, device=env.device)
@@ -110,7 +141,7 @@ def train_epoch(
     moves = torch.zeros(env.n_moves, dtype=torch.long, device=env.device)
     actor = list(model.actor.parameters()) if model.actor is not None else []
     n_batches = 0
-    for lo in range(0, env.n_instances, batch_size):
+    for lo in range(0, len(order), batch_size):
         instances = order[lo : lo + batch_size]
         if len(instances) < 2:  # BatchNorm cannot normalise a batch of one
             continue
@@ -201,6 +232,8 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
         model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
         weight_decay=float(hp["weight_decay"]), foreach=True,
     )
+    if hp["standardise"]:
+        model.sensor.set_standardisation(*feature_statistics(env))
     state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())

@@ -41,7 +41,7 @@ def _grid_panel(ax: Any, shape: tuple[int, int], path: np.ndarray, step: int, va
         canvas[e, a] = (0.62, 0.78, 0.95)
     e, a = path[step]
     canvas[e, a] = (0.85, 0.2, 0.1)
-    ax.imshow(canvas, origin="lower", interpolation="nearest", aspect="auto")
+    ax.imshow(canvas, origin="lower", interpolation="nearest", aspect="equal")
     ax.set_xticks(np.arange(-0.5, n_azim, 1), minor=True)
     ax.set_yticks(np.arange(-0.5, n_elev, 1), minor=True)
     ax.grid(which="minor", color="white", linewidth=0.6)
@@ -97,14 +97,15 @@ def chosen_views(run_dir: str | Path, instances: int = 4, seed: int = 0, device:
 
 
 def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Path:
-    """One row per instance: the view of each step over its place on the grid; the label
-    believed after the step is its title, green when right and red when wrong."""
+    """One row per instance; each step a panel: the view (left) and its place on the pose grid
+    (right, as in the paper's figure); the label believed after the step is its title, green when
+    right and red when wrong. The grid keeps its true proportions (square for 12 x 12)."""
     n, T = episodes.poses.shape[:2]
-    fig = plt.figure(figsize=(2.0 * T + 0.4, 2.75 * n))
-    rows = fig.add_gridspec(2 * n, T, height_ratios=[3, 1] * n, hspace=0.35, wspace=0.08)
+    fig = plt.figure(figsize=(3.3 * T + 0.6, 2.3 * n + 0.6))
+    rows = fig.add_gridspec(n, 2 * T, width_ratios=[3, 2] * T, hspace=0.4, wspace=0.06)
     for r in range(n):
         for t in range(T):
-            ax = fig.add_subplot(rows[2 * r, t])
+            ax = fig.add_subplot(rows[r, 2 * t])
             ax.imshow(episodes.views[r, t])
             ax.set_xticks([])
             ax.set_yticks([])
@@ -114,8 +115,9 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
             if t == 0:
                 ax.set_ylabel(f"{episodes.ids[r]}\n({episodes.truths[r]})", fontsize=9)
             valid = None if episodes.valid is None else episodes.valid[r]
-            _grid_panel(fig.add_subplot(rows[2 * r + 1, t]), episodes.grid_shape, episodes.poses[r], t, valid)
-    fig.suptitle(f"{episodes.title}: chosen views (grid: red = current pose, blue = seen before, grey = missing view)", fontsize=10)
+            _grid_panel(fig.add_subplot(rows[r, 2 * t + 1]), episodes.grid_shape, episodes.poses[r], t, valid)
+    fig.suptitle(f"{episodes.title}: chosen views\n(grid: elevation up, azimuth right; red = current pose,"
+                 " blue = seen before, grey = missing view)", fontsize=10)
     meta_png = {"Software": f"lar {__version__}",
                 "Description": json.dumps({"created": utc_now(), **provenance, "instances": episodes.instances.tolist()})}
     out = Path(out)

@@ -12,7 +12,7 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from lar_cli import __version__
 from lar_cli.errors import LarError
@@ -155,15 +155,23 @@ def to_markdown(table: Table) -> str:
     for i, (group, label, cells) in enumerate(table.rows):
         out = [GROUPS.get(group, group) if group != previous else "", label]
         previous = group
-        for j, cell in enumerate(cells):
-            if cell is None:
-                out.append("–")
-                continue
-            mean, se = cell.text()
-            value = f"{mean}±{se}" if se else mean
-            out.append(f"**{value}**" if (i, j) in table.best else value)
+        out += _cell_texts(table, i, cells, "–", "±", lambda v: f"**{v}**")
         lines.append("| " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _cell_texts(table: Table, row: int, cells: list, missing: str, plus_minus: str,
+                bold: Callable[[str], str]) -> list[str]:  # fmt: skip
+    """Row ``row``'s cells as text in one output format: mean ± s.e., each column's best in bold."""
+    texts = []
+    for j, cell in enumerate(cells):
+        if cell is None:
+            texts.append(missing)
+            continue
+        mean, se = cell.text()
+        value = f"{mean}{plus_minus}{se}" if se else mean
+        texts.append(bold(value) if (row, j) in table.best else value)
+    return texts
 
 
 _LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
@@ -199,14 +207,7 @@ def to_latex(table: Table) -> str:
         for k, (i, (_, label, cells)) in enumerate(members):
             name = latex_escape(GROUPS.get(group, group))
             head = rf"\multirow{{{len(members)}}}{{*}}{{{name}}}" if k == 0 else ""
-            values = []
-            for j, cell in enumerate(cells):
-                if cell is None:
-                    values.append("--")
-                    continue
-                mean, se = cell.text()
-                value = rf"{mean} $\pm$ {se}" if se else mean
-                values.append(rf"\textbf{{{value}}}" if (i, j) in table.best else value)
+            values = _cell_texts(table, i, cells, "--", r" $\pm$ ", lambda v: rf"\textbf{{{v}}}")
             lines.append(f"{head} & {latex_escape(label)} & " + " & ".join(values) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"

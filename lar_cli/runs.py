@@ -53,7 +53,7 @@ class RunDir:
         try:
             return json.loads(self.config_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise file_error(self.config_path, f"not valid JSON ({exc.msg}, line {exc.lineno})")
+            raise file_error(self.config_path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
 
     def is_finished(self) -> bool:
         return self.finished_path.is_file()
@@ -96,4 +96,4 @@ class RunDir:
         try:
             return torch.load(path, map_location=device, weights_only=True)
         except Exception as exc:  # torch raises several types for corrupt or unsafe files
-            raise file_error(path, f"cannot load checkpoint ({exc.__class__.__name__})")
+            raise file_error(path, f"cannot load checkpoint ({exc.__class__.__name__})") from None

@@ -181,7 +181,7 @@ class ViewGrid:
                 self.has_views = all("views" in handle[s] for s in SPLITS)
                 self.has_valid = all("valid" in handle[s] for s in SPLITS)
         except OSError as exc:
-            raise file_error(self.path, f"not a readable HDF5 file ({exc.__class__.__name__})")
+            raise file_error(self.path, f"not a readable HDF5 file ({exc.__class__.__name__})") from None
 
     # -- validation -----------------------------------------------------------------------------
     def _fail(self, key: str, problem: str) -> LarError:

@@ -62,9 +62,9 @@ def resolve_config(
         try:
             loaded = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
-            raise file_error(path, "no such file")
+            raise file_error(path, "no such file") from None
         except json.JSONDecodeError as exc:
-            raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})")
+            raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
         if not isinstance(loaded, dict):
             raise file_error(path, "must hold a JSON object of key: value pairs")
         loaded = loaded.get("hparams", loaded)  # a run's config.json can be reused as is

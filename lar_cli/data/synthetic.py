@@ -97,6 +97,12 @@ def scene_layouts(
     return SceneLayout(labels=labels, kinds=kinds, lon_deg=lon, lat_deg=lat)
 
 
+def object_kinds(n_classes: int) -> int:
+    """How many object kinds the pool needs so that pairs of kinds outnumber the categories
+    (two views can tell categories apart) while each kind is still shared by several."""
+    return max(OBJECTS_PER_SCENE + 1, int(np.ceil(np.sqrt(2 * OBJECTS_PER_SCENE * n_classes))) + 2)
+
+
 def balanced_labels(n_classes: int, per_class: int, rng: np.random.Generator) -> np.ndarray:
     """``per_class`` instances of every class, shuffled."""
     return rng.permutation(np.repeat(np.arange(n_classes), per_class))
@@ -120,35 +126,49 @@ def view_directions(grid: GridSpec) -> np.ndarray:
 # ------------------------------------------------------------------------------ features-only mode
 
 
-def _scene_features(
-    layout: SceneLayout,
-    directions: np.ndarray,
-    prototypes: np.ndarray,
-    backgrounds: np.ndarray,
-    gists: np.ndarray,
-    rng: np.random.Generator,
-    noise: float,
-) -> np.ndarray:
-    """Features of every view of every scene: visible objects + sky/wall/floor + noise.
+@dataclass
+class FeatureScenes:
+    """How scene layouts become feature vectors: one random look per object kind, per
+    background band (sky, wall, floor) and per category (the faint wall tint), plus noise."""
 
-    The wall near the horizon carries a faint category-specific tint (``gists``), the way a
-    scene's overall look hints at its category without settling it.
-    """
-    n = len(layout.labels)
-    n_elev, n_azim, _ = directions.shape
-    views = directions.reshape(-1, 3)  # (V, 3)
-    objects = unit_vectors(layout.lon_deg, layout.lat_deg)  # (N, k, 3)
-    cos_angle = np.einsum("vd,nkd->nvk", views, objects)
-    angle = np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0)))
-    visibility = np.exp(-0.5 * (angle / 20.0) ** 2)  # (N, V, k)
-    feats = np.einsum("nvk,nkf->nvf", visibility, prototypes[layout.kinds])
-    up = views[:, 1]  # sine of the view's true latitude
-    weights = np.stack([np.clip(up, 0, None), 1 - np.abs(up), np.clip(-up, 0, None)], axis=1)
-    style = 1.0 + 0.3 * rng.normal(size=(n, 1, 3))  # per-scene sky/wall/floor strength
-    feats += np.einsum("vb,nb,bf->nvf", weights, style[:, 0], backgrounds)
-    feats += np.einsum("v,nf->nvf", weights[:, 1], gists[layout.labels])
-    feats += noise * rng.normal(size=feats.shape)
-    return feats.reshape(n, n_elev, n_azim, -1).astype(np.float16)
+    signatures: np.ndarray  # (C, k) object kinds of every category
+    prototypes: np.ndarray  # (n_kinds, F) what each object kind looks like
+    backgrounds: np.ndarray  # (3, F) sky, wall, floor
+    gists: np.ndarray  # (C, F) each category's wall tint
+    directions: np.ndarray  # (n_elev, n_azim, 3) where every view of the grid looks
+    noise: float
+
+    @classmethod
+    def draw(cls, classes: int, dim: int, grid: GridSpec, noise: float, rng: np.random.Generator) -> "FeatureScenes":
+        """Random looks for ``classes`` categories of ``dim``-d features on ``grid``."""
+        n_kinds = object_kinds(classes)
+        signatures = class_signatures(classes, n_kinds, rng)
+        prototypes = rng.normal(size=(n_kinds, dim)) / np.sqrt(dim) * 4.0
+        backgrounds = rng.normal(size=(3, dim)) / np.sqrt(dim) * 4.0
+        gists = rng.normal(size=(classes, dim)) / np.sqrt(dim) * 0.45
+        return cls(signatures, prototypes, backgrounds, gists, view_directions(grid), noise)
+
+    def features(self, layout: SceneLayout, rng: np.random.Generator) -> np.ndarray:
+        """Features of every view of every scene: visible objects + sky/wall/floor + noise.
+
+        The wall near the horizon carries a faint category-specific tint (``gists``), the way a
+        scene's overall look hints at its category without settling it.
+        """
+        n = len(layout.labels)
+        n_elev, n_azim, _ = self.directions.shape
+        views = self.directions.reshape(-1, 3)  # (V, 3)
+        objects = unit_vectors(layout.lon_deg, layout.lat_deg)  # (N, k, 3)
+        cos_angle = np.einsum("vd,nkd->nvk", views, objects)
+        angle = np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0)))
+        visibility = np.exp(-0.5 * (angle / 20.0) ** 2)  # (N, V, k)
+        feats = np.einsum("nvk,nkf->nvf", visibility, self.prototypes[layout.kinds])
+        up = views[:, 1]  # sine of the view's true latitude
+        weights = np.stack([np.clip(up, 0, None), 1 - np.abs(up), np.clip(-up, 0, None)], axis=1)
+        style = 1.0 + 0.3 * rng.normal(size=(n, 1, 3))  # per-scene sky/wall/floor strength
+        feats += np.einsum("vb,nb,bf->nvf", weights, style[:, 0], self.backgrounds)
+        feats += np.einsum("v,nf->nvf", weights[:, 1], self.gists[layout.labels])
+        feats += self.noise * rng.normal(size=feats.shape)
+        return feats.reshape(n, n_elev, n_azim, -1).astype(np.float16)
 
 
 def split_sizes(n: int, test: float = 0.2, val: float = 0.1) -> dict[str, int]:
@@ -175,14 +195,9 @@ def write_synthetic_viewgrid(
     if dim < 8:
         raise LarError(f"--dim {dim} is too small (at least 8)")
     rng = np.random.default_rng(seed)
-    n_kinds = max(OBJECTS_PER_SCENE + 1, int(np.ceil(np.sqrt(2 * OBJECTS_PER_SCENE * classes))) + 2)
-    signatures = class_signatures(classes, n_kinds, rng)
-    prototypes = rng.normal(size=(n_kinds, dim)) / np.sqrt(dim) * 4.0
-    backgrounds = rng.normal(size=(3, dim)) / np.sqrt(dim) * 4.0
-    gists = rng.normal(size=(classes, dim)) / np.sqrt(dim) * 0.45
-    labels = balanced_labels(classes, int(np.ceil(instances / classes)), rng)[:instances]
     spec = sun360_grid(*grid)
-    directions = view_directions(spec)
+    scenes = FeatureScenes.draw(classes, dim, spec, noise, rng)
+    labels = balanced_labels(classes, int(np.ceil(instances / classes)), rng)[:instances]
     sizes = split_sizes(instances)
     config = dict(mode="features-only", instances=instances, classes=classes, grid=list(grid),
                   dim=dim, seed=seed, noise=noise)  # fmt: skip
@@ -196,22 +211,21 @@ def write_synthetic_viewgrid(
         proprio_axis="elevation",
         backbone="synthetic",
         provenance=provenance(config),
-        extra={"signatures": signatures.tolist()},
+        extra={"signatures": scenes.signatures.tolist()},
     )
     path = Path(path)
     with atomic_path(path) as tmp:
         with create_viewgrid(tmp, meta, sizes) as handle:
             start = 0
             for split in SPLITS:
-                _fill_split(handle[split], labels[start : start + sizes[split]], signatures,
-                            prototypes, backgrounds, gists, directions, rng, noise, chunk, quiet,
-                            start)  # fmt: skip
+                _fill_split(handle[split], labels[start : start + sizes[split]], scenes, rng, chunk,
+                            quiet, start)  # fmt: skip
                 start += sizes[split]
     return path
 
 
-def _fill_split(group: h5py.Group, labels, signatures, prototypes, backgrounds, gists,
-                directions, rng, noise, chunk, quiet, offset) -> None:  # fmt: skip
+def _fill_split(group: h5py.Group, labels: np.ndarray, scenes: FeatureScenes, rng: np.random.Generator,
+                chunk: int, quiet: bool, offset: int) -> None:  # fmt: skip
     """Generate and write one split's instances in chunks."""
     n = len(labels)
     group["labs"][...] = labels
@@ -219,10 +233,8 @@ def _fill_split(group: h5py.Group, labels, signatures, prototypes, backgrounds, 
     starts = range(0, n, chunk)
     for lo in progress(starts, total=len(starts), desc=f"synthetic {group.name}", quiet=quiet):
         hi = min(lo + chunk, n)
-        layout = scene_layouts(labels[lo:hi], signatures, rng)
-        group["feats"][lo:hi] = _scene_features(
-            layout, directions, prototypes, backgrounds, gists, rng, noise
-        )
+        layout = scene_layouts(labels[lo:hi], scenes.signatures, rng)
+        group["feats"][lo:hi] = scenes.features(layout, rng)
 
 
 # ------------------------------------------------------------------------------------ panoramas
@@ -302,8 +314,7 @@ def write_synthetic_panoramas(
     if width != 2 * height:
         raise LarError(f"--pano-size {width}x{height}: equirectangular panoramas are 2:1 (e.g. 512x256)")
     rng = np.random.default_rng(seed)
-    n_kinds = min(N_SHAPES, max(OBJECTS_PER_SCENE + 1, int(np.ceil(np.sqrt(2 * OBJECTS_PER_SCENE * categories))) + 2))
-    signatures = class_signatures(categories, n_kinds, rng)
+    signatures = class_signatures(categories, min(N_SHAPES, object_kinds(categories)), rng)
     labels = np.repeat(np.arange(categories), per_category)
     layout = scene_layouts(labels, signatures, rng)
     walls = rng.uniform(60, 200, size=(categories, 3))

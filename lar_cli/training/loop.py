@@ -232,7 +232,7 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
         model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
         weight_decay=float(hp["weight_decay"]), foreach=True,
     )
-    if hp["standardise"]:
+    if hp["standardise"] and not run.has_checkpoint("last"):  # a resumed run restores them
         model.sensor.set_standardisation(*feature_statistics(env))
     state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint

@@ -56,13 +56,107 @@ def test_actor_is_a_distribution_over_allowed_moves(head):
 
 def test_classifier_bank_has_separate_heads_and_reuses_the_last_beyond_T():
     bank = ClassifierBank(4, 3, 2)
-    assert bank.heads[0][1].weight.data_ptr() != bank.heads[1][1].weight.data_ptr()
+    assert not torch.equal(bank.weight[0], bank.weight[1])
     bank.eval()
     a = torch.randn(5, 1, 4).expand(5, 3, 4).contiguous()  # same aggregate at every step
     out = bank(a)
     assert out.shape == (5, 3, 3)
     assert not torch.allclose(out[:, 0], out[:, 1])  # different weights per step
     torch.testing.assert_close(out[:, 2], out[:, 1])  # step 3 reuses the last classifier
+
+
+def test_classifier_bank_equals_one_batchnorm_and_linear_per_step():
+    torch.manual_seed(0)
+    bank = ClassifierBank(4, 3, 3)
+    with torch.no_grad():
+        bank.norm_weight.uniform_(0.5, 2.0)
+        bank.norm_bias.normal_()
+    heads = []
+    for t in range(3):
+        norm, linear = torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 3)
+        with torch.no_grad():
+            norm.weight.copy_(bank.norm_weight[t]), norm.bias.copy_(bank.norm_bias[t])
+            linear.weight.copy_(bank.weight[t].T), linear.bias.copy_(bank.bias[t])
+        heads.append(torch.nn.Sequential(norm, linear))
+    a = torch.randn(6, 3, 4) * 3 + 1
+    for mode in ("train", "eval"):
+        bank.train(mode == "train"), [h.train(mode == "train") for h in heads]
+        expected = torch.stack([heads[t](a[:, t]) for t in range(3)], dim=1)
+        torch.testing.assert_close(bank(a), expected)
+    for t in range(3):  # training updated each step's running statistics like its own BatchNorm1d
+        torch.testing.assert_close(bank.running_mean[t], heads[t][0].running_mean)
+        torch.testing.assert_close(bank.running_var[t], heads[t][0].running_var)
+
+
+def test_a_single_classifier_trains_on_every_step_as_one_batch():
+    bank = ClassifierBank(4, 3, 1)
+    a = torch.randn(6, 3, 4)
+    torch.testing.assert_close(bank(a).reshape(18, 3), bank(a.reshape(18, 1, 4)).reshape(18, 3))
+    with pytest.raises(ValueError):
+        ClassifierBank(4, 3, 2)(torch.randn(6, 3, 4))  # 2 heads cannot be trained on 3 steps
+
+
+def test_shared_batch_norm_normalises_each_step_and_averages_the_statistics():
+    from lar_cli.models.parts import per_step_batch_norm
+
+    x = torch.randn(8, 3, 4) * torch.tensor([1.0, 2.0, 3.0])[None, :, None] + 5
+    weight, bias = torch.rand(4) + 0.5, torch.randn(4)
+    mean, var = torch.zeros(4), torch.ones(4)
+    out = per_step_batch_norm(x, weight, bias, mean, var, True, 0.1, 1e-5)
+    for t in range(3):
+        ref = torch.nn.functional.batch_norm(x[:, t], None, None, weight, bias, True, 0.1, 1e-5)
+        torch.testing.assert_close(out[:, t], ref)
+    torch.testing.assert_close(mean, 0.1 * x.mean(dim=0).mean(dim=0))
+    torch.testing.assert_close(var, 0.9 + 0.1 * x.var(dim=0).mean(dim=0))
+
+
+def test_relu_recurrence_gradient_equals_autograd_through_the_loop():
+    from lar_cli.models.parts import _ReluRecurrence
+
+    torch.manual_seed(0)
+    s = torch.randn(4, 5, 6, dtype=torch.double, requires_grad=True)
+    weight = (torch.randn(6, 6, dtype=torch.double) * 0.5).requires_grad_()
+    bias = torch.randn(6, dtype=torch.double, requires_grad=True)
+    assert torch.autograd.gradcheck(_ReluRecurrence.apply, (s, weight, bias))
+    a, steps = torch.zeros(4, 6, dtype=torch.double), []
+    for t in range(5):  # the paper's cell, one step at a time
+        a = torch.relu(s[:, t] + a @ weight + bias)
+        steps.append(a)
+    torch.testing.assert_close(_ReluRecurrence.apply(s, weight, bias), torch.stack(steps, dim=1))
+
+
+def test_known_projection_has_the_gradient_of_the_projection():
+    from lar_cli.models.parts import Dense, _KnownProjection
+
+    layer = Dense(5, 3)
+    x = torch.randn(4, 2, 5)
+    (layer(x) ** 2).sum().backward()
+    expected = layer.weight.grad.clone(), layer.bias.grad.clone()
+    layer.zero_grad()
+    with torch.no_grad():
+        value = layer(x)
+    out = _KnownProjection.apply(value, x, layer.weight, layer.bias)
+    (out**2).sum().backward()
+    torch.testing.assert_close((layer.weight.grad, layer.bias.grad), expected)
+
+
+@pytest.mark.parametrize("cell", ["rnn", "lstm"])
+def test_the_replay_recomputes_the_explored_episode_with_its_dropout(cell):
+    env = toy_env(n=12)
+    model = toy_model(env, cell=cell, dropout=0.5, view_dropout=0.3).train()
+    inst = torch.arange(12)
+    starts = env.random_starts(inst, torch.Generator().manual_seed(1))
+    torch.manual_seed(3)
+    with torch.no_grad():
+        explored = model._explore(env, inst, starts, 3, False, torch.Generator().manual_seed(5), "learned", True)
+    replayed = model._replay(env, explored)
+    assert replayed.requires_grad
+    torch.testing.assert_close(replayed, explored.trajectory.aggregates, atol=1e-5, rtol=1e-5)
+    torch.manual_seed(3)
+    traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(5))
+    assert torch.equal(traj.moves, explored.trajectory.moves)
+    first = model.actor(explored.trajectory.aggregates[:, 0], traj.proprio[:, 0], None)
+    torch.testing.assert_close(traj.move_log_probs[:, 0], first.gather(1, traj.moves[:, :1]).squeeze(1))
 
 
 def test_rollout_is_batched_deterministic_and_follows_its_moves():
@@ -105,9 +199,10 @@ def test_sensor_merge_is_a_linear_map_of_view_and_motion_together():
     table = sensor.motion_table(moves)
     torch.testing.assert_close(table[0], sensor.motion(torch.zeros(2)))  # row 0: no motion
     view = torch.randn(3, 5)
-    joint = torch.cat([sensor.view.weight, sensor.motion[2].weight], dim=1)  # Linear(concat)
-    pre = torch.cat([view, sensor.motion[:2](moves.float())], dim=1) @ joint.T + sensor.view.bias
-    torch.testing.assert_close(sensor(view, table[1:]), sensor.merge(pre))
+    joint = torch.cat([sensor.view.weight, sensor.motion[2].weight.T], dim=0)  # Linear(concat), (in, out)
+    pre = torch.cat([view, sensor.motion[:2](moves.float())], dim=1) @ joint + sensor.view.bias
+    s, _, _ = sensor.step(view, table[1:], (None, None))
+    torch.testing.assert_close(s, sensor.norm(sensor.fuse(torch.relu(pre))))
     assert Sensor(5, 8, 0, 0.0, 0.0).motion_table(moves) is None  # the single-view net ignores motion
 
 

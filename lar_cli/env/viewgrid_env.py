@@ -41,6 +41,7 @@ class ViewGridEnv:
     ):
         self.device = torch.device(device)
         self.feats = torch.from_numpy(split.feats).to(self.device)  # (N, E, A, F) float16
+        self._views = self.feats.view(-1, self.feats.shape[-1])  # the same memory, one row a view
         self.labels = torch.from_numpy(split.labs).to(self.device)
         self.valid = None if split.valid is None else torch.from_numpy(split.valid).to(self.device)
         self.n_elev, self.n_azim = meta.grid.shape
@@ -117,7 +118,8 @@ class ViewGridEnv:
     # -- what the agent senses ------------------------------------------------------------------
     def observe(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
         """The feature vectors seen at ``poses``, (B, F) float32."""
-        return self.feats[instances, poses[:, 0], poses[:, 1]].float()
+        flat = (instances * self.n_elev + poses[:, 0]) * self.n_azim + poses[:, 1]
+        return self._views.index_select(0, flat).float()  # a row gather: faster than 3-D indexing
 
     def proprio(self, poses: torch.Tensor) -> torch.Tensor:
         """The agent's knowledge of its own pose along the proprioceptive axis, scaled to [-1, 1]."""

@@ -36,6 +36,11 @@ def _over_time(per_step: list[torch.Tensor]) -> torch.Tensor | None:
     return torch.stack(per_step, dim=1) if per_step else None
 
 
+def _at(per_step: torch.Tensor | None, t: int) -> torch.Tensor | None:
+    """Step t of a (B, T, ...) tensor, or None."""
+    return None if per_step is None else per_step[:, t]
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """The architecture; stored in every checkpoint so a run can be rebuilt without its data."""
@@ -72,6 +77,17 @@ class Trajectory:
     entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice, for monitoring
 
 
+@dataclass
+class _Episode:
+    """An explored episode and what its replay needs: the sensor's inputs and projections."""
+
+    trajectory: Trajectory
+    masks: list[torch.Tensor] | None  # (B, M) allowed moves at each choice, where views are masked
+    prepared: torch.Tensor | None  # (B, T, F): standardised (dropped-out) views, kept for a replay
+    projected: torch.Tensor | None  # (B, T, H): their projection by the sensor's view layer
+    merge_mask: torch.Tensor | None  # (B, T, H): the sensor's dropout mask after the merge
+
+
 class ActiveRecognizer(nn.Module):
     """SENSOR, AGGREGATOR, CLASSIFIER bank, and ACTOR / LOOKAHEAD where the spec asks for them."""
 
@@ -98,49 +114,121 @@ class ActiveRecognizer(nn.Module):
         generator: torch.Generator,
         policy: str | None = None,
     ) -> Trajectory:
-        """Run a batch of T-step episodes; moves from the actor (arg-max or sampled) or random."""
+        """Run a batch of T-step episodes; moves from the actor (arg-max or sampled) or random.
+
+        Moves are never differentiated (REINFORCE treats them as samples), so the episode is
+        first explored step by step without recording gradients; when gradients are wanted
+        it is then replayed with them, on all T views at once (:meth:`_replay`). A training
+        step is bound by the number of small ops, and this records a few dozen autograd nodes
+        per batch instead of a dozen per step.
+        """
         policy = policy or self.spec.policy
         if policy == "learned" and self.actor is None:
             raise ValueError("this model has no actor; roll it out with policy='random'")
+        replay = torch.is_grad_enabled()
+        with torch.no_grad():
+            episode = self._explore(env, instances, starts, T, greedy, generator, policy, replay)
+        if replay:
+            episode.trajectory.aggregates = self._replay(env, episode)
+        trajectory = episode.trajectory
+        if policy == "learned" and T > 1:
+            trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.masks)
+        return trajectory
+
+    def _explore(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        starts: torch.Tensor,
+        T: int,
+        greedy: bool,
+        generator: torch.Generator,
+        policy: str,
+        keep_inputs: bool,
+    ) -> "_Episode":
+        """The episode step by step: each view, its s_t and a_t, then the next move.
+
+        ``keep_inputs`` keeps the sensor's prepared views and projections for a replay.
+        """
         batch = len(instances)
         state = self.aggregator.initial(batch, env.device)
         a = state[0]
         pose = starts
         table = self.sensor.motion_table(env.motions)  # row 0: the first view's "no motion"
         motion = None if table is None else table[0].expand(batch, -1)
+        view_masks, merge_masks = self.sensor.dropout_masks(batch, T, env.device)
         masked = env.valid is not None
-        aggregates, poses, moves, proprios, log_probs, entropies = [], [], [], [], [], []
+        aggregates, poses, moves, proprios, masks, prepared, projected = [], [], [], [], [], [], []
         proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
         for t in range(T):
             if t:
                 if policy == "learned":
                     mask = env.move_mask(instances, pose) if masked else None
-                    logp = self.actor(a, proprios[-1], mask)
-                    choice = logp.detach()  # the choice itself is not differentiated
+                    choice = self.actor(a, proprios[-1], mask)
                     move = choice.argmax(dim=1) if greedy else sample(choice, generator)
-                    log_probs.append(logp.gather(1, move[:, None]).squeeze(1))
-                    entropies.append(torch.special.entr(choice.exp()).sum(dim=1))
+                    masks.append(mask)
                 else:
                     move = env.random_moves(instances, pose, generator)
                 pose = env.move(pose, move)
                 motion = None if table is None else table[move + 1]
                 proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
                 moves.append(move)
-            a, state = self.aggregator(self.sensor(env.observe(instances, pose), motion), state)
+            step_masks = (_at(view_masks, t), _at(merge_masks, t))
+            s, views, projection = self.sensor.step(env.observe(instances, pose), motion, step_masks)
+            a, state = self.aggregator(s, state)
             aggregates.append(a)
             poses.append(pose)
             proprios.append(proprio)
+            if keep_inputs:
+                prepared.append(views)
+                projected.append(projection)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
-        return Trajectory(
+        trajectory = Trajectory(
             aggregates=_over_time(aggregates),
             poses=_over_time(poses),
             moves=taken,
             motions=motions,
             proprio=_over_time(proprios),
-            move_log_probs=_over_time(log_probs),
-            entropy=_over_time(entropies),
+            move_log_probs=None,
+            entropy=None,
         )
+        return _Episode(
+            trajectory, masks if masked and policy == "learned" else None,
+            _over_time(prepared), _over_time(projected), merge_masks,
+        )  # fmt: skip
+
+    def _replay(self, env: ViewGridEnv, episode: "_Episode") -> torch.Tensor:
+        """a_1..a_T (B, T, H) of an explored episode again, now with gradients."""
+        trajectory = episode.trajectory
+        table = self.sensor.motion_table(env.motions)
+        if table is None:
+            rows = None
+        else:
+            first = torch.zeros_like(trajectory.moves[:, :1])
+            rows = table[torch.cat([first, trajectory.moves + 1], dim=1)]
+        s = self.sensor.replay(episode.prepared, episode.projected, rows, episode.merge_mask)
+        return self.aggregator.replay(s)
+
+    def _policy(
+        self, trajectory: Trajectory, masks: list[torch.Tensor] | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """log pi of the moves taken and the policy's entropy at every choice, (B, T-1) each.
+
+        The rollout chooses each move without recording gradients; the policy is evaluated
+        again here, over all B x (T-1) choices in one batch, to differentiate it. The actor
+        treats rows independently (LayerNorm, Linear), so this is the very distribution the
+        moves were sampled from, at a fraction of the per-step autograd overhead.
+        """
+        a = trajectory.aggregates[:, :-1]
+        batch, choices, hidden = a.shape
+        mask = None if masks is None else torch.stack(masks, dim=1).reshape(batch * choices, -1)
+        log_probs = self.actor(
+            a.reshape(batch * choices, hidden), trajectory.proprio[:, :-1].reshape(batch * choices, -1), mask
+        )
+        taken = log_probs.gather(1, trajectory.moves.reshape(-1, 1)).reshape(batch, choices)
+        entropy = torch.special.entr(log_probs.detach().exp()).sum(dim=1).reshape(batch, choices)
+        return taken, entropy
 
     def classify(self, trajectory: Trajectory) -> torch.Tensor:
         """Class scores after every step, (B, T, C), each from its own classifier."""

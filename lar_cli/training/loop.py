@@ -230,7 +230,7 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
     model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
     optimizer = torch.optim.SGD(
         model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
-        weight_decay=float(hp["weight_decay"]), foreach=True,
+        weight_decay=float(hp["weight_decay"]), fused=True,
     )
     if hp["standardise"] and not run.has_checkpoint("last"):  # a resumed run restores them
         model.sensor.set_standardisation(*feature_statistics(env))

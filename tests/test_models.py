@@ -315,11 +315,15 @@ def test_actor_norm_makes_the_policy_independent_of_the_aggregate_scale():
 
 
 def test_gumbel_sampling_follows_the_distribution_and_the_generator():
-    from lar_cli.models.recognizer import sample
+    from lar_cli.models.recognizer import gumbel_noise, sample
 
     probs = torch.tensor([0.5, 0.3, 0.2, 0.0])
     logp = probs.log().expand(20000, 4)
-    draws = sample(logp, torch.Generator().manual_seed(0))
+
+    def draw(seed: int) -> torch.Tensor:
+        return sample(logp, gumbel_noise(logp.shape, torch.Generator().manual_seed(seed), logp.device))
+
+    draws = draw(0)
     freq = torch.bincount(draws, minlength=4).float() / len(draws)
     torch.testing.assert_close(freq, probs, atol=0.015, rtol=0)
-    assert torch.equal(draws, sample(logp, torch.Generator().manual_seed(0)))
+    assert torch.equal(draws, draw(0)) and not torch.equal(draws, draw(1))

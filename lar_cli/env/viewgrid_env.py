@@ -4,6 +4,11 @@ An episode is an instance (which scene or video) and a pose (elevation index, az
 Every operation here takes a whole batch of episodes as tensors, so a training step never loops
 over episodes in Python. Features stay float16 in memory (the grid of a SUN360-scale split is
 gigabytes); only the gathered views of a batch are converted to float32.
+
+A pose can also be named by its *cell*, ``elevation * n_azim + azimuth``. Moves, proprioception
+and the allowed-move masks are tabulated per cell when the environment is made, so the per-step
+methods on cells (``*_cells``) are one or two table lookups: a rollout's step is bound by the
+number of small ops. The methods on (B, 2) poses give the same answers.
 """
 
 from __future__ import annotations
@@ -52,6 +57,11 @@ class ViewGridEnv:
         self.motions = torch.as_tensor(moves, dtype=torch.long, device=self.device)  # (M, 2)
         self.proprio_axis = meta.proprio_axis
         self.n_classes = len(meta.classes)
+        every = self.pose(torch.arange(self.n_elev * self.n_azim, device=self.device))
+        self._next = self.cell(  # (cells, M): the cell each move leads to
+            self.move(every.repeat_interleave(self.n_moves, dim=0), torch.arange(self.n_moves, device=self.device).repeat(len(every)))
+        ).reshape(len(every), self.n_moves)
+        self._proprio = self.proprio(every)  # (cells, P)
 
     # -- sizes ----------------------------------------------------------------------------------
     @property
@@ -88,6 +98,14 @@ class ViewGridEnv:
         grid = torch.cartesian_prod(elev, azim)
         return grid.reshape(-1, 2)
 
+    def cell(self, poses: torch.Tensor) -> torch.Tensor:
+        """The cell index of (..., 2) poses."""
+        return poses[..., 0] * self.n_azim + poses[..., 1]
+
+    def pose(self, cells: torch.Tensor) -> torch.Tensor:
+        """The (..., 2) pose of cell indices."""
+        return torch.stack([cells // self.n_azim, cells % self.n_azim], dim=-1)
+
     def move(self, poses: torch.Tensor, move_idx: torch.Tensor) -> torch.Tensor:
         """Apply moves; each axis wraps or clamps at its edges as the grid says."""
         target = poses + self.motions[move_idx]
@@ -96,30 +114,48 @@ class ViewGridEnv:
         azim = azim % self.n_azim if self.wrap_azim else azim.clamp(0, self.n_azim - 1)
         return torch.stack([elev, azim], dim=1)
 
+    def move_cells(self, cells: torch.Tensor, move_idx: torch.Tensor) -> torch.Tensor:
+        """:meth:`move` on cells: one table lookup."""
+        return self._next[cells, move_idx]
+
     def move_mask(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
         """(B, M) bool: which moves land on a view that exists (all of them without a mask)."""
-        batch = len(instances)
+        return self.move_mask_cells(instances, self.cell(poses))
+
+    def move_mask_cells(self, instances: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """:meth:`move_mask` on cells."""
         if self.valid is None:
-            return torch.ones((batch, self.n_moves), dtype=torch.bool, device=self.device)
-        every = self.move(
-            poses.repeat_interleave(self.n_moves, dim=0),
-            torch.arange(self.n_moves, device=self.device).repeat(batch),
-        ).reshape(batch, self.n_moves, 2)
-        return self.valid[instances[:, None], every[..., 0], every[..., 1]]
+            return torch.ones((len(instances), self.n_moves), dtype=torch.bool, device=self.device)
+        return self.valid.view(self.n_instances, -1)[instances[:, None], self._next[cells]]
 
     def random_moves(
         self, instances: torch.Tensor, poses: torch.Tensor, generator: torch.Generator
     ) -> torch.Tensor:
         """A uniformly random allowed move for each episode, (B,) long."""
+        return self.random_moves_cells(instances, self.cell(poses), generator)
+
+    def random_moves_cells(
+        self, instances: torch.Tensor, cells: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """:meth:`random_moves` on cells."""
         scores = torch.rand((len(instances), self.n_moves), generator=generator, device=self.device)
-        scores = scores.masked_fill(~self.move_mask(instances, poses), -1.0)
+        if self.valid is not None:
+            scores = scores.masked_fill(~self.move_mask_cells(instances, cells), -1.0)
         return scores.argmax(dim=1)
 
     # -- what the agent senses ------------------------------------------------------------------
     def observe(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
         """The feature vectors seen at ``poses``, (B, F) float32."""
-        flat = (instances * self.n_elev + poses[:, 0]) * self.n_azim + poses[:, 1]
-        return self._views.index_select(0, flat).float()  # a row gather: faster than 3-D indexing
+        return self.observe_cells(instances, self.cell(poses))
+
+    def observe_cells(self, instances: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """:meth:`observe` on cells: a row gather, faster than indexing the 4-D grid."""
+        rows = instances * (self.n_elev * self.n_azim) + cells
+        return self._views.index_select(0, rows).float()
+
+    def proprio_cells(self, cells: torch.Tensor) -> torch.Tensor:
+        """:meth:`proprio` on cells: one table lookup."""
+        return self._proprio[cells]
 
     def proprio(self, poses: torch.Tensor) -> torch.Tensor:
         """The agent's knowledge of its own pose along the proprioceptive axis, scaled to [-1, 1]."""

@@ -128,6 +128,7 @@ class Sensor(nn.Module):
         super().__init__()
         self.register_buffer("feat_mean", torch.zeros(feature_dim))
         self.register_buffer("feat_scale", torch.ones(feature_dim))
+        self.register_buffer("feat_shift", torch.zeros(feature_dim), persistent=False)  # -mean * scale
         self.view_dropout, self.dropout = view_dropout, dropout
         self.view = Dense(feature_dim, hidden)
         if motion_dim:
@@ -141,6 +142,14 @@ class Sensor(nn.Module):
         """Use these per-dimension statistics of the training views from now on."""
         self.feat_mean.copy_(mean)
         self.feat_scale.copy_(1.0 / std.clamp_min(1e-6))
+        self._update_shift()
+
+    def _update_shift(self) -> None:
+        self.feat_shift.copy_(-self.feat_mean * self.feat_scale)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:  # noqa: D102
+        super()._load_from_state_dict(*args, **kwargs)
+        self._update_shift()  # the shift is derived from the loaded statistics
 
     def motion_table(self, motions: torch.Tensor) -> torch.Tensor | None:
         """The motion pipeline's output for "no motion" (row 0) and every move (rows 1..M)."""
@@ -160,7 +169,7 @@ class Sensor(nn.Module):
 
     def prepare(self, views: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """Standardised (and dropped-out) views: the input of the view projection."""
-        views = (views - self.feat_mean) * self.feat_scale
+        views = torch.addcmul(self.feat_shift, views, self.feat_scale)  # (views - mean) * scale
         return views if mask is None else views * mask
 
     def _merge(self, projected: torch.Tensor, motion_rows: torch.Tensor | None) -> torch.Tensor:
@@ -226,10 +235,10 @@ class _ReluRecurrence(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):  # noqa: D102
         out, weight = ctx.saved_tensors
-        grad, positive, weight_t = grad.transpose(0, 1), out > 0, weight.t().contiguous()
-        per_step = [grad[-1] * positive[-1]]
+        grad, relu_backward = grad.transpose(0, 1), torch.ops.aten.threshold_backward
+        per_step = [relu_backward(grad[-1], out[-1], 0)]
         for t in range(out.shape[0] - 2, -1, -1):
-            per_step.append(torch.addmm(grad[t], per_step[-1], weight_t) * positive[t])
+            per_step.append(relu_backward(torch.addmm(grad[t], per_step[-1], weight.t()), out[t], 0))
         grad_pre = torch.stack(per_step[::-1])  # (T, B, H): the gradient at each pre-activation
         hidden = out.shape[-1]
         grad_weight = out[:-1].reshape(-1, hidden).t() @ grad_pre[1:].reshape(-1, hidden)

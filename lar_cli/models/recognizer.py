@@ -20,15 +20,19 @@ POLICIES = ("learned", "random")
 READOUTS = ("step", "average", "first")
 
 
-def sample(log_probs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """One draw per row from categorical log-probabilities, by the Gumbel-max trick.
+def gumbel_noise(shape: tuple[int, ...], generator: torch.Generator, device: torch.device) -> torch.Tensor:
+    """Standard Gumbel noise: arg-max(log p + noise) is an exact draw from p (the Gumbel-max trick).
 
-    Exact sampling like ``torch.multinomial``, but a handful of elementwise ops: several times
-    cheaper for the small (batch x moves) matrices of a training step.
+    Drawn for a whole episode at once, it makes each step's sampling a single add and arg-max:
+    several times cheaper than ``torch.multinomial`` for small (batch x moves) matrices.
     """
-    uniform = torch.rand(log_probs.shape, generator=generator, device=log_probs.device)
-    gumbel = -torch.log(-torch.log(uniform.clamp_min(1e-20)))
-    return (log_probs + gumbel).argmax(dim=1)
+    uniform = torch.rand(shape, generator=generator, device=device)
+    return -torch.log(-torch.log(uniform.clamp_min(1e-20)))
+
+
+def sample(log_probs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """One draw per row from categorical log-probabilities, given :func:`gumbel_noise`."""
+    return (log_probs + noise).argmax(dim=1)
 
 
 def _over_time(per_step: list[torch.Tensor]) -> torch.Tensor | None:
@@ -153,31 +157,32 @@ class ActiveRecognizer(nn.Module):
         batch = len(instances)
         state = self.aggregator.initial(batch, env.device)
         a = state[0]
-        pose = starts
+        cells = env.cell(starts)
         table = self.sensor.motion_table(env.motions)  # row 0: the first view's "no motion"
         motion = None if table is None else table[0].expand(batch, -1)
         view_masks, merge_masks = self.sensor.dropout_masks(batch, T, env.device)
-        masked = env.valid is not None
-        aggregates, poses, moves, proprios, masks, prepared, projected = [], [], [], [], [], [], []
-        proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
+        learned, masked = policy == "learned", env.valid is not None
+        noise = gumbel_noise((T - 1, batch, env.n_moves), generator, env.device) if learned and not greedy else None
+        aggregates, path, moves, proprios, masks, prepared, projected = [], [], [], [], [], [], []
+        proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
         for t in range(T):
             if t:
-                if policy == "learned":
-                    mask = env.move_mask(instances, pose) if masked else None
+                if learned:
+                    mask = env.move_mask_cells(instances, cells) if masked else None
                     choice = self.actor(a, proprios[-1], mask)
-                    move = choice.argmax(dim=1) if greedy else sample(choice, generator)
+                    move = choice.argmax(dim=1) if greedy else sample(choice, noise[t - 1])
                     masks.append(mask)
                 else:
-                    move = env.random_moves(instances, pose, generator)
-                pose = env.move(pose, move)
-                motion = None if table is None else table[move + 1]
-                proprio = env.proprio(pose)[:, : self.spec.proprio_dim]
+                    move = env.random_moves_cells(instances, cells, generator)
+                cells = env.move_cells(cells, move)
+                motion = None if table is None else table.index_select(0, move + 1)
+                proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
                 moves.append(move)
             step_masks = (_at(view_masks, t), _at(merge_masks, t))
-            s, views, projection = self.sensor.step(env.observe(instances, pose), motion, step_masks)
+            s, views, projection = self.sensor.step(env.observe_cells(instances, cells), motion, step_masks)
             a, state = self.aggregator(s, state)
             aggregates.append(a)
-            poses.append(pose)
+            path.append(cells)
             proprios.append(proprio)
             if keep_inputs:
                 prepared.append(views)
@@ -186,7 +191,7 @@ class ActiveRecognizer(nn.Module):
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
         trajectory = Trajectory(
             aggregates=_over_time(aggregates),
-            poses=_over_time(poses),
+            poses=env.pose(_over_time(path)),
             moves=taken,
             motions=motions,
             proprio=_over_time(proprios),
@@ -194,7 +199,7 @@ class ActiveRecognizer(nn.Module):
             entropy=None,
         )
         return _Episode(
-            trajectory, masks if masked and policy == "learned" else None,
+            trajectory, masks if masked and learned else None,
             _over_time(prepared), _over_time(projected), merge_masks,
         )  # fmt: skip
 
@@ -206,7 +211,8 @@ class ActiveRecognizer(nn.Module):
             rows = None
         else:
             first = torch.zeros_like(trajectory.moves[:, :1])
-            rows = table[torch.cat([first, trajectory.moves + 1], dim=1)]
+            index = torch.cat([first, trajectory.moves + 1], dim=1)
+            rows = table.index_select(0, index.reshape(-1)).view(*index.shape, -1)
         s = self.sensor.replay(episode.prepared, episode.projected, rows, episode.merge_mask)
         return self.aggregator.replay(s)
 

@@ -26,7 +26,7 @@ from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.defaults import neural_defaults
-from lar_cli.training.loop import Recipe, build_spec, train_epoch
+from lar_cli.training.loop import Recipe, build_spec, make_optimizer, train_epoch
 
 RECIPE = Recipe(policy="learned", memory=True, lookahead=True)  # the look-ahead active RNN
 
@@ -81,7 +81,7 @@ def main() -> None:
             torch.manual_seed(0)
             hp = dict(neural_defaults("sun360", True, True, True), batch_size=batch)
             model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
-            opt = torch.optim.SGD(model.parameters(), lr=hp["lr"], momentum=0.9, weight_decay=5e-3)
+            opt = make_optimizer(model, hp)
             flops = step_flops(model, env, hp, batch, majority)
             rate = matmul_rate()
             gen = torch.Generator().manual_seed(0)

@@ -96,7 +96,7 @@ def test_a_single_classifier_trains_on_every_step_as_one_batch():
         ClassifierBank(4, 3, 2)(torch.randn(6, 3, 4))  # 2 heads cannot be trained on 3 steps
 
 
-def test_shared_batch_norm_normalises_each_step_and_averages_the_statistics():
+def test_shared_batch_norm_normalises_each_step_like_successive_batchnorm_calls():
     from lar_cli.models.parts import per_step_batch_norm
 
     x = torch.randn(8, 3, 4) * torch.tensor([1.0, 2.0, 3.0])[None, :, None] + 5
@@ -106,8 +106,11 @@ def test_shared_batch_norm_normalises_each_step_and_averages_the_statistics():
     for t in range(3):
         ref = torch.nn.functional.batch_norm(x[:, t], None, None, weight, bias, True, 0.1, 1e-5)
         torch.testing.assert_close(out[:, t], ref)
-    torch.testing.assert_close(mean, 0.1 * x.mean(dim=0).mean(dim=0))
-    torch.testing.assert_close(var, 0.9 + 0.1 * x.var(dim=0).mean(dim=0))
+    reference = torch.nn.BatchNorm1d(4)
+    for t in range(3):
+        reference(x[:, t])
+    torch.testing.assert_close(mean, reference.running_mean)
+    torch.testing.assert_close(var, reference.running_var)
 
 
 def test_relu_recurrence_gradient_equals_autograd_through_the_loop():
@@ -327,3 +330,28 @@ def test_gumbel_sampling_follows_the_distribution_and_the_generator():
     freq = torch.bincount(draws, minlength=4).float() / len(draws)
     torch.testing.assert_close(freq, probs, atol=0.015, rtol=0)
     assert torch.equal(draws, draw(0)) and not torch.equal(draws, draw(1))
+
+
+@pytest.mark.parametrize("cell", ["rnn", "lstm"])
+def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell):
+    """The batched replay is an optimisation: every parameter gets the gradient that
+    differentiating the explored episode step by step gives."""
+    env = toy_env(n=12)
+    model = toy_model(env, cell=cell, lookahead=True).train()
+    inst = torch.arange(12)
+    starts = env.random_starts(inst, torch.Generator().manual_seed(1))
+
+    def gradients(trajectory) -> dict[str, torch.Tensor]:
+        model.zero_grad()
+        hybrid_loss(model, trajectory, env.labels[inst], 0, lam=1.5, baseline="batch").total.backward()
+        return {name: p.grad.clone() for name, p in model.named_parameters()}
+
+    replayed = gradients(model.rollout(env, inst, starts, 3, True, torch.Generator()))
+    episode = model._explore(env, inst, starts, 3, True, torch.Generator(), "learned", False)  # with autograd
+    reference = episode.trajectory
+    reference.move_log_probs, reference.entropy = model._policy(reference, None)
+    stepwise = gradients(reference)
+    assert stepwise.keys() == replayed.keys()
+    for name, grad in stepwise.items():
+        assert grad.abs().sum() > 0, name
+        torch.testing.assert_close(replayed[name], grad, atol=1e-5, rtol=1e-4, msg=name)

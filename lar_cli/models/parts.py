@@ -58,7 +58,7 @@ def per_step_batch_norm(
     ``F.batch_norm`` call normalises every step with its own batch statistics, as T calls of a
     BatchNorm1d on x[:, t] would. Parameters and statistics are either (T, H), one set per step
     (updated in place: pass views), or (H,), shared by all steps; shared running statistics
-    are then updated once, with the average of the steps' statistics.
+    then end where T successive BatchNorm1d calls on steps 1..T would leave them.
     """
     batch, steps, hidden = x.shape
     shared = running_mean.dim() == 1
@@ -69,9 +69,12 @@ def per_step_batch_norm(
         weight, bias = weight.reshape(-1), bias.reshape(-1)
         mean, var = running_mean.reshape(-1), running_var.reshape(-1)
     out = F.batch_norm(x.reshape(batch, steps * hidden), mean, var, weight, bias, training, momentum, eps)
-    if shared and training:
-        running_mean.copy_(mean.view(steps, hidden).mean(dim=0))
-        running_var.copy_(var.view(steps, hidden).mean(dim=0))
+    if shared and training:  # mean[t] = (1-m) r + m stat_t; apply the T updates in order
+        keep = 1.0 - momentum
+        weights = keep ** torch.arange(steps - 1, -1, -1, dtype=x.dtype, device=x.device)[:, None]
+        for stat, updated in ((running_mean, mean), (running_var, var)):
+            per_step = updated.view(steps, hidden) - keep * stat  # m * stat_t
+            stat.mul_(keep**steps).add_((weights * per_step).sum(dim=0))
     return out.view(batch, steps, hidden)
 
 

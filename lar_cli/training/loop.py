@@ -218,6 +218,18 @@ def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRe
     return model.eval()
 
 
+def make_optimizer(model: ActiveRecognizer, hp: dict[str, Any]) -> torch.optim.SGD:
+    """SGD with momentum and weight decay, created once per run (its momentum is checkpointed).
+
+    ``fused``: one kernel over all parameters, about 2.5x faster than ``foreach`` on CPU,
+    where the latter falls back to one op per parameter tensor.
+    """
+    return torch.optim.SGD(
+        model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
+        weight_decay=float(hp["weight_decay"]), fused=True,
+    )  # fmt: skip
+
+
 def fit(context: "TrainContext", recipe: Recipe) -> None:
     """Train a neural method into ``context.run``, continuing from its last checkpoint if any."""
     hp, run, device, T = context.config, context.run, context.device, context.T
@@ -228,10 +240,7 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
     env = ViewGridEnv(context.train, context.meta, device=device)
     val_env = ViewGridEnv(context.val, context.meta, device=device)
     model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
-    optimizer = torch.optim.SGD(
-        model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
-        weight_decay=float(hp["weight_decay"]), fused=True,
-    )
+    optimizer = make_optimizer(model, hp)
     if hp["standardise"] and not run.has_checkpoint("last"):  # a resumed run restores them
         model.sensor.set_standardisation(*feature_statistics(env))
     state = _restore(run, model, optimizer, generator, device)

@@ -355,3 +355,25 @@ def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell):
     for name, grad in stepwise.items():
         assert grad.abs().sum() > 0, name
         torch.testing.assert_close(replayed[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_random_moves_are_seen_all_at_once_as_step_by_step(train):
+    env = toy_env(n=12)
+    model = toy_model(env, policy="random").train(train)
+    inst = torch.arange(12)
+    starts = env.random_starts(inst, torch.Generator().manual_seed(1))
+    traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(4))  # replayed
+    assert traj.aggregates.requires_grad
+    with torch.no_grad():
+        stepwise = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(4))
+        torch.testing.assert_close(stepwise.aggregates, traj.aggregates, atol=1e-5, rtol=1e-5)
+        table = model.sensor.motion_table(env.motions)
+        state, rows = model.aggregator.initial(12, env.device), table[0].expand(12, -1)
+        for t in range(3):
+            if t:
+                rows = table[traj.moves[:, t - 1] + 1]
+                assert torch.equal(traj.poses[:, t], env.move(traj.poses[:, t - 1], traj.moves[:, t - 1]))
+            s, _, _ = model.sensor.step(env.observe(inst, traj.poses[:, t]), rows, (None, None))
+            a, state = model.aggregator(s, state)
+            torch.testing.assert_close(traj.aggregates[:, t], a, atol=1e-5, rtol=1e-5)

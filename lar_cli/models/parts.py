@@ -203,12 +203,19 @@ class Sensor(nn.Module):
     def replay(
         self,
         prepared: torch.Tensor,
-        projected: torch.Tensor,
+        projected: torch.Tensor | None,
         motion_rows: torch.Tensor | None,
         merge_mask: torch.Tensor | None,
     ) -> torch.Tensor:
-        """s_1..s_T (B, T, H) with gradients, from what :meth:`step` returned for each step."""
-        projected = _KnownProjection.apply(projected, prepared, self.view.weight, self.view.bias)
+        """s_1..s_T (B, T, H) of all steps at once, from the prepared views (B, T, F).
+
+        ``projected``: their projections as :meth:`step` computed them (only the gradient is
+        then new); None projects them here.
+        """
+        if projected is None:
+            projected = self.view(prepared)
+        else:
+            projected = _KnownProjection.apply(projected, prepared, self.view.weight, self.view.bias)
         pre = self._merge(projected, motion_rows)
         norm = self.norm
         s = per_step_batch_norm(

@@ -88,7 +88,7 @@ class _Episode:
     trajectory: Trajectory
     masks: list[torch.Tensor] | None  # (B, M) allowed moves at each choice, where views are masked
     prepared: torch.Tensor | None  # (B, T, F): standardised (dropped-out) views, kept for a replay
-    projected: torch.Tensor | None  # (B, T, H): their projection by the sensor's view layer
+    projected: torch.Tensor | None  # (B, T, H): their projections, where exploring computed them
     merge_mask: torch.Tensor | None  # (B, T, H): the sensor's dropout mask after the merge
 
 
@@ -124,7 +124,10 @@ class ActiveRecognizer(nn.Module):
         first explored step by step without recording gradients; when gradients are wanted
         it is then replayed with them, on all T views at once (:meth:`_replay`). A training
         step is bound by the number of small ops, and this records a few dozen autograd nodes
-        per batch instead of a dozen per step.
+        per batch instead of a dozen per step. Random moves do not depend on what was seen,
+        so when training them, exploring only walks the grid and the replay computes the rest.
+        (Evaluation keeps the step-by-step pass: its batches are large, and one pass over all
+        B x T views at once was slower than T passes over cache-sized ones.)
         """
         policy = policy or self.spec.policy
         if policy == "learned" and self.actor is None:
@@ -152,7 +155,8 @@ class ActiveRecognizer(nn.Module):
     ) -> "_Episode":
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
-        ``keep_inputs`` keeps the sensor's prepared views and projections for a replay.
+        ``keep_inputs`` keeps the sensor's prepared views and projections for a replay. Random
+        moves need no view, so with a replay to come the walk is all there is to explore.
         """
         batch = len(instances)
         state = self.aggregator.initial(batch, env.device)
@@ -162,6 +166,7 @@ class ActiveRecognizer(nn.Module):
         motion = None if table is None else table[0].expand(batch, -1)
         view_masks, merge_masks = self.sensor.dropout_masks(batch, T, env.device)
         learned, masked = policy == "learned", env.valid is not None
+        blind = keep_inputs and not learned
         noise = gumbel_noise((T - 1, batch, env.n_moves), generator, env.device) if learned and not greedy else None
         aggregates, path, moves, proprios, masks, prepared, projected = [], [], [], [], [], [], []
         proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
@@ -178,20 +183,26 @@ class ActiveRecognizer(nn.Module):
                 motion = None if table is None else table.index_select(0, move + 1)
                 proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
                 moves.append(move)
+            path.append(cells)
+            proprios.append(proprio)
+            if blind:
+                continue
             step_masks = (_at(view_masks, t), _at(merge_masks, t))
             s, views, projection = self.sensor.step(env.observe_cells(instances, cells), motion, step_masks)
             a, state = self.aggregator(s, state)
             aggregates.append(a)
-            path.append(cells)
-            proprios.append(proprio)
             if keep_inputs:
                 prepared.append(views)
                 projected.append(projection)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
+        cells, prepared_views = _over_time(path), _over_time(prepared)
+        if blind:  # every view of the walk, prepared at once
+            seen = env.observe_cells(instances.repeat_interleave(T), cells.reshape(-1)).view(batch, T, -1)
+            prepared_views = self.sensor.prepare(seen, view_masks)
         trajectory = Trajectory(
             aggregates=_over_time(aggregates),
-            poses=env.pose(_over_time(path)),
+            poses=env.pose(cells),
             moves=taken,
             motions=motions,
             proprio=_over_time(proprios),
@@ -200,7 +211,7 @@ class ActiveRecognizer(nn.Module):
         )
         return _Episode(
             trajectory, masks if masked and learned else None,
-            _over_time(prepared), _over_time(projected), merge_masks,
+            prepared_views, _over_time(projected), merge_masks,
         )  # fmt: skip
 
     def _replay(self, env: ViewGridEnv, episode: "_Episode") -> torch.Tensor:

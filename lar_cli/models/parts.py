@@ -88,12 +88,12 @@ class _KnownProjection(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, value, x, weight, bias):  # noqa: D102
+    def forward(ctx, value, x, weight, bias):
         ctx.save_for_backward(x)
         return value.view_as(value)
 
     @staticmethod
-    def backward(ctx, grad):  # noqa: D102
+    def backward(ctx, grad):
         (x,) = ctx.saved_tensors
         flat_grad, flat_x = grad.reshape(-1, grad.shape[-1]), x.reshape(-1, x.shape[-1])
         return None, None, flat_x.t() @ flat_grad, flat_grad.sum(dim=0)
@@ -150,7 +150,7 @@ class Sensor(nn.Module):
     def _update_shift(self) -> None:
         self.feat_shift.copy_(-self.feat_mean * self.feat_scale)
 
-    def _load_from_state_dict(self, *args, **kwargs) -> None:  # noqa: D102
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
         super()._load_from_state_dict(*args, **kwargs)
         self._update_shift()  # the shift is derived from the loaded statistics
 
@@ -235,7 +235,7 @@ class _ReluRecurrence(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, s, weight, bias):  # noqa: D102
+    def forward(ctx, s, weight, bias):
         steps = [torch.relu(s[:, 0] + bias)]
         for t in range(1, s.shape[1]):
             steps.append(torch.relu(torch.addmm(s[:, t] + bias, steps[-1], weight)))
@@ -243,7 +243,7 @@ class _ReluRecurrence(torch.autograd.Function):
         return torch.stack(steps, dim=1)
 
     @staticmethod
-    def backward(ctx, grad):  # noqa: D102
+    def backward(ctx, grad):
         out, weight = ctx.saved_tensors
         grad, relu_backward = grad.transpose(0, 1), torch.ops.aten.threshold_backward
         per_step = [relu_backward(grad[-1], out[-1], 0)]

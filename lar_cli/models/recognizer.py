@@ -152,7 +152,7 @@ class ActiveRecognizer(nn.Module):
         generator: torch.Generator,
         policy: str,
         keep_inputs: bool,
-    ) -> "_Episode":
+    ) -> _Episode:
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
         ``keep_inputs`` keeps the sensor's prepared views and projections for a replay. Random
@@ -214,7 +214,7 @@ class ActiveRecognizer(nn.Module):
             prepared_views, _over_time(projected), merge_masks,
         )  # fmt: skip
 
-    def _replay(self, env: ViewGridEnv, episode: "_Episode") -> torch.Tensor:
+    def _replay(self, env: ViewGridEnv, episode: _Episode) -> torch.Tensor:
         """a_1..a_T (B, T, H) of an explored episode again, now with gradients."""
         trajectory = episode.trajectory
         table = self.sensor.motion_table(env.motions)

@@ -17,7 +17,7 @@ from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.errors import LarError, file_error
 from lar_cli.evaluation.evaluate import load_test, run_config, run_data_path
-from lar_cli.evaluation.plots import plt
+from lar_cli.evaluation.plots import pyplot
 from lar_cli.methods import get_method
 from lar_cli.provenance import atomic_path, utc_now
 from lar_cli.runs import RunDir
@@ -101,6 +101,7 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
     (right, as in the paper's figure); the label believed after the step is its title, green when
     right and red when wrong. The grid keeps its true proportions (square for 12 x 12)."""
     n, T = episodes.poses.shape[:2]
+    plt = pyplot()
     fig = plt.figure(figsize=(3.3 * T + 0.6, 2.3 * n + 0.6))
     rows = fig.add_gridspec(n, 2 * T, width_ratios=[3, 2] * T, hspace=0.4, wspace=0.06)
     for r in range(n):

@@ -6,14 +6,23 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-import matplotlib
+from lar_cli import __version__
+from lar_cli.evaluation.tables import GROUPS, Curve, rank, curves
+from lar_cli.provenance import atomic_path, utc_now
 
-matplotlib.use("Agg")  # files only: no display on servers, CI or SLURM nodes
-import matplotlib.pyplot as plt  # noqa: E402
+def pyplot() -> Any:
+    """matplotlib's pyplot on the file-only Agg backend, imported on first use.
 
-from lar_cli import __version__  # noqa: E402
-from lar_cli.evaluation.tables import GROUPS, Curve, rank, curves  # noqa: E402
-from lar_cli.provenance import atomic_path, utc_now  # noqa: E402
+    Importing matplotlib takes most of a second, so only the commands that draw pay for it;
+    Agg because plots are files here (no display on servers, CI or SLURM nodes).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
 
 # One line style per group, so the paper's four families read apart even in grey print.
 _STYLE = {"passive": ("s", ":"), "random": ("^", "--"), "prior": ("D", "-."), "ours": ("o", "-")}
@@ -46,6 +55,7 @@ def _panel(ax: Any, dataset: str, dataset_curves: list[Curve], colours: dict[str
 def plot_accuracy(records: Sequence[dict[str, Any]], out: str | Path) -> Path:
     """Write the PNG of accuracy (mean +- s.e. over seeds) against step for every method."""
     per_dataset = curves(records)
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(per_dataset), figsize=(5.2 * len(per_dataset), 4.4), squeeze=False)
     methods = sorted({c.method: c for cs in per_dataset.values() for c in cs}.values(),
                      key=lambda c: rank(c.group, c.method))

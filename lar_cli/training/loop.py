@@ -91,22 +91,25 @@ def episode_accuracy(
     return (correct / max(len(instances), 1)).tolist(), hist.tolist()
 
 
-def feature_statistics(env: ViewGridEnv, chunk: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+def feature_statistics(env: ViewGridEnv, rows: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-dimension mean and standard deviation over every existing training view.
 
-    Accumulated in float64 a chunk of instances at a time, so no float32 copy of the split is made.
+    Accumulated in float64 over blocks of ``rows`` views, so the transient copies stay a few
+    tens of MB (a block of 256 instances of a 12 x 12 x 1024 grid in float64 is 0.3 GB).
     """
+    views = env.feats.reshape(-1, env.feature_dim)
+    valid = None if env.valid is None else env.valid.reshape(-1)
     total = torch.zeros(env.feature_dim, dtype=torch.float64, device=env.device)
     squares = torch.zeros_like(total)
     count = 0
-    for lo in range(0, env.n_instances, chunk):
-        views = env.feats[lo : lo + chunk].reshape(-1, env.feature_dim)
-        if env.valid is not None:
-            views = views[env.valid[lo : lo + chunk].reshape(-1)]
-        views = views.double()
-        total += views.sum(dim=0)
-        squares += (views * views).sum(dim=0)
-        count += len(views)
+    for lo in range(0, len(views), rows):
+        block = views[lo : lo + rows]
+        if valid is not None:
+            block = block[valid[lo : lo + rows]]
+        block = block.double()
+        total += block.sum(dim=0)
+        squares += (block * block).sum(dim=0)
+        count += len(block)
     mean = total / max(count, 1)
     std = (squares / max(count, 1) - mean * mean).clamp_min(0).sqrt()
     return mean.float(), std.float()

@@ -58,9 +58,9 @@ class ViewGridEnv:
         self.proprio_axis = meta.proprio_axis
         self.n_classes = len(meta.classes)
         every = self.pose(torch.arange(self.n_elev * self.n_azim, device=self.device))
-        self._next = self.cell(  # (cells, M): the cell each move leads to
-            self.move(every.repeat_interleave(self.n_moves, dim=0), torch.arange(self.n_moves, device=self.device).repeat(len(every)))
-        ).reshape(len(every), self.n_moves)
+        each_move = torch.arange(self.n_moves, device=self.device).repeat(len(every))
+        landed = self.move(every.repeat_interleave(self.n_moves, dim=0), each_move)
+        self._next = self.cell(landed).reshape(len(every), self.n_moves)  # (cells, M): where each move leads
         self._proprio = self.proprio(every)  # (cells, P)
 
     # -- sizes ----------------------------------------------------------------------------------

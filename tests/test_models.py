@@ -377,3 +377,15 @@ def test_random_moves_are_seen_all_at_once_as_step_by_step(train):
             s, _, _ = model.sensor.step(env.observe(inst, traj.poses[:, t]), rows, (None, None))
             a, state = model.aggregator(s, state)
             torch.testing.assert_close(traj.aggregates[:, t], a, atol=1e-5, rtol=1e-5)
+
+
+def test_a_loaded_sensor_standardises_with_the_loaded_statistics():
+    from lar_cli.models import Sensor
+
+    trained = Sensor(5, 8, 4, 0.0, 0.0)
+    trained.set_standardisation(torch.arange(5.0), torch.full((5,), 2.0))
+    loaded = Sensor(5, 8, 4, 0.0, 0.0)
+    loaded.load_state_dict(trained.state_dict())
+    views = torch.randn(3, 5)
+    torch.testing.assert_close(loaded.prepare(views, None), (views - torch.arange(5.0)) / 2.0)
+    assert "feat_shift" not in trained.state_dict()  # derived, so old checkpoints need not carry it

@@ -2,7 +2,8 @@
 
 Prints one table: seconds per epoch, episodes per second and the fraction of the machine's
 dense matmul rate that a training step reaches, for each (threads, batch size), plus the peak
-resident memory against the float16 feature bytes that training holds (train + val splits).
+resident memory against the float16 feature bytes that training holds (train + val splits),
+over what a run does: the view statistics, the epochs and a validation pass (not timed).
 The matmul rate is measured in the same run, right before each configuration, so the ratio
 stays meaningful on a shared machine; CPU seconds (process time) are printed beside wall
 seconds because on a busy machine the process gets only part of a core.
@@ -26,7 +27,9 @@ from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.defaults import neural_defaults
-from lar_cli.training.loop import Recipe, build_spec, make_optimizer, train_epoch
+from lar_cli.training.loop import (
+    Recipe, build_spec, episode_accuracy, feature_statistics, fixed_episodes, make_optimizer, train_epoch,
+)  # fmt: skip
 
 RECIPE = Recipe(policy="learned", memory=True, lookahead=True)  # the look-ahead active RNN
 
@@ -69,8 +72,10 @@ def main() -> None:
     grid = open_viewgrid(args.data)
     train, val = grid.load_split("train"), grid.load_split("val")
     feature_bytes = train.feats.nbytes + val.feats.nbytes
-    env = ViewGridEnv(train, grid.meta)
+    env, val_env = ViewGridEnv(train, grid.meta), ViewGridEnv(val, grid.meta)
     majority = int(torch.bincount(env.labels).argmax())
+    statistics = feature_statistics(env)  # as a run does first, so the peak below is a run's
+    val_instances, val_starts = fixed_episodes(val_env, 16, 0, "cpu")
     print(f"data: {args.data} train {len(train)} val {len(val)}; T=5; features held {feature_bytes / 2**30:.2f} GiB")
     print("| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes | episodes/s | step GFLOP |"
           " achieved GFLOP/s | matmul GFLOP/s | fraction |")  # fmt: skip
@@ -81,6 +86,7 @@ def main() -> None:
             torch.manual_seed(0)
             hp = dict(neural_defaults("sun360", True, True, True), batch_size=batch)
             model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
+            model.sensor.set_standardisation(*statistics)
             opt = make_optimizer(model, hp)
             flops = step_flops(model, env, hp, batch, majority)
             rate = matmul_rate()
@@ -90,6 +96,7 @@ def main() -> None:
                 train_epoch(model, opt, env, hp, 5, majority, gen)
             per_epoch = (time.perf_counter() - began) / args.epochs
             cpu_per_epoch = (time.process_time() - cpu_began) / args.epochs
+            episode_accuracy(model, val_env, val_instances, val_starts, 5, "step", 0)  # memory only
             achieved = flops * math.ceil(env.n_instances / batch) / per_epoch
             print(f"| {threads} | {batch} | {per_epoch:.2f} | {cpu_per_epoch:.2f} |"
                   f" {7200 * per_epoch / env.n_instances:.2f} | {env.n_instances / per_epoch:.0f} |"

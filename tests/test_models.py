@@ -388,4 +388,4 @@ def test_a_loaded_sensor_standardises_with_the_loaded_statistics():
     loaded.load_state_dict(trained.state_dict())
     views = torch.randn(3, 5)
     torch.testing.assert_close(loaded.prepare(views, None), (views - torch.arange(5.0)) / 2.0)
-    assert "feat_shift" not in trained.state_dict()  # derived, so old checkpoints need not carry it
+    assert {k for k in trained.state_dict() if k.startswith("feat_")} == {"feat_mean", "feat_scale"}

@@ -131,7 +131,6 @@ class Sensor(nn.Module):
         super().__init__()
         self.register_buffer("feat_mean", torch.zeros(feature_dim))
         self.register_buffer("feat_scale", torch.ones(feature_dim))
-        self.register_buffer("feat_shift", torch.zeros(feature_dim), persistent=False)  # -mean * scale
         self.view_dropout, self.dropout = view_dropout, dropout
         self.view = Dense(feature_dim, hidden)
         if motion_dim:
@@ -145,14 +144,6 @@ class Sensor(nn.Module):
         """Use these per-dimension statistics of the training views from now on."""
         self.feat_mean.copy_(mean)
         self.feat_scale.copy_(1.0 / std.clamp_min(1e-6))
-        self._update_shift()
-
-    def _update_shift(self) -> None:
-        self.feat_shift.copy_(-self.feat_mean * self.feat_scale)
-
-    def _load_from_state_dict(self, *args, **kwargs) -> None:
-        super()._load_from_state_dict(*args, **kwargs)
-        self._update_shift()  # the shift is derived from the loaded statistics
 
     def motion_table(self, motions: torch.Tensor) -> torch.Tensor | None:
         """The motion pipeline's output for "no motion" (row 0) and every move (rows 1..M)."""
@@ -172,7 +163,7 @@ class Sensor(nn.Module):
 
     def prepare(self, views: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """Standardised (and dropped-out) views: the input of the view projection."""
-        views = torch.addcmul(self.feat_shift, views, self.feat_scale)  # (views - mean) * scale
+        views = (views - self.feat_mean) * self.feat_scale
         return views if mask is None else views * mask
 
     def _merge(self, projected: torch.Tensor, motion_rows: torch.Tensor | None) -> torch.Tensor:

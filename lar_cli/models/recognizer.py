@@ -77,8 +77,8 @@ class Trajectory:
     moves: torch.Tensor  # (B, T-1): index of the move taken before views 2..T
     motions: torch.Tensor  # (B, T, 2): the motion that led to each view (zeros for the first)
     proprio: torch.Tensor  # (B, T, P): proprioception at each view's pose
-    move_log_probs: torch.Tensor | None  # (B, T-1): log pi of the moves taken (learned policy)
-    entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice, for monitoring
+    move_log_probs: torch.Tensor | None  # (B, T-1): log pi of the moves taken (learned policy, with grad)
+    entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice, for monitoring (idem)
 
 
 @dataclass
@@ -138,7 +138,7 @@ class ActiveRecognizer(nn.Module):
         if replay:
             episode.trajectory.aggregates = self._replay(env, episode)
         trajectory = episode.trajectory
-        if policy == "learned" and T > 1:
+        if replay and policy == "learned" and T > 1:  # only the training losses use them
             trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.masks)
         return trajectory
 

@@ -128,37 +128,65 @@ def test_relu_recurrence_gradient_equals_autograd_through_the_loop():
     torch.testing.assert_close(_ReluRecurrence.apply(s, weight, bias), torch.stack(steps, dim=1))
 
 
-def test_known_projection_has_the_gradient_of_the_projection():
-    from lar_cli.models.parts import Dense, _KnownProjection
+@pytest.mark.parametrize("train", [True, False])
+def test_known_sensor_has_the_gradient_of_the_sensor(train):
+    """The hand-written backward pass equals autograd's through the sensor's forward pass."""
+    from lar_cli.models import Sensor
 
-    layer = Dense(5, 3)
-    x = torch.randn(4, 2, 5)
-    (layer(x) ** 2).sum().backward()
-    expected = layer.weight.grad.clone(), layer.bias.grad.clone()
-    layer.zero_grad()
+    torch.manual_seed(0)
+    sensor = Sensor(6, 5, 3, dropout=0.5, view_dropout=0.3).train(train)
+    sensor.norm.running_mean.normal_(), sensor.norm.running_var.uniform_(0.5, 2.0)
+    views, rows = torch.randn(7, 4, 6), torch.randn(7, 4, 5, requires_grad=True)
+    view_mask, merge_mask = sensor.dropout_masks(7, 4, torch.device("cpu"))
+    weight = torch.randn(7, 4, 5)
+
+    def gradients(s: torch.Tensor) -> list[torch.Tensor]:
+        grads = torch.autograd.grad((s * weight).sum(), [rows, *sensor.parameters()], allow_unused=True)
+        return [torch.zeros(()) if g is None else g for g in grads]
+
+    statistics = [b.clone() for b in sensor.buffers()]
+    expected = gradients(sensor.forward_views(sensor.prepare(views, view_mask), rows, merge_mask)[0])
+    for buffer, saved in zip(sensor.buffers(), statistics):
+        buffer.copy_(saved)
     with torch.no_grad():
-        value = layer(x)
-    out = _KnownProjection.apply(value, x, layer.weight, layer.bias)
-    (out**2).sum().backward()
-    torch.testing.assert_close((layer.weight.grad, layer.bias.grad), expected)
+        s, tape = sensor.forward_views(sensor.prepare(views, view_mask), rows, merge_mask)
+    attached = sensor.differentiable(s, rows, tape)
+    assert torch.equal(attached, s) and attached.requires_grad
+    got = gradients(attached)
+    assert any(g.abs().sum() > 0 for g in got[1:]) and got[0].abs().sum() > 0
+    for g, e in zip(got, expected, strict=True):
+        torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-4)
+
+
+def test_relu_recurrence_reuses_known_aggregates_with_the_same_gradient():
+    from lar_cli.models.parts import _ReluRecurrence
+
+    torch.manual_seed(0)
+    s, weight, bias = torch.randn(4, 3, 6, requires_grad=True), torch.randn(6, 6) * 0.5, torch.randn(6)
+    weight.requires_grad_(), bias.requires_grad_()
+    upstream = torch.randn(4, 3, 6)
+    computed = _ReluRecurrence.apply(s, weight, bias)
+    expected = torch.autograd.grad((computed * upstream).sum(), (s, weight, bias))
+    reused = _ReluRecurrence.apply(s, weight, bias, computed.detach() + 0)
+    torch.testing.assert_close(reused, computed)
+    torch.testing.assert_close(torch.autograd.grad((reused * upstream).sum(), (s, weight, bias)), expected)
 
 
 @pytest.mark.parametrize("cell", ["rnn", "lstm"])
-def test_the_replay_recomputes_the_explored_episode_with_its_dropout(cell):
+def test_a_differentiable_rollout_explores_the_episode_a_plain_one_does(cell):
+    """With gradients, the rollout takes the same moves and computes the same aggregates."""
     env = toy_env(n=12)
     model = toy_model(env, cell=cell, dropout=0.5, view_dropout=0.3).train()
     inst = torch.arange(12)
     starts = env.random_starts(inst, torch.Generator().manual_seed(1))
     torch.manual_seed(3)
     with torch.no_grad():
-        explored = model._explore(env, inst, starts, 3, False, torch.Generator().manual_seed(5), "learned", True)
-    replayed = model._replay(env, explored)
-    assert replayed.requires_grad
-    torch.testing.assert_close(replayed, explored.trajectory.aggregates, atol=1e-5, rtol=1e-5)
+        plain = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(5))
     torch.manual_seed(3)
     traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(5))
-    assert torch.equal(traj.moves, explored.trajectory.moves)
-    first = model.actor(explored.trajectory.aggregates[:, 0], traj.proprio[:, 0], None)
+    assert traj.aggregates.requires_grad and torch.equal(traj.moves, plain.moves)
+    torch.testing.assert_close(traj.aggregates, plain.aggregates, atol=1e-5, rtol=1e-5)
+    first = model.actor(plain.aggregates[:, 0], traj.proprio[:, 0], None)
     torch.testing.assert_close(traj.move_log_probs[:, 0], first.gather(1, traj.moves[:, :1]).squeeze(1))
 
 
@@ -204,7 +232,7 @@ def test_sensor_merge_is_a_linear_map_of_view_and_motion_together():
     view = torch.randn(3, 5)
     joint = torch.cat([sensor.view.weight, sensor.motion[2].weight.T], dim=0)  # Linear(concat), (in, out)
     pre = torch.cat([view, sensor.motion[:2](moves.float())], dim=1) @ joint + sensor.view.bias
-    s, _, _ = sensor.step(view, table[1:], (None, None))
+    s, _ = sensor.step(view, table[1:], (None, None))
     torch.testing.assert_close(s, sensor.norm(sensor.fuse(torch.relu(pre))))
     assert Sensor(5, 8, 0, 0.0, 0.0).motion_table(moves) is None  # the single-view net ignores motion
 
@@ -332,12 +360,12 @@ def test_gumbel_sampling_follows_the_distribution_and_the_generator():
     assert torch.equal(draws, draw(0)) and not torch.equal(draws, draw(1))
 
 
-@pytest.mark.parametrize("cell", ["rnn", "lstm"])
-def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell):
-    """The batched replay is an optimisation: every parameter gets the gradient that
-    differentiating the explored episode step by step gives."""
+@pytest.mark.parametrize("cell,dropout", [("rnn", 0.0), ("lstm", 0.0), ("rnn", 0.4)])
+def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout):
+    """Attaching the explored values is an optimisation: every parameter gets the gradient
+    that differentiating the explored episode step by step gives."""
     env = toy_env(n=12)
-    model = toy_model(env, cell=cell, lookahead=True).train()
+    model = toy_model(env, cell=cell, lookahead=True, dropout=dropout, view_dropout=dropout).train()
     inst = torch.arange(12)
     starts = env.random_starts(inst, torch.Generator().manual_seed(1))
 
@@ -346,8 +374,12 @@ def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell):
         hybrid_loss(model, trajectory, env.labels[inst], 0, lam=1.5, baseline="batch").total.backward()
         return {name: p.grad.clone() for name, p in model.named_parameters()}
 
+    torch.manual_seed(7)
     replayed = gradients(model.rollout(env, inst, starts, 3, True, torch.Generator()))
-    episode = model._explore(env, inst, starts, 3, True, torch.Generator(), "learned", False)  # with autograd
+    torch.manual_seed(7)
+    episode = model._explore(
+        env, inst, starts, 3, True, torch.Generator(), "learned", False, model.sensor.motion_table(env.motions)
+    )  # with autograd
     reference = episode.trajectory
     reference.move_log_probs, reference.entropy = model._policy(reference, None)
     stepwise = gradients(reference)
@@ -374,7 +406,7 @@ def test_random_moves_are_seen_all_at_once_as_step_by_step(train):
             if t:
                 rows = table[traj.moves[:, t - 1] + 1]
                 assert torch.equal(traj.poses[:, t], env.move(traj.poses[:, t - 1], traj.moves[:, t - 1]))
-            s, _, _ = model.sensor.step(env.observe(inst, traj.poses[:, t]), rows, (None, None))
+            s, _ = model.sensor.step(env.observe(inst, traj.poses[:, t]), rows, (None, None))
             a, state = model.aggregator(s, state)
             torch.testing.assert_close(traj.aggregates[:, t], a, atol=1e-5, rtol=1e-5)
 

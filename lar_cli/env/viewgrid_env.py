@@ -150,8 +150,18 @@ class ViewGridEnv:
 
     def observe_cells(self, instances: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """:meth:`observe` on cells: a row gather, faster than indexing the 4-D grid."""
-        rows = instances * (self.n_elev * self.n_azim) + cells
-        return self._views.index_select(0, rows).float()
+        return self.stored_views(self.first_rows(instances) + cells).float()
+
+    def first_rows(self, instances: torch.Tensor) -> torch.Tensor:
+        """Each instance's first row in the table of all views; add a cell to name its view."""
+        return instances * (self.n_elev * self.n_azim)
+
+    def stored_views(self, rows: torch.Tensor) -> torch.Tensor:
+        """The views at rows of the table of all views, (B, F), as stored (float16).
+
+        A rollout gathers these and lets its first arithmetic op convert them: one op less per step.
+        """
+        return self._views.index_select(0, rows)
 
     def proprio_cells(self, cells: torch.Tensor) -> torch.Tensor:
         """:meth:`proprio` on cells: one table lookup."""

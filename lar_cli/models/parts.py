@@ -6,6 +6,8 @@ them into a batched rollout. Sizes default to the paper's SUN360 architecture fi
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -78,25 +80,62 @@ def per_step_batch_norm(
     return out.view(batch, steps, hidden)
 
 
-class _KnownProjection(torch.autograd.Function):
-    """``x @ weight + bias`` (a :class:`Dense` layer) whose value is already known: only its gradient is computed.
+class SensorTape(NamedTuple):
+    """What exploring keeps of the sensor's forward pass for its hand-written backward, (B, T, .) each."""
 
-    A rollout projects each view while it chooses moves; replaying the episode for gradients
-    reuses those projections instead of repeating the widest matmul of the network, and
-    computes the weight's gradient over all B x T views in one matmul. ``x`` never needs a
-    gradient (views are data).
+    prepared: torch.Tensor  # the standardised (dropped-out) views: the view projection's input
+    hidden: torch.Tensor  # ReLU(projected view + motion row): the fuse layer's input
+    pre: torch.Tensor  # the fuse layer's output: the batch-norm's input
+    mask: torch.Tensor | None  # the dropout mask after the batch-norm
+
+    @classmethod
+    def over_time(cls, prepared: torch.Tensor, steps: "list[SensorTape]", mask: torch.Tensor | None) -> "SensorTape":
+        """One tape (B, T, .) from T steps' tapes (B, .), whose prepared views are already in ``prepared``."""
+        return cls(prepared, torch.stack([s.hidden for s in steps], dim=1), torch.stack([s.pre for s in steps], dim=1), mask)
+
+
+class _KnownSensor(torch.autograd.Function):
+    """The sensor's s_1..s_T, already computed while exploring: only the gradient is new.
+
+    s_t = BN_t(ReLU(x_t W_v + b_v + r_t) W_f + b_f) * mask_t, with BN_t the batch-norm over
+    the batch at step t and r_t the motion's row. Written out by hand, the backward pass is
+    a dozen ops over all B x T views at once, where replaying the forward pass with autograd
+    took three times as many, and it skips recomputing the forward pass altogether. ``x``
+    never needs a gradient (views are data). Checked against autograd in tests/test_models.py.
     """
 
     @staticmethod
-    def forward(ctx, value, x, weight, bias):
-        ctx.save_for_backward(x)
-        return value.view_as(value)
+    def forward(ctx, s, motion_rows, view_w, view_b, fuse_w, fuse_b, norm_w, norm_b, norm, tape, training):
+        ctx.save_for_backward(
+            tape.prepared, tape.hidden, tape.pre, tape.mask, fuse_w, norm_w, norm.running_mean, norm.running_var
+        )  # fmt: skip
+        ctx.eps, ctx.training = norm.eps, training
+        return s.view_as(s)
 
     @staticmethod
     def backward(ctx, grad):
-        (x,) = ctx.saved_tensors
-        flat_grad, flat_x = grad.reshape(-1, grad.shape[-1]), x.reshape(-1, x.shape[-1])
-        return None, None, flat_x.t() @ flat_grad, flat_grad.sum(dim=0)
+        prepared, hidden, pre, mask, fuse_w, norm_w, running_mean, running_var = ctx.saved_tensors
+        batch, steps, width = pre.shape
+        if mask is not None:
+            grad = grad * mask
+        flat_pre = pre.reshape(batch, steps * width)  # each step's features are its own channels
+        if ctx.training:  # each step was normalised with its own batch statistics
+            _, mean, invstd = torch.native_batch_norm(flat_pre, None, None, None, None, True, 0.0, ctx.eps)
+            statistics = (None, None, mean, invstd)  # (torch.var_mean is 15x slower here)
+        else:  # with the running statistics, the same for every step
+            statistics = (running_mean.repeat(steps), running_var.repeat(steps), None, None)
+        grad_pre, grad_norm_w, grad_norm_b = torch.ops.aten.native_batch_norm_backward(
+            grad.reshape(batch, steps * width), flat_pre, norm_w.repeat(steps), *statistics,
+            ctx.training, ctx.eps, [True, True, True],
+        )  # fmt: skip
+        grad_pre = grad_pre.view(batch * steps, width)
+        hidden = hidden.reshape(batch * steps, width)
+        grad_fuse_w, grad_fuse_b = hidden.t() @ grad_pre, grad_pre.sum(dim=0)
+        grad_merged = torch.ops.aten.threshold_backward(grad_pre @ fuse_w.t(), hidden, 0)
+        grad_view_w = prepared.reshape(batch * steps, -1).t() @ grad_merged
+        grad_rows = grad_merged.view(batch, steps, width) if ctx.needs_input_grad[1] else None
+        per_step = (grad_norm_w.view(steps, width).sum(dim=0), grad_norm_b.view(steps, width).sum(dim=0))
+        return (None, grad_rows, grad_view_w, grad_merged.sum(dim=0), grad_fuse_w, grad_fuse_b, *per_step, None, None, None)
 
 
 def dropout_mask(shape: tuple[int, ...], p: float, device: torch.device) -> torch.Tensor | None:
@@ -121,10 +160,11 @@ class Sensor(nn.Module):
     (buffers, saved with the weights): backbones differ wildly in scale (HOG cells are ~0.1,
     CNN pool outputs ~1), and plain SGD with one learning rate only works on a known scale.
 
-    A sensor is used twice per training episode (see ``ActiveRecognizer.rollout``): step by
-    step without gradients while moves are chosen (:meth:`step`), then on all T views at
-    once with gradients (:meth:`replay`). Both normalise each step with its own batch
-    statistics and use the same dropout masks, so both compute the same s_t.
+    A training episode runs the sensor once, without gradients, step by step while moves are
+    chosen (:meth:`step`) or on all T views at once (:meth:`forward_views`); both keep a
+    :class:`SensorTape`, from which :meth:`differentiable` computes the gradient by hand.
+    Each step is normalised with its own batch statistics, and the running statistics end
+    where T successive BatchNorm1d calls would leave them.
     """
 
     def __init__(self, feature_dim: int, hidden: int, motion_dim: int, dropout: float, view_dropout: float):
@@ -161,58 +201,54 @@ class Sensor(nn.Module):
             dropout_mask((batch, steps, self.fuse.out_features), self.dropout, device),
         )
 
-    def prepare(self, views: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """Standardised (and dropped-out) views: the input of the view projection."""
-        views = (views - self.feat_mean) * self.feat_scale
-        return views if mask is None else views * mask
+    def prepare(self, views: torch.Tensor, mask: torch.Tensor | None, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Standardised (and dropped-out) float32 views of any float dtype: the view projection's input.
 
-    def _merge(self, projected: torch.Tensor, motion_rows: torch.Tensor | None) -> torch.Tensor:
-        """The fused pre-normalisation vector from the projected view and the motion's row."""
-        merged = projected if motion_rows is None else projected + motion_rows
-        return self.fuse(torch.relu(merged))
+        ``out``: where to write them (a rollout writes each step's into one (B, T, F) tensor).
+        """
+        prepared = torch.sub(views, self.feat_mean, out=out).mul_(self.feat_scale)
+        return prepared if mask is None else prepared.mul_(mask)
+
+    def _normalise(self, pre: torch.Tensor) -> torch.Tensor:
+        """The batch-norm of one step's (B, H) or every step's (B, T, H) fused vectors."""
+        norm = self.norm
+        if pre.dim() == 3:
+            return per_step_batch_norm(
+                pre, norm.weight, norm.bias, norm.running_mean, norm.running_var, self.training, norm.momentum, norm.eps
+            )  # fmt: skip
+        return F.batch_norm(
+            pre, norm.running_mean, norm.running_var, norm.weight, norm.bias, self.training, norm.momentum, norm.eps
+        )  # fmt: skip
+
+    def forward_views(
+        self, prepared: torch.Tensor, motion_rows: torch.Tensor | None, merge_mask: torch.Tensor | None
+    ) -> tuple[torch.Tensor, SensorTape]:
+        """s for prepared views, one step's (B, F) or every step's (B, T, F), and its tape."""
+        merged = self.view(prepared)
+        if motion_rows is not None:
+            merged = merged + motion_rows
+        hidden = torch.relu(merged)
+        pre = self.fuse(hidden)
+        s = self._normalise(pre)
+        return (s if merge_mask is None else s * merge_mask), SensorTape(prepared, hidden, pre, merge_mask)
 
     def step(
         self,
         views: torch.Tensor,
         motion_rows: torch.Tensor | None,
         masks: tuple[torch.Tensor | None, torch.Tensor | None],
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """s_t of one step (B, H), plus the prepared views and their projection for :meth:`replay`.
+        prepared: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, SensorTape]:
+        """s_t of one step (B, H) from the raw views, and the step's tape (``prepared``: see :meth:`prepare`)."""
+        return self.forward_views(self.prepare(views, masks[0], prepared), motion_rows, masks[1])
 
-        In training mode the batch's own statistics normalise, as in :meth:`replay`, but the
-        running statistics are left for the replay to update once.
-        """
-        prepared = self.prepare(views, masks[0])
-        projected = self.view(prepared)
-        pre = self._merge(projected, motion_rows)
-        if self.training:
-            s = F.batch_norm(pre, None, None, self.norm.weight, self.norm.bias, True, 0.0, self.norm.eps)
-        else:
-            s = self.norm(pre)
-        return (s if masks[1] is None else s * masks[1]), prepared, projected
-
-    def replay(
-        self,
-        prepared: torch.Tensor,
-        projected: torch.Tensor | None,
-        motion_rows: torch.Tensor | None,
-        merge_mask: torch.Tensor | None,
-    ) -> torch.Tensor:
-        """s_1..s_T (B, T, H) of all steps at once, from the prepared views (B, T, F).
-
-        ``projected``: their projections as :meth:`step` computed them (only the gradient is
-        then new); None projects them here.
-        """
-        if projected is None:
-            projected = self.view(prepared)
-        else:
-            projected = _KnownProjection.apply(projected, prepared, self.view.weight, self.view.bias)
-        pre = self._merge(projected, motion_rows)
-        norm = self.norm
-        s = per_step_batch_norm(
-            pre, norm.weight, norm.bias, norm.running_mean, norm.running_var, self.training, norm.momentum, norm.eps
+    def differentiable(self, s: torch.Tensor, motion_rows: torch.Tensor | None, tape: SensorTape) -> torch.Tensor:
+        """s_1..s_T (B, T, H) as computed without gradients, now attached to the sensor's weights."""
+        view, fuse, norm = self.view, self.fuse, self.norm
+        return _KnownSensor.apply(
+            s, motion_rows, view.weight, view.bias, fuse.weight, fuse.bias, norm.weight, norm.bias, norm, tape,
+            self.training,
         )  # fmt: skip
-        return s if merge_mask is None else s * merge_mask
 
 
 class _ReluRecurrence(torch.autograd.Function):
@@ -220,30 +256,32 @@ class _ReluRecurrence(torch.autograd.Function):
     over all T steps, with a hand-written BPTT.
 
     As one autograd node instead of 3T: the weight gradient is one matmul over B x (T-1)
-    steps and only the (B, H) x (H, H) product per step stays sequential. Internally
-    time-major, so every per-step slice is contiguous. Checked against autograd's own
-    gradient in tests/test_models.py.
+    steps and only the (B, H) x (H, H) product per step stays sequential. ``known``: the
+    a_t an exploring pass already computed from these s_t, which are then not recomputed.
+    Checked against autograd's own gradient in tests/test_models.py.
     """
 
     @staticmethod
-    def forward(ctx, s, weight, bias):
-        steps = [torch.relu(s[:, 0] + bias)]
-        for t in range(1, s.shape[1]):
-            steps.append(torch.relu(torch.addmm(s[:, t] + bias, steps[-1], weight)))
-        ctx.save_for_backward(torch.stack(steps), weight)  # (T, B, H)
-        return torch.stack(steps, dim=1)
+    def forward(ctx, s, weight, bias, known=None):
+        if known is None:
+            steps = [torch.relu(s[:, 0] + bias)]
+            for t in range(1, s.shape[1]):
+                steps.append(torch.relu(torch.addmm(s[:, t] + bias, steps[-1], weight)))
+            known = torch.stack(steps, dim=1)
+        ctx.save_for_backward(known, weight)
+        return known.view_as(known)
 
     @staticmethod
     def backward(ctx, grad):
-        out, weight = ctx.saved_tensors
-        grad, relu_backward = grad.transpose(0, 1), torch.ops.aten.threshold_backward
-        per_step = [relu_backward(grad[-1], out[-1], 0)]
-        for t in range(out.shape[0] - 2, -1, -1):
-            per_step.append(relu_backward(torch.addmm(grad[t], per_step[-1], weight.t()), out[t], 0))
-        grad_pre = torch.stack(per_step[::-1])  # (T, B, H): the gradient at each pre-activation
+        out, weight = ctx.saved_tensors  # (B, T, H)
+        relu_backward, back = torch.ops.aten.threshold_backward, weight.t()
+        per_step = [relu_backward(grad[:, -1], out[:, -1], 0)]
+        for t in range(out.shape[1] - 2, -1, -1):
+            per_step.append(relu_backward(torch.addmm(grad[:, t], per_step[-1], back), out[:, t], 0))
+        grad_pre = torch.stack(per_step[::-1], dim=1)  # (B, T, H): the gradient at each pre-activation
         hidden = out.shape[-1]
-        grad_weight = out[:-1].reshape(-1, hidden).t() @ grad_pre[1:].reshape(-1, hidden)
-        return grad_pre.transpose(0, 1), grad_weight, grad_pre.sum(dim=(0, 1))
+        grad_weight = out[:, :-1].reshape(-1, hidden).t() @ grad_pre[:, 1:].reshape(-1, hidden)
+        return grad_pre, grad_weight, grad_pre.sum(dim=(0, 1)), None
 
 
 class Aggregator(nn.Module):
@@ -279,10 +317,14 @@ class Aggregator(nn.Module):
             return h, (h, c)
         return s, state
 
-    def replay(self, s: torch.Tensor) -> torch.Tensor:
-        """a_1..a_T (B, T, H) from s_1..s_T (B, T, H)."""
+    def replay(self, s: torch.Tensor, known: torch.Tensor | None = None) -> torch.Tensor:
+        """a_1..a_T (B, T, H) from s_1..s_T (B, T, H), with gradients.
+
+        ``known``: the a_t that a pass without gradients computed from the same s_t; the ReLU
+        cell then only attaches them to the graph, the LSTM cell recomputes them anyway.
+        """
         if self.cell == "rnn":
-            return _ReluRecurrence.apply(s, self.recur.weight, self.recur.bias)
+            return _ReluRecurrence.apply(s, self.recur.weight, self.recur.bias, known)
         if self.cell == "none":
             return s
         state, out = self.initial(s.shape[0], s.device), []
@@ -362,15 +404,17 @@ class ClassifierBank(nn.Module):
             if self.n_steps != 1:
                 raise ValueError(f"a bank of {self.n_steps} classifiers cannot be trained on {steps} steps")
             return self(aggregates.reshape(batch * steps, 1, hidden)).reshape(batch, steps, -1)
-        if steps <= self.n_steps:  # slices are views: training updates the statistics in place
-            pick = slice(0, steps)
-        else:
+        heads = (self.norm_weight, self.norm_bias, self.running_mean, self.running_var, self.weight, self.bias)
+        if steps < self.n_steps:  # slices are views: training updates the statistics in place
+            heads = tuple(h[:steps] for h in heads)
+        elif steps > self.n_steps:
             pick = torch.arange(steps, device=aggregates.device).clamp(max=self.n_steps - 1)
+            heads = tuple(h[pick] for h in heads)
+        norm_weight, norm_bias, mean, var, weight, bias = heads
         normed = per_step_batch_norm(
-            aggregates, self.norm_weight[pick], self.norm_bias[pick], self.running_mean[pick],
-            self.running_var[pick], self.training, self.MOMENTUM, self.EPS,
+            aggregates, norm_weight, norm_bias, mean, var, self.training, self.MOMENTUM, self.EPS
         )  # fmt: skip
-        return torch.baddbmm(self.bias[pick][:, None], normed.transpose(0, 1), self.weight[pick]).transpose(0, 1)
+        return torch.baddbmm(bias[:, None], normed.transpose(0, 1), weight).transpose(0, 1)
 
 
 class Lookahead(nn.Module):

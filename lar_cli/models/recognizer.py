@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from lar_cli.env import ViewGridEnv
-from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor
+from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor, SensorTape
 
 POLICIES = ("learned", "random")
 READOUTS = ("step", "average", "first")
@@ -38,6 +38,14 @@ def sample(log_probs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
 def _over_time(per_step: list[torch.Tensor]) -> torch.Tensor | None:
     """Stack per-step (B, ...) tensors into (B, T, ...); None when there were no steps."""
     return torch.stack(per_step, dim=1) if per_step else None
+
+
+def _motion_rows(table: torch.Tensor | None, moves: torch.Tensor) -> torch.Tensor | None:
+    """The motion pipeline's rows (B, T, H) for the views of episodes that took ``moves`` (B, T-1)."""
+    if table is None:
+        return None
+    index = torch.cat([torch.zeros_like(moves[:, :1]), moves + 1], dim=1)  # row 0: no motion yet
+    return table.index_select(0, index.reshape(-1)).view(*index.shape, -1)
 
 
 def _at(per_step: torch.Tensor | None, t: int) -> torch.Tensor | None:
@@ -83,13 +91,12 @@ class Trajectory:
 
 @dataclass
 class _Episode:
-    """An explored episode and what its replay needs: the sensor's inputs and projections."""
+    """An explored episode and what making it differentiable needs: the sensor's s_t and tape."""
 
     trajectory: Trajectory
     masks: list[torch.Tensor] | None  # (B, M) allowed moves at each choice, where views are masked
-    prepared: torch.Tensor | None  # (B, T, F): standardised (dropped-out) views, kept for a replay
-    projected: torch.Tensor | None  # (B, T, H): their projections, where exploring computed them
-    merge_mask: torch.Tensor | None  # (B, T, H): the sensor's dropout mask after the merge
+    s: torch.Tensor | None  # (B, T, H): the sensor's output at each step
+    tape: SensorTape | None  # what the sensor's backward pass needs (see parts.SensorTape)
 
 
 class ActiveRecognizer(nn.Module):
@@ -121,24 +128,27 @@ class ActiveRecognizer(nn.Module):
         """Run a batch of T-step episodes; moves from the actor (arg-max or sampled) or random.
 
         Moves are never differentiated (REINFORCE treats them as samples), so the episode is
-        first explored step by step without recording gradients; when gradients are wanted
-        it is then replayed with them, on all T views at once (:meth:`_replay`). A training
-        step is bound by the number of small ops, and this records a few dozen autograd nodes
-        per batch instead of a dozen per step. Random moves do not depend on what was seen,
-        so when training them, exploring only walks the grid and the replay computes the rest.
-        (Evaluation keeps the step-by-step pass: its batches are large, and one pass over all
-        B x T views at once was slower than T passes over cache-sized ones.)
+        explored step by step without recording gradients, keeping what the backward pass
+        needs; when gradients are wanted the explored values are then attached to the
+        weights by a few hand-differentiated autograd nodes (:meth:`_attach`). A training
+        step is bound by the number of small ops: this records a handful of autograd nodes
+        per batch instead of a dozen per step, and never computes the forward pass twice.
+        Random moves do not depend on what was seen, so when training them, exploring walks
+        the grid first and then senses all T views at once. (Evaluation keeps the
+        step-by-step pass: its batches are large, and one pass over all B x T views at once
+        was slower than T passes over cache-sized ones.)
         """
         policy = policy or self.spec.policy
         if policy == "learned" and self.actor is None:
             raise ValueError("this model has no actor; roll it out with policy='random'")
-        replay = torch.is_grad_enabled()
+        attach = torch.is_grad_enabled()
+        table = self.sensor.motion_table(env.motions)  # with gradients where they are wanted
         with torch.no_grad():
-            episode = self._explore(env, instances, starts, T, greedy, generator, policy, replay)
-        if replay:
-            episode.trajectory.aggregates = self._replay(env, episode)
+            episode = self._explore(env, instances, starts, T, greedy, generator, policy, attach, table)
+        if attach:
+            episode.trajectory.aggregates = self._attach(table, episode)
         trajectory = episode.trajectory
-        if replay and policy == "learned" and T > 1:  # only the training losses use them
+        if attach and policy == "learned" and T > 1:  # only the training losses use them
             trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.masks)
         return trajectory
 
@@ -151,24 +161,26 @@ class ActiveRecognizer(nn.Module):
         greedy: bool,
         generator: torch.Generator,
         policy: str,
-        keep_inputs: bool,
+        keep_tape: bool,
+        table: torch.Tensor | None,
     ) -> _Episode:
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
-        ``keep_inputs`` keeps the sensor's prepared views and projections for a replay. Random
-        moves need no view, so with a replay to come the walk is all there is to explore.
+        ``keep_tape`` keeps the sensor's s_t and tape for :meth:`_attach`. Random moves need
+        no view, so with gradients to come the walk comes first and the views are sensed after.
+        ``table``: the sensor's :meth:`~Sensor.motion_table` for the env's moves.
         """
         batch = len(instances)
         state = self.aggregator.initial(batch, env.device)
         a = state[0]
-        cells = env.cell(starts)
-        table = self.sensor.motion_table(env.motions)  # row 0: the first view's "no motion"
-        motion = None if table is None else table[0].expand(batch, -1)
+        cells, first_rows = env.cell(starts), env.first_rows(instances)
+        motion = None if table is None else table[0].expand(batch, -1)  # row 0: the first view's "no motion"
         view_masks, merge_masks = self.sensor.dropout_masks(batch, T, env.device)
         learned, masked = policy == "learned", env.valid is not None
-        blind = keep_inputs and not learned
+        blind = keep_tape and not learned
         noise = gumbel_noise((T - 1, batch, env.n_moves), generator, env.device) if learned and not greedy else None
-        aggregates, path, moves, proprios, masks, prepared, projected = [], [], [], [], [], [], []
+        aggregates, path, moves, proprios, masks, sensed, tapes = [], [], [], [], [], [], []
+        prepared = torch.empty((batch, T, env.feature_dim), device=env.device) if keep_tape and not blind else None
         proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
         for t in range(T):
             if t:
@@ -188,18 +200,24 @@ class ActiveRecognizer(nn.Module):
             if blind:
                 continue
             step_masks = (_at(view_masks, t), _at(merge_masks, t))
-            s, views, projection = self.sensor.step(env.observe_cells(instances, cells), motion, step_masks)
+            views = env.stored_views(first_rows + cells)
+            s, tape = self.sensor.step(views, motion, step_masks, _at(prepared, t))
             a, state = self.aggregator(s, state)
             aggregates.append(a)
-            if keep_inputs:
-                prepared.append(views)
-                projected.append(projection)
+            if keep_tape:
+                sensed.append(s)
+                tapes.append(tape)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
-        cells, prepared_views = _over_time(path), _over_time(prepared)
-        if blind:  # every view of the walk, prepared at once
-            seen = env.observe_cells(instances.repeat_interleave(T), cells.reshape(-1)).view(batch, T, -1)
-            prepared_views = self.sensor.prepare(seen, view_masks)
+        cells = _over_time(path)
+        s, tape = _over_time(sensed), None
+        if keep_tape and not blind:
+            tape = SensorTape.over_time(prepared, tapes, merge_masks)
+        if blind:  # every view of the walk at once
+            seen = env.stored_views((first_rows[:, None] + cells).reshape(-1)).view(batch, T, -1)
+            s, tape = self.sensor.forward_views(
+                self.sensor.prepare(seen, view_masks), _motion_rows(table, taken), merge_masks
+            )  # fmt: skip
         trajectory = Trajectory(
             aggregates=_over_time(aggregates),
             poses=env.pose(cells),
@@ -209,23 +227,13 @@ class ActiveRecognizer(nn.Module):
             move_log_probs=None,
             entropy=None,
         )
-        return _Episode(
-            trajectory, masks if masked and learned else None,
-            prepared_views, _over_time(projected), merge_masks,
-        )  # fmt: skip
+        return _Episode(trajectory, masks if masked and learned else None, s, tape)
 
-    def _replay(self, env: ViewGridEnv, episode: _Episode) -> torch.Tensor:
-        """a_1..a_T (B, T, H) of an explored episode again, now with gradients."""
-        trajectory = episode.trajectory
-        table = self.sensor.motion_table(env.motions)
-        if table is None:
-            rows = None
-        else:
-            first = torch.zeros_like(trajectory.moves[:, :1])
-            index = torch.cat([first, trajectory.moves + 1], dim=1)
-            rows = table.index_select(0, index.reshape(-1)).view(*index.shape, -1)
-        s = self.sensor.replay(episode.prepared, episode.projected, rows, episode.merge_mask)
-        return self.aggregator.replay(s)
+    def _attach(self, table: torch.Tensor | None, episode: _Episode) -> torch.Tensor:
+        """a_1..a_T (B, T, H) of an explored episode, attached to the sensor's and aggregator's weights."""
+        rows = _motion_rows(table, episode.trajectory.moves)
+        s = self.sensor.differentiable(episode.s, rows, episode.tape)
+        return self.aggregator.replay(s, episode.trajectory.aggregates)
 
     def _policy(
         self, trajectory: Trajectory, masks: list[torch.Tensor] | None

@@ -360,15 +360,15 @@ class Actor(nn.Module):
         self.linear = nn.Linear(hidden + proprio_dim, n_moves)
 
     def forward(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        return torch.log_softmax(self.unnormalised(a, proprio, mask), dim=1)
+
+    def unnormalised(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The log-probabilities up to a constant per row: all that sampling or an arg-max needs."""
         scores = self.linear(torch.cat([self.norm(a), proprio], dim=1))
         if self.head == "softmax":
-            if mask is not None:
-                scores = scores.masked_fill(~mask, float("-inf"))
-            return torch.log_softmax(scores, dim=1)
+            return scores if mask is None else scores.masked_fill(~mask, float("-inf"))
         weights = scores.clamp(0.0, 1.0) + self.FLOOR
-        if mask is not None:
-            weights = weights * mask
-        return torch.log(weights / weights.sum(dim=1, keepdim=True))
+        return (weights if mask is None else weights * mask).log()
 
 
 class ClassifierBank(nn.Module):

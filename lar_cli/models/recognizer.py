@@ -31,7 +31,7 @@ def gumbel_noise(shape: tuple[int, ...], generator: torch.Generator, device: tor
 
 
 def sample(log_probs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-    """One draw per row from categorical log-probabilities, given :func:`gumbel_noise`."""
+    """One draw per row from categorical log-probabilities (up to a constant per row), given :func:`gumbel_noise`."""
     return (log_probs + noise).argmax(dim=1)
 
 
@@ -186,7 +186,7 @@ class ActiveRecognizer(nn.Module):
             if t:
                 if learned:
                     mask = env.move_mask_cells(instances, cells) if masked else None
-                    choice = self.actor(a, proprios[-1], mask)
+                    choice = self.actor.unnormalised(a, proprios[-1], mask)
                     move = choice.argmax(dim=1) if greedy else sample(choice, noise[t - 1])
                     masks.append(mask)
                 else:

@@ -2,11 +2,15 @@
 
 Prints one table: seconds per epoch, episodes per second and the fraction of the machine's
 dense matmul rate that a training step reaches, for each (threads, batch size), plus the peak
-resident memory against the float16 feature bytes that training holds (train + val splits),
-over what a run does: the view statistics, the epochs and a validation pass (not timed).
-The matmul rate is measured in the same run, right before each configuration, so the ratio
-stays meaningful on a shared machine; CPU seconds (process time) are printed beside wall
-seconds because on a busy machine the process gets only part of a core.
+resident memory against the file's float16 feature bytes (and against the train + val splits
+that training holds), over what a run does: the view statistics, the epochs and a validation
+pass (not timed). The matmul rate is measured in the same run, right before each
+configuration, so the ratio stays meaningful on a shared machine; CPU seconds (process time)
+are printed beside wall seconds because on a busy machine the process gets only part of a core.
+Each configuration is timed over ``--epochs`` epochs: the median and the fastest are printed,
+and so is the latency of two small ops (a 32 x 256 add and a 32 x 256 x 256 addmm), because a
+training step is bound by small ops and their latency on a shared VM varies up to 2x over
+minutes, much more than the large-matmul rate does.
 
     PYTHONPATH=. python benchmarks/train.py --data /tmp/sun360-scale.h5   # writes it if missing
 """
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 import resource
+import statistics
 import time
 from pathlib import Path
 
@@ -45,6 +50,19 @@ def matmul_rate(size: int = 1024, seconds: float = 0.5) -> float:
     return 2 * size**3 * n / (time.perf_counter() - began)
 
 
+def small_op_latency() -> tuple[float, float]:
+    """Microseconds of a (32, 256) add and a (32, 256) x (256, 256) addmm: the shared VM's state."""
+    x, w, b = torch.randn(32, 256), torch.randn(256, 256), torch.randn(256)
+    timings = []
+    for op, n in ((lambda: x + x, 20000), (lambda: torch.addmm(b, x, w), 5000)):
+        op()
+        began = time.perf_counter()
+        for _ in range(n):
+            op()
+        timings.append((time.perf_counter() - began) / n * 1e6)
+    return timings[0], timings[1]
+
+
 def step_flops(model, env, hp, batch: int, majority: int) -> int:
     """FLOPs of one training step (rollout, losses, backward), counted by torch."""
     from lar_cli.training.objective import hybrid_loss
@@ -63,7 +81,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("/tmp/lar-sun360-scale.h5"))
     parser.add_argument("--batches", default="32,256")
     parser.add_argument("--threads", default="1,2")
-    parser.add_argument("--epochs", type=int, default=1, help="epochs timed per configuration")
+    parser.add_argument("--epochs", type=int, default=3, help="epochs timed per configuration")
     args = parser.parse_args()
     baseline_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # python + torch
     if not args.data.is_file():
@@ -72,40 +90,45 @@ def main() -> None:
     grid = open_viewgrid(args.data)
     train, val = grid.load_split("train"), grid.load_split("val")
     feature_bytes = train.feats.nbytes + val.feats.nbytes
+    file_bytes = 2 * math.prod(grid.meta.grid.shape) * grid.meta.feature_dim * sum(grid.sizes.values())  # float16
     env, val_env = ViewGridEnv(train, grid.meta), ViewGridEnv(val, grid.meta)
     majority = int(torch.bincount(env.labels).argmax())
-    statistics = feature_statistics(env)  # as a run does first, so the peak below is a run's
+    view_statistics = feature_statistics(env)  # as a run does first, so the peak below is a run's
     val_instances, val_starts = fixed_episodes(val_env, 16, 0, "cpu")
     print(f"data: {args.data} train {len(train)} val {len(val)}; T=5; features held {feature_bytes / 2**30:.2f} GiB")
-    print("| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes | episodes/s | step GFLOP |"
-          " achieved GFLOP/s | matmul GFLOP/s | fraction |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes (median, fastest) | episodes/s |"
+          " step GFLOP | achieved GFLOP/s | matmul GFLOP/s | fraction | add, addmm us |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for threads in (int(x) for x in args.threads.split(",")):
         torch.set_num_threads(threads)
         for batch in (int(x) for x in args.batches.split(",")):
             torch.manual_seed(0)
             hp = dict(neural_defaults("sun360", True, True, True), batch_size=batch)
             model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
-            model.sensor.set_standardisation(*statistics)
+            model.sensor.set_standardisation(*view_statistics)
             opt = make_optimizer(model, hp)
             flops = step_flops(model, env, hp, batch, majority)
-            rate = matmul_rate()
+            rate, (add_us, addmm_us) = matmul_rate(), small_op_latency()
             gen = torch.Generator().manual_seed(0)
-            began, cpu_began = time.perf_counter(), time.process_time()
+            walls, cpu_began = [], time.process_time()
             for _ in range(args.epochs):
+                began = time.perf_counter()
                 train_epoch(model, opt, env, hp, 5, majority, gen)
-            per_epoch = (time.perf_counter() - began) / args.epochs
+                walls.append(time.perf_counter() - began)
+            per_epoch, fastest = statistics.median(walls), min(walls)
             cpu_per_epoch = (time.process_time() - cpu_began) / args.epochs
             episode_accuracy(model, val_env, val_instances, val_starts, 5, "step", 0)  # memory only
             achieved = flops * math.ceil(env.n_instances / batch) / per_epoch
+            per_7200 = 7200 / env.n_instances
             print(f"| {threads} | {batch} | {per_epoch:.2f} | {cpu_per_epoch:.2f} |"
-                  f" {7200 * per_epoch / env.n_instances:.2f} | {env.n_instances / per_epoch:.0f} |"
-                  f" {flops / 1e9:.3f} | {achieved / 1e9:.1f} | {rate / 1e9:.1f} | {achieved / rate:.2f} |",
-                  flush=True)  # fmt: skip
+                  f" {per_7200 * per_epoch:.2f}, {per_7200 * fastest:.2f} | {env.n_instances / per_epoch:.0f} |"
+                  f" {flops / 1e9:.3f} | {achieved / 1e9:.1f} | {rate / 1e9:.1f} | {achieved / rate:.2f} |"
+                  f" {add_us:.1f}, {addmm_us:.1f} |", flush=True)  # fmt: skip
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(f"peak resident memory {peak / 2**30:.2f} GiB = {peak / feature_bytes:.2f} x the float16 features held"
-          f" (target <= 1.3); python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest"
-          f" {(peak - baseline_rss) / feature_bytes:.2f} x the features")  # fmt: skip
+    print(f"peak resident memory {peak / 2**30:.2f} GiB = {peak / file_bytes:.2f} x the file's float16 features"
+          f" ({file_bytes / 2**30:.2f} GiB; target <= 1.3), {peak / feature_bytes:.2f} x the train + val features held;"
+          f" python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest {(peak - baseline_rss) / feature_bytes:.2f} x"
+          f" the features held")  # fmt: skip
 
 
 if __name__ == "__main__":

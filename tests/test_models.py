@@ -158,6 +158,21 @@ def test_known_sensor_has_the_gradient_of_the_sensor(train):
         torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("policy", ["learned", "random"])
+def test_gradients_of_two_rollouts_accumulate(policy):
+    """A second training rollout (which updates the running statistics) does not invalidate the first."""
+    env = toy_env(n=12)
+    model = toy_model(env, policy=policy).train()
+    inst = torch.arange(12)
+    losses = []
+    for seed in (1, 2):
+        starts = env.random_starts(inst, torch.Generator().manual_seed(seed))
+        traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(seed))
+        losses.append(hybrid_loss(model, traj, env.labels[inst], 0).total)
+    (losses[0] + losses[1]).backward()
+    assert model.sensor.view.weight.grad.abs().sum() > 0
+
+
 def test_relu_recurrence_reuses_known_aggregates_with_the_same_gradient():
     from lar_cli.models.parts import _ReluRecurrence
 

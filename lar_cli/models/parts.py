@@ -106,9 +106,8 @@ class _KnownSensor(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, s, motion_rows, view_w, view_b, fuse_w, fuse_b, norm_w, norm_b, norm, tape, training):
-        ctx.save_for_backward(
-            tape.prepared, tape.hidden, tape.pre, tape.mask, fuse_w, norm_w, norm.running_mean, norm.running_var
-        )  # fmt: skip
+        running = (None, None) if training else (norm.running_mean, norm.running_var)  # training updates them
+        ctx.save_for_backward(tape.prepared, tape.hidden, tape.pre, tape.mask, fuse_w, norm_w, *running)
         ctx.eps, ctx.training = norm.eps, training
         return s.view_as(s)
 

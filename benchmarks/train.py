@@ -126,9 +126,9 @@ def main() -> None:
                   f" {add_us:.1f}, {addmm_us:.1f} |", flush=True)  # fmt: skip
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(f"peak resident memory {peak / 2**30:.2f} GiB = {peak / file_bytes:.2f} x the file's float16 features"
-          f" ({file_bytes / 2**30:.2f} GiB; target <= 1.3), {peak / feature_bytes:.2f} x the train + val features held;"
-          f" python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest {(peak - baseline_rss) / feature_bytes:.2f} x"
-          f" the features held")  # fmt: skip
+          f" ({file_bytes / 2**30:.2f} GiB; target <= 1.3), {peak / feature_bytes:.2f} x the train + val features"
+          f" held; python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest"
+          f" {(peak - baseline_rss) / feature_bytes:.2f} x the features held")  # fmt: skip
 
 
 if __name__ == "__main__":

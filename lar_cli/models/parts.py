@@ -91,7 +91,9 @@ class SensorTape(NamedTuple):
     @classmethod
     def over_time(cls, prepared: torch.Tensor, steps: "list[SensorTape]", mask: torch.Tensor | None) -> "SensorTape":
         """One tape (B, T, .) from T steps' tapes (B, .), whose prepared views are already in ``prepared``."""
-        return cls(prepared, torch.stack([s.hidden for s in steps], dim=1), torch.stack([s.pre for s in steps], dim=1), mask)
+        hidden = torch.stack([step.hidden for step in steps], dim=1)
+        pre = torch.stack([step.pre for step in steps], dim=1)
+        return cls(prepared, hidden, pre, mask)
 
 
 class _KnownSensor(torch.autograd.Function):
@@ -134,7 +136,8 @@ class _KnownSensor(torch.autograd.Function):
         grad_view_w = prepared.reshape(batch * steps, -1).t() @ grad_merged
         grad_rows = grad_merged.view(batch, steps, width) if ctx.needs_input_grad[1] else None
         per_step = (grad_norm_w.view(steps, width).sum(dim=0), grad_norm_b.view(steps, width).sum(dim=0))
-        return (None, grad_rows, grad_view_w, grad_merged.sum(dim=0), grad_fuse_w, grad_fuse_b, *per_step, None, None, None)
+        grads = (grad_rows, grad_view_w, grad_merged.sum(dim=0), grad_fuse_w, grad_fuse_b, *per_step)
+        return (None, *grads, None, None, None)  # nothing for s, norm, tape, training
 
 
 def dropout_mask(shape: tuple[int, ...], p: float, device: torch.device) -> torch.Tensor | None:

@@ -210,14 +210,14 @@ class ActiveRecognizer(nn.Module):
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
         cells = _over_time(path)
-        s, tape = _over_time(sensed), None
-        if keep_tape and not blind:
-            tape = SensorTape.over_time(prepared, tapes, merge_masks)
+        s, tape = None, None
         if blind:  # every view of the walk at once
             seen = env.stored_views((first_rows[:, None] + cells).reshape(-1)).view(batch, T, -1)
             s, tape = self.sensor.forward_views(
                 self.sensor.prepare(seen, view_masks), _motion_rows(table, taken), merge_masks
             )  # fmt: skip
+        elif keep_tape:
+            s, tape = _over_time(sensed), SensorTape.over_time(prepared, tapes, merge_masks)
         trajectory = Trajectory(
             aggregates=_over_time(aggregates),
             poses=env.pose(cells),

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURES = REPO.parent / "shared" / "fixtures" / "panoramas"
+FIXTURES = REPO / "tests" / "fixtures" / "panoramas"
 
 
 def synthetic_root(

@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner, Result
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURE_PANORAMAS = REPO.parent / "shared" / "fixtures" / "panoramas"
+FIXTURE_PANORAMAS = REPO / "tests" / "fixtures" / "panoramas"
 
 
 def run_cli(*args: str, expect: int | None = 0) -> Result:
@@ -39,7 +39,7 @@ def lar_subprocess(*args: str, **kwargs) -> subprocess.Popen:
 
 @pytest.fixture
 def fixture_panoramas() -> Path:
-    """The real CC0 panoramas shipped beside the checkout in shared/fixtures."""
+    """The eight real CC0 panoramas kept in tests/fixtures/panoramas (sources in its README)."""
     if not FIXTURE_PANORAMAS.is_dir():
         pytest.fail(f"missing fixture panoramas at {FIXTURE_PANORAMAS}")
     return FIXTURE_PANORAMAS

@@ -37,6 +37,13 @@ def lar_subprocess(*args: str, **kwargs) -> subprocess.Popen:
     )
 
 
+@pytest.fixture(autouse=True)
+def no_downloads(monkeypatch) -> None:
+    """Tests never reach the network: weights that are not cached are an error, not a download
+    (tests/test_weights_download.py lifts this to download from local files)."""
+    monkeypatch.setenv("LAR_OFFLINE", "1")
+
+
 @pytest.fixture
 def fixture_panoramas() -> Path:
     """The eight real CC0 panoramas kept in tests/fixtures/panoramas (sources in its README)."""

@@ -1,4 +1,4 @@
-"""Feature extractors: bf16 close to fp32, weights found offline or a clear error, penultimate
+"""Feature extractors: bf16 close to fp32, cached weights found or a clear error, penultimate
 layers of torchvision models, and the weight-free hog / pixels features."""
 
 from __future__ import annotations
@@ -68,10 +68,10 @@ def test_weight_file_is_loaded_and_hashed(views, googlenet_state):
     np.testing.assert_allclose(ext(views), expected, rtol=1e-3, atol=1e-4)
 
 
-def test_missing_weights_say_where_to_put_them(tmp_path, monkeypatch):
+def test_missing_weights_offline_say_where_to_put_them(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     with pytest.raises(LarError, match=r"googlenet-1378be20\.pth in .*checkpoints.*--weights"):
-        build_extractor("googlenet")
+        build_extractor("googlenet", offline=True)
 
 
 def test_cached_weights_with_a_wrong_hash_are_refused(tmp_path, monkeypatch):

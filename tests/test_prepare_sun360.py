@@ -234,10 +234,11 @@ def test_googlenet_with_random_weights_is_recorded(pano_root, tmp_path):
     assert np.isfinite(feats).all() and np.abs(feats).mean() > 1e-3
 
 
-def test_missing_googlenet_weights_fail_before_any_work(pano_root, tmp_path, monkeypatch):
+def test_missing_googlenet_weights_offline_fail_before_any_work(pano_root, tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
-    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", "--quiet", expect=2)
-    assert "googlenet-1378be20.pth" in result.output and "never downloads" in result.output
+    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", "--offline", "--quiet",
+                     expect=2)
+    assert "googlenet-1378be20.pth" in result.output and "offline" in result.output
     assert not (tmp_path / "o.h5.parts").exists() and not (tmp_path / "o.manifest.csv").exists()
 
 

@@ -2,7 +2,8 @@
 
 - ``googlenet`` (the paper's choice) and any other torchvision classification model: the
   output of the layer before the final linear classifier (GoogLeNet: the 1024-d global average
-  pool). ImageNet weights come from a local file only; lar never downloads.
+  pool). ImageNet weights are torchvision's: downloaded once into torch.hub's cache (unless
+  offline), checked against the hash in their name, then read from there.
 - ``hog``: weight-free HOG plus a colour histogram, for benchmarks and tests.
 - ``pixels``: the view shrunk to 8 x 8 RGB, for files whose point is the thumbnails.
 
@@ -13,20 +14,25 @@ processes; torch models run in the main process on batches, overlapping the work
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Protocol
+from urllib.parse import urlparse
 
+import click
 import cv2
 import numpy as np
 
 from lar_cli.errors import LarError, file_error
+from lar_cli.progress import progress_enabled
 from lar_cli.provenance import sha256_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PRECISIONS = ("auto", "bf16", "fp32")
+OFFLINE_VARIABLE = "LAR_OFFLINE"
 
 
 class FeatureExtractor(Protocol):
@@ -162,22 +168,41 @@ def check_model_name(model_name: str) -> None:
         )
 
 
-def weights_file_name(model_name: str) -> str:
-    """The file torchvision would download for the model's default ImageNet weights."""
+def imagenet_weights_url(model_name: str) -> str:
+    """Where torchvision downloads the model's default ImageNet weights from."""
     import torchvision
 
     try:
         default = torchvision.models.get_model_weights(model_name).DEFAULT
     except (ValueError, KeyError, AttributeError):
         raise LarError(f"torchvision has no ImageNet weights for '{model_name}'") from None
-    return default.url.rsplit("/", 1)[-1]
+    return default.url
 
 
-def find_weights(model_name: str, weights: str | None) -> Path | None:
-    """The weight file to load: ``--weights PATH``, else torchvision's offline cache.
+def url_file_name(url: str) -> str:
+    """The name torch.hub gives a download in its cache: the last part of the URL's path."""
+    return os.path.basename(urlparse(url).path)
 
-    Returns None for ``random``. Never downloads: where no file is found the error says where
-    to put it, because a silent download (or a silent random model) would corrupt results.
+
+def offline_by_environment() -> bool:
+    """``LAR_OFFLINE=1`` forbids downloads for every run on a machine without a network (or
+    where a download must never happen), without adding ``--offline`` to each command."""
+    value = os.environ.get(OFFLINE_VARIABLE, "").strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("", "0", "false", "no", "off"):
+        return False
+    raise LarError(f"{OFFLINE_VARIABLE} must be 1 (no downloads) or 0, got '{value}'")
+
+
+def find_weights(
+    model_name: str, weights: str | None, offline: bool = False, quiet: bool = False
+) -> Path | None:
+    """The weight file to load: ``--weights PATH``, else torchvision's file in torch.hub's cache,
+    downloaded there first if missing (as torchvision does) unless ``offline`` or LAR_OFFLINE.
+
+    Returns None for ``random``. Offline, a missing file is an error that says where to put it:
+    a silent random model would corrupt results.
     """
     if weights == "random":
         return None
@@ -188,26 +213,59 @@ def find_weights(model_name: str, weights: str | None) -> Path | None:
         return path
     import torch
 
-    name = weights_file_name(model_name)
-    cache = Path(torch.hub.get_dir()) / "checkpoints"
-    path = cache / name
-    if not path.is_file():
+    url = imagenet_weights_url(model_name)
+    path = Path(torch.hub.get_dir()) / "checkpoints" / url_file_name(url)
+    if path.is_file():
+        return path
+    if offline or offline_by_environment():
         raise LarError(
-            f"no ImageNet weights for '{model_name}' offline: put {name} in {cache}/ "
+            f"no ImageNet weights for '{model_name}' offline: put {path.name} in {path.parent}/ "
             f"(TORCH_HOME moves that folder) or pass --weights PATH; --weights random gives "
-            "untrained features. lar never downloads."
+            f"untrained features. Without --offline / {OFFLINE_VARIABLE}=1 lar downloads it."
         )
+    download_weights(url, path, quiet)
     return path
 
 
-def check_torchvision_hash(path: Path, sha256: str) -> None:
-    """torchvision names files ``<model>-<first 8 hex of sha256>.pth``: catch truncated copies."""
-    stem = path.stem.rsplit("-", 1)
+def download_weights(url: str, path: Path, quiet: bool = False) -> None:
+    """Download ``url`` to ``path`` with torch.hub's own function: a ``.partial`` file next to
+    ``path``, renamed only once complete and matching the hash prefix in its name (the check
+    ``load_state_dict_from_url(check_hash=True)`` makes), removed on any failure."""
+    import torch
+
+    prefix = torchvision_hash_prefix(path.name)
+    click.echo(f"downloading {url} to {path}", err=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.hub.download_url_to_file(
+            url, str(path), hash_prefix=prefix, progress=progress_enabled(quiet)
+        )
+    except RuntimeError:  # torch.hub's only one: "invalid hash value"
+        raise LarError(
+            f"{url}: the downloaded file's sha256 does not start with {prefix}, the hash in its "
+            f"name (corrupt download?); nothing was saved in {path.parent}/"
+        ) from None
+    except OSError as exc:  # URLError and HTTPError included: no network, 404, full disk
+        reason = getattr(exc, "reason", exc)
+        raise LarError(
+            f"cannot download {url} ({reason}): put {path.name} in {path.parent}/ or pass "
+            "--weights PATH"
+        ) from None
+
+
+def torchvision_hash_prefix(file_name: str) -> str | None:
+    """torchvision names files ``<model>-<first 8+ hex of sha256>.pth``; None for other names."""
+    stem = Path(file_name).stem.rsplit("-", 1)
     if len(stem) == 2 and len(stem[1]) >= 8 and all(c in "0123456789abcdef" for c in stem[1]):
-        if not sha256.startswith(stem[1]):
-            raise file_error(
-                path, f"sha256 {sha256[:8]}... does not match its name (corrupt copy?)"
-            )
+        return stem[1]
+    return None
+
+
+def check_torchvision_hash(path: Path, sha256: str) -> None:
+    """A file with torchvision's name must start with the hash it names: catch truncated copies."""
+    prefix = torchvision_hash_prefix(path.name)
+    if prefix is not None and not sha256.startswith(prefix):
+        raise file_error(path, f"sha256 {sha256[:8]}... does not match its name (corrupt copy?)")
 
 
 def resolve_precision(precision: str, device: str) -> str:
@@ -305,13 +363,15 @@ class TorchExtractor:
         device: str = "cpu",
         precision: str = "auto",
         seed: int = 0,
+        offline: bool = False,
+        quiet: bool = False,
     ):
         import torch
 
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise LarError("--device cuda asked for, but torch sees no CUDA device")
         check_model_name(name)
-        path = find_weights(name, weights)
+        path = find_weights(name, weights, offline, quiet)
         self.name = name
         self.weights_sha256 = sha256_file(path) if path else ""
         if path is not None:
@@ -353,10 +413,17 @@ def build_extractor(
     device: str = "cpu",
     precision: str = "auto",
     seed: int = 0,
+    offline: bool = False,
+    quiet: bool = False,
 ) -> FeatureExtractor:
-    """The extractor called ``name``: a weight-free one, else a torchvision classifier."""
+    """The extractor called ``name``: a weight-free one, else a torchvision classifier.
+
+    ``offline`` forbids downloading missing ImageNet weights; ``quiet`` hides the download's
+    progress bar (see :func:`find_weights`).
+    """
     if name in WEIGHT_FREE:
         if weights not in (None, "", "random"):
             raise LarError(f"backbone '{name}' uses no weights; drop --weights")
         return WEIGHT_FREE[name]()
-    return TorchExtractor(name, weights=weights, device=device, precision=precision, seed=seed)
+    return TorchExtractor(name, weights=weights, device=device, precision=precision, seed=seed,
+                          offline=offline, quiet=quiet)

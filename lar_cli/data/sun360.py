@@ -59,6 +59,7 @@ class Sun360Config:
     view_size: int = 224
     backbone: str = "googlenet"
     weights: str | None = None
+    offline: bool = False  # never download missing ImageNet weights (LAR_OFFLINE=1 too)
     precision: str = "auto"
     thumbnails: int = 0
     train_fraction: float = 0.8
@@ -86,9 +87,11 @@ class Sun360Config:
                 raise LarError(message)
 
     def job_key(self) -> dict[str, Any]:
-        """The options that change the output (not how many workers compute it)."""
+        """The options that change the output (not how many workers compute it, nor whether
+        the weights could be downloaded: their sha256 is part of the job anyway)."""
         key = asdict(self)
         key.pop("workers")
+        key.pop("offline")
         return key
 
 
@@ -454,7 +457,8 @@ def prepare_sun360(
     inventory = _inventory(pano_root, config, quiet)
     entries = inventory.entries
     extractor = build_extractor(
-        config.backbone, config.weights, config.device, config.precision, config.seed
+        config.backbone, config.weights, config.device, config.precision, config.seed,
+        offline=config.offline, quiet=quiet,
     )
     manifest_path = manifest_path_for(out_path)
     write_manifest(manifest_path, entries)

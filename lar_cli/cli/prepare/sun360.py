@@ -70,7 +70,13 @@ def report(summary: PrepareSummary) -> str:
 @click.option(
     "--weights",
     default=None,
-    help="Weight file, or 'random'; default: torchvision's offline cache.",
+    help="Weight file, or 'random'; default: torchvision's ImageNet file in the torch hub cache, "
+    "downloaded there once if missing (hash checked).",
+)
+@click.option(
+    "--offline",
+    is_flag=True,
+    help="Never download weights (LAR_OFFLINE=1 does the same): a missing file is an error.",
 )
 @click.option(
     "--precision",

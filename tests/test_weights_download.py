@@ -17,6 +17,7 @@ import torch
 import torchvision
 
 from lar_cli.data.features import build_extractor, offline_by_environment
+from lar_cli.data.sun360 import Sun360Config
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.errors import LarError
 from lar_cli.provenance import sha256_file
@@ -133,3 +134,8 @@ def test_a_bad_lar_offline_value_is_an_error_not_a_guess(monkeypatch):
     monkeypatch.setenv("LAR_OFFLINE", "maybe")
     with pytest.raises(LarError, match="LAR_OFFLINE must be 1 .* got 'maybe'"):
         offline_by_environment()
+
+
+def test_offline_is_not_part_of_the_job():
+    """A job interrupted offline resumes online (and back): the output does not depend on it."""
+    assert Sun360Config(offline=True).job_key() == Sun360Config().job_key()

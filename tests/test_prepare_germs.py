@@ -15,8 +15,11 @@ import scipy.io
 from lar_cli.data.germs import (
     AngleBins,
     GermsConfig,
+    Source,
     angle_bins,
     bin_video,
+    find_sources,
+    parse_source,
     prepare_germs,
     read_frames,
     split_of,
@@ -264,6 +267,62 @@ def test_a_val_source_forms_the_val_split(tmp_path, splits):
     assert open_viewgrid(out).sizes == {"train": 9, "val": 9, "test": 9}
     result = run_cli("prepare", "germs", folder, tmp_path / "h.h5", "--val-videos", "1", expect=2)
     assert "val source" in result.output
+
+
+def test_splits_can_be_given_when_names_do_not_tell(tmp_path, splits):
+    train = write_mat_v5(tmp_path / "train73.mat", splits["train"])  # no whole split word
+    test = write_mat_v5(tmp_path / "set2" / "part.mat", splits["test"])
+    result = run_cli("prepare", "germs", train, test, tmp_path / "o.h5", expect=2)
+    assert "train73.mat: cannot tell its split" in result.output and "--train SRC" in result.output
+    by_option = tmp_path / "option.h5"
+    run_cli("prepare", "germs", "--train", train, "--test", test.parent, by_option, "--quiet")
+    check_grid(by_option, splits)
+    by_suffix = tmp_path / "suffix.h5"
+    run_cli("prepare", "germs", f"{train}:train", f"{test.parent}:test", by_suffix, "--quiet")
+    check_grid(by_suffix, splits)
+    sources = json.loads(open_viewgrid(by_suffix).meta.provenance["config"])["sources"]
+    assert sources == [f"{train}:train", f"{test.parent}:test"]
+
+
+def test_a_given_split_covers_a_whole_folder(tmp_path, splits, lead_layout):
+    extra = write_mat_v5(tmp_path / "extra" / "test.mat", make_split("train", seed=5))
+    out = tmp_path / "o.h5"
+    run_cli("prepare", "germs", lead_layout, "--val", extra.parent, out, "--quiet")
+    assert open_viewgrid(out).sizes == {"train": 9, "val": 9, "test": 9}  # not a second test file
+
+
+def test_one_file_with_two_splits_is_an_error(tmp_path, splits, lead_layout):
+    train = lead_layout / "train.mat"
+    result = run_cli("prepare", "germs", "--train", train, "--test", train, tmp_path / "o.h5", expect=2)
+    assert f"{train}: is train by SRC {train}:train but test by SRC {train}:test" in result.output
+    result = run_cli("prepare", "germs", lead_layout, f"{train}:test", tmp_path / "o.h5", expect=2)
+    assert f"is train by SRC {lead_layout} but test by SRC {train}:test" in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "o.h5").exists()
+    # The same split twice is one file, read once.
+    out = tmp_path / "twice.h5"
+    run_cli("prepare", "germs", lead_layout, f"{train}:train", "--train", train, out, "--quiet")
+    check_grid(out, splits)
+
+
+def test_no_source_at_all_is_a_one_line_error(tmp_path):
+    result = run_cli("prepare", "germs", tmp_path / "o.h5", expect=2)
+    assert "no SRC given" in result.output and "Traceback" not in result.output
+
+
+def test_only_an_exact_split_name_after_a_colon_is_a_split():
+    assert parse_source("a/train73.mat:train") == Source(Path("a/train73.mat"), "train")
+    assert parse_source(Path("rel:val")) == Source(Path("rel"), "val")
+    for literal in (r"C:\data\test.mat", "run:2/a.mat", "a.mat:Train", "a.mat:training", ":test"):
+        assert parse_source(literal) == Source(Path(literal)), literal
+    assert parse_source("odd.mat:test:test") == Source(Path("odd.mat:test"), "test")
+    assert str(Source(Path("a.mat"), "val")) == "a.mat:val" and str(Source(Path("a.mat"))) == "a.mat"
+
+
+def test_a_colon_in_a_real_path_does_not_break_the_word_rule(tmp_path, splits):
+    folder = tmp_path / "run:2"
+    write_mat_v5(folder / "train.mat", splits["train"])
+    write_mat_v5(folder / "test.mat", splits["test"])
+    assert [split for _, split in find_sources([str(folder)])] == ["test", "train"]
 
 
 # ---------------------------------------------------------------------------------- bad input

@@ -122,6 +122,29 @@ class GermsSummary:
 # -------------------------------------------------------------------------------- finding files
 
 
+@dataclass(frozen=True)
+class Source:
+    """A SRC argument: a file or a folder, and the split the user gave it (None: its name tells)."""
+
+    path: Path
+    split: str | None = None
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.split}" if self.split else str(self.path)
+
+
+def parse_source(text: str | Path) -> Source:
+    """``SRC`` or ``SRC:train`` / ``SRC:val`` / ``SRC:test``.
+
+    Only a last ``:``-part that is exactly a split name is one, so ``C:\\data``, ``run:2/a.mat``
+    or ``a.mat:Train`` stay plain paths; a file really named ``a.mat:test`` is ``a.mat:test:test``.
+    """
+    head, colon, tail = str(text).rpartition(":")
+    if colon and head and tail in SPLIT_WORDS:
+        return Source(Path(head), tail)
+    return Source(Path(text))
+
+
 def split_of(path: Path, root: Path | None = None) -> str:
     """The split a file belongs to, told by a word in its own name or, failing that, in the
     name of a folder between it and ``root`` (a SRC folder, itself included), nearest first:
@@ -143,30 +166,52 @@ def split_of(path: Path, root: Path | None = None) -> str:
         if found:
             return found[0]
     raise file_error(
-        path, "cannot tell its split: put train, val or test in the file name or a SRC folder's name"
+        path, "cannot tell its split: put train, val or test in the file name or a SRC folder's name, "
+        "or give it (--train SRC, or SRC:train)"
     )
 
 
-def find_sources(sources: Iterable[str | Path]) -> list[tuple[Path, str]]:
-    """Expand SRC arguments (files, or folders searched recursively) into (file, split) pairs."""
+def _files_of(source: Source) -> list[tuple[Path, str]]:
+    """The (file, split) pairs of one SRC: a file, or a folder searched recursively. A split
+    the user gave applies to every file in the folder; otherwise each file's name tells."""
+    path = source.path
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.suffix.lower() in SUFFIX_KIND)
+        if not files:
+            raise file_error(path, "folder holds no .mat, .pickle or .pkl files")
+        return [(p, source.split or split_of(p, path)) for p in files]
+    if path.is_file():
+        if path.suffix.lower() not in SUFFIX_KIND:
+            raise file_error(path, "not a .mat, .pickle or .pkl file")
+        return [(path, source.split or split_of(path))]
+    raise file_error(path, "no such file or folder")
+
+
+def find_sources(sources: Iterable[Source | str | Path]) -> list[tuple[Path, str]]:
+    """Expand SRC arguments (``Source``, or text read by :func:`parse_source`) into (file,
+    split) pairs. A file reached twice (named, and inside a named folder) is read once, and
+    must get one split both times: two splits for one file is an error naming both SRC."""
+    given = [s if isinstance(s, Source) else parse_source(s) for s in sources]
+    if not given:
+        raise LarError("no SRC given: name the GERMS files or folders (before OUT.h5)")
     found: list[tuple[Path, str]] = []
-    for source in map(Path, sources):
-        if source.is_dir():
-            files = sorted(p for p in source.rglob("*") if p.suffix.lower() in SUFFIX_KIND)
-            if not files:
-                raise file_error(source, "folder holds no .mat, .pickle or .pkl files")
-            found += [(p, split_of(p, source)) for p in files]
-        elif source.is_file():
-            if source.suffix.lower() not in SUFFIX_KIND:
-                raise file_error(source, "not a .mat, .pickle or .pkl file")
-            found.append((source, split_of(source)))
-        else:
-            raise file_error(source, "no such file or folder")
+    first: dict[Path, tuple[str, Source]] = {}
+    for source in given:
+        for path, split in _files_of(source):
+            key = path.resolve()
+            if key not in first:
+                first[key] = split, source
+                found.append((path, split))
+            elif first[key][0] != split:
+                earlier_split, earlier = first[key]
+                raise file_error(path, f"is {earlier_split} by SRC {earlier} but {split} by SRC {source}")
     splits = {split for _, split in found}
     for needed in ("train", "test"):
         if needed not in splits:
-            raise LarError(f"no {needed} source among {', '.join(map(str, sources))}"
-                           " (the split is told by 'train'/'test' in a file or folder name)")
+            raise LarError(
+                f"no {needed} source among {', '.join(map(str, given))} (give one "
+                f"with --{needed} SRC or SRC:{needed}, or name it with '{needed}' in a file or folder name)"
+            )
     return found
 
 
@@ -565,7 +610,7 @@ def _val_per_object(config: GermsConfig, has_val_source: bool) -> int:
     return 0
 
 
-def read_sources(sources: list[str | Path], config: GermsConfig) -> list[FrameFile]:
+def read_sources(sources: list[Source | str | Path], config: GermsConfig) -> list[FrameFile]:
     """First pass over every source, train files first, each checked and of one feature size."""
     order = ("train", "val", "test")
     located = sorted(find_sources(sources), key=lambda item: (order.index(item[1]), str(item[0])))
@@ -579,7 +624,7 @@ def read_sources(sources: list[str | Path], config: GermsConfig) -> list[FrameFi
 
 
 def _meta(files: list[FrameFile], classes: list[str], bins: AngleBins, config: GermsConfig,
-          sources: list[str | Path], extra: dict[str, Any]) -> ViewGridMeta:
+          sources: list[Source | str | Path], extra: dict[str, Any]) -> ViewGridMeta:
     return ViewGridMeta(
         dataset=config.dataset,
         grid=GridSpec((0.0,), tuple(float(c) for c in bins.centers_deg), False, bins.wrap),
@@ -598,12 +643,13 @@ def _meta(files: list[FrameFile], classes: list[str], bins: AngleBins, config: G
 
 
 def prepare_germs(
-    sources: Iterable[str | Path],
+    sources: Iterable[Source | str | Path],
     out_path: str | Path,
     config: GermsConfig = GermsConfig(),
     quiet: bool = False,
 ) -> GermsSummary:
-    """Build a GERMS view-grid file from release files or folders (see docs/germs.md)."""
+    """Build a GERMS view-grid file from release files or folders (see docs/germs.md); a
+    source's split is its ``Source.split``, a ``:split`` suffix, or a word in its name."""
     check_config(config)
     sources = list(sources)
     files = read_sources(sources, config)

@@ -1,16 +1,28 @@
-"""``lar prepare germs SRC... OUT.h5``: GERMS per-frame features into a 1 x K view grid."""
+"""``lar prepare germs SRC[:SPLIT]... OUT.h5``: GERMS per-frame features into a 1 x K view grid."""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
 
 import click
 
 from lar_cli.cli.common import quiet_option
-from lar_cli.data.germs import GermsConfig, prepare_germs
+from lar_cli.data.germs import GermsConfig, Source, parse_source, prepare_germs
+
+
+def _split_option(split: str) -> Callable[[Callable], Callable]:
+    """``--train``/``--val``/``--test``: for files whose names do not tell their split."""
+    return click.option(f"--{split}", f"{split}_sources", multiple=True, type=click.Path(), metavar="SRC",
+                        help=f"A {split} file or folder, whatever its name (repeatable).")
 
 
 @click.command("germs")
-@click.argument("sources", nargs=-1, required=True, type=click.Path(), metavar="SRC...")
+@click.argument("sources", nargs=-1, type=click.Path(), metavar="[SRC[:SPLIT]]...")
 @click.argument("out", type=click.Path(dir_okay=False), metavar="OUT.h5")
+@_split_option("train")
+@_split_option("val")
+@_split_option("test")
 @click.option("--bins", default=GermsConfig.bins, show_default=True, help="Positions K along the rotation axis.")
 @click.option("--val-videos", type=int, default=None,
               help="Train videos per object moved to val (default 1; 0 when a val source is given).")
@@ -27,18 +39,23 @@ from lar_cli.data.germs import GermsConfig, prepare_germs
               help="Dataset name recorded in the file (and shown in results tables).")
 @click.option("--allow-pickle", is_flag=True, help="Read pickles (unpickling can run code: trusted files only).")
 @quiet_option
-def command(sources: tuple[str, ...], out: str, bins: int, val_videos: int | None, seed: int, label_base: str,
+def command(sources: tuple[str, ...], out: str, train_sources: tuple[str, ...], val_sources: tuple[str, ...],
+            test_sources: tuple[str, ...], bins: int, val_videos: int | None, seed: int, label_base: str,
             degrees_per_unit: float, wrap: str, max_step: int, dataset: str, allow_pickle: bool,
             quiet: bool) -> None:
     """Bin GERMS frames by joint angle into K positions, one instance per video.
 
-    SRC are .mat (v5 or v7.3) or pickle files, or folders of them; the split (train, val, test)
-    is read from the file or folder name. See docs/germs.md.
+    SRC are .mat (v5 or v7.3) or pickle files, or folders of them. Each one's split (train,
+    val, test) is the one given (--train SRC, or SRC:train), else a word in the file or folder
+    name (train-left.pickle, release/test/). See docs/germs.md.
     """
+    given = [parse_source(s) for s in sources]
+    for split, paths in (("train", train_sources), ("val", val_sources), ("test", test_sources)):
+        given += [Source(Path(p), split) for p in paths]
     config = GermsConfig(bins=bins, val_videos=val_videos, seed=seed, label_base=label_base,
                          allow_pickle=allow_pickle, degrees_per_unit=degrees_per_unit, wrap=wrap,
                          max_step=max_step, dataset=dataset)
-    summary = prepare_germs(sources, out, config, quiet=quiet)
+    summary = prepare_germs(given, out, config, quiet=quiet)
     if not quiet:
         sizes = ", ".join(f"{split} {n}" for split, n in summary.sizes.items())
         click.echo(

@@ -24,11 +24,13 @@ from lar_cli.data.sun360 import (
     assign_splits,
     load_panorama,
     PanoramaError,
+    parse_categories,
     prepare_sun360,
     scan_panoramas,
 )
 from lar_cli.data.viewgrid import SPLITS, open_viewgrid
 from lar_cli.env import block_motions
+from lar_cli.errors import LarError
 from tests.conftest import lar_subprocess, run_cli
 
 FAST = ("--backbone", "hog", "--view-size", "16", "--thumbnails", "8", "--quiet")
@@ -74,9 +76,9 @@ def _contents(path: Path, scan_problems: bool = True) -> dict:
     """Everything that must agree between two runs of one job (provenance may differ)."""
     grid = open_viewgrid(path)
     extra = {k: v for k, v in grid.meta.extra.items() if k != "shard"}
-    if not scan_problems:  # a run from a manifest never sees files the manifest left out
+    if not scan_problems:  # a run from a manifest never sees files or folders the manifest left out
         extra["skipped"] = {p: r for p, r in extra["skipped"].items()
-                            if not r.startswith(("duplicate", "empty"))}
+                            if not (r.startswith(("duplicate", "empty")) or p.endswith("/"))}
     out = {"classes": grid.meta.classes, "extra": extra, "sizes": grid.sizes}
     with h5py.File(path, "r") as handle:
         for key in ("grid_shape", "elevations_deg", "azimuths_deg", "wrap", "motions", "backbone",
@@ -143,7 +145,8 @@ def test_bad_inputs_are_listed_and_the_job_goes_on(pano_root, reference):
 
 def test_summary_names_the_files_left_out(pano_root, tmp_path):
     result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST, "--workers", "1")
-    assert "left out 5 file(s)" in result.output
+    assert "left out 1 category folder(s):\n  void/: empty category folder" in result.output
+    assert "left out 4 file(s)" in result.output
     assert "forest/corrupt.jpg: cannot be decoded" in result.output
     assert "Traceback" not in result.output
 
@@ -204,6 +207,9 @@ def test_changed_file_breaks_a_manifest(pano_root, reference, tmp_path):
         (("--view-size", "0"), "--view-size must be at least 8"),
         (("--fov", "180"), "--fov must be between 0 and 180"),
         (("--grid", "0x12"), "--grid sizes must be positive"),
+        (("--min-per-category", "-1"), "--min-per-category must be 0 or more"),
+        (("--categories", " , "), "--categories names no category"),
+        (("--categories", "lists/paper26.txt"), "'lists/paper26.txt' is neither a file nor a category"),
     ],
 )
 def test_bad_options_are_one_line_errors(pano_root, tmp_path, args, message):
@@ -239,6 +245,123 @@ def test_missing_googlenet_weights_fail_before_any_work(pano_root, tmp_path, mon
     result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", "--quiet", expect=2)
     assert "googlenet-1378be20.pth" in result.output and "never downloads" in result.output
     assert not (tmp_path / "o.h5.parts").exists() and not (tmp_path / "o.manifest.csv").exists()
+
+
+# ------------------------------------------------------- nested trees, choosing categories
+
+NESTED = {  # SUN360's own layout (pano1024x512/indoor/..., .../outdoor/...), real panoramas
+    "indoor/room": ("interior", "studio"),
+    "outdoor/city": ("city", "courtyard"),
+    "outdoor/nature/forest": ("forest",),
+    "outdoor/sky": ("night", "sunrise", "sunset"),
+}
+SMALL = ("--backbone", "pixels", "--view-size", "16", "--grid", "2x3", "--thumbnails", "4", "--workers", "0")
+
+
+@pytest.fixture
+def nested_root(tmp_path, fixture_panoramas) -> Path:
+    """The eight fixture panoramas in four categories at three depths, plus an empty leaf."""
+    root = tmp_path / "pano1024x512"
+    for folder, names in NESTED.items():
+        (root / folder).mkdir(parents=True)
+        for name in names:
+            shutil.copy(fixture_panoramas / f"{name}.jpg", root / folder)
+    (root / "indoor" / "attic").mkdir()
+    return root
+
+
+def _manifest_rows(out: Path) -> list[dict[str, str]]:
+    with open(out.with_name(out.stem + ".manifest.csv"), newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_nested_tree_categories_are_the_folders_holding_images(nested_root, tmp_path):
+    out = tmp_path / "nested.h5"
+    result = run_cli("prepare", "sun360", nested_root, out, *SMALL)
+    rows = _manifest_rows(out)
+    expected = [f"{folder}/{name}.jpg" for folder in sorted(NESTED) for name in NESTED[folder]]
+    assert [r["path"] for r in rows] == expected  # sorted by folder path, then file name
+    assert [r["category"] for r in rows] == [p.split("/")[-2] for p in expected]  # the leaf name
+    grid = open_viewgrid(out)
+    assert grid.meta.classes == ["city", "forest", "room", "sky"]
+    for split in SPLITS:
+        data = grid.load_split(split)
+        assert [grid.meta.classes[k] for k in data.labs] == [i.split("/")[-2] for i in data.ids]
+    assert sum(grid.sizes.values()) == 8
+    # Folders that only group categories (indoor/, outdoor/nature/) are not empty categories.
+    assert grid.meta.extra["skipped"] == {"indoor/attic/": "empty category folder (no .jpg/.png files)"}
+    assert "left out 1 category folder(s):\n  indoor/attic/: empty category folder" in result.output
+
+
+def test_categories_choose_a_subset_by_list_or_file(nested_root, tmp_path):
+    listed = tmp_path / "listed.h5"
+    result = run_cli("prepare", "sun360", nested_root, listed, *SMALL, "--categories", "sky,city")
+    assert open_viewgrid(listed).meta.classes == ["city", "sky"]
+    assert {r["category"] for r in _manifest_rows(listed)} == {"city", "sky"}
+    assert "indoor/room/: category not selected" in result.output
+    assert "outdoor/nature/forest/: category not selected" in result.output
+    subset = tmp_path / "subset.txt"
+    subset.write_text("# the paper used a subset\n\ncity   # outdoor\n  sky\n")
+    from_file = tmp_path / "from_file.h5"
+    run_cli("prepare", "sun360", nested_root, from_file, *SMALL, "--categories", subset, "--quiet")
+    assert _manifest_rows(from_file) == _manifest_rows(listed)
+    _assert_same(from_file, listed)
+    config = json.loads(open_viewgrid(from_file).meta.provenance["config"])
+    assert config["categories"] == ["city", "sky"]
+
+
+def test_a_category_that_is_not_there_is_a_one_line_error(nested_root, tmp_path):
+    result = run_cli("prepare", "sun360", nested_root, tmp_path / "o.h5", *SMALL,
+                     "--categories", "city,bedroom", expect=2)
+    message = result.output.strip()
+    assert "\n" not in message and "Traceback" not in message
+    assert "no folder named bedroom holds panoramas; found: city, forest, room, sky" in message
+    assert not (tmp_path / "o.h5").exists() and not (tmp_path / "o.manifest.csv").exists()
+
+
+def test_min_per_category_leaves_small_categories_out(nested_root, tmp_path):
+    out = tmp_path / "min.h5"
+    result = run_cli("prepare", "sun360", nested_root, out, *SMALL, "--min-per-category", "2")
+    grid = open_viewgrid(out)
+    assert grid.meta.classes == ["city", "room", "sky"] and sum(grid.sizes.values()) == 7
+    reason = "fewer than 2 panoramas (has 1; --min-per-category)"
+    assert grid.meta.extra["skipped"]["outdoor/nature/forest/"] == reason
+    assert f"outdoor/nature/forest/: {reason}" in result.output
+    both = run_cli("prepare", "sun360", nested_root, tmp_path / "both.h5", *SMALL,
+                   "--categories", "forest,sky,room", "--min-per-category", "3").output
+    assert open_viewgrid(tmp_path / "both.h5").meta.classes == ["sky"]
+    assert "outdoor/city/: category not selected" in both
+    assert "indoor/room/: fewer than 3 panoramas (has 2" in both
+    result = run_cli("prepare", "sun360", nested_root, tmp_path / "none.h5", *SMALL,
+                     "--min-per-category", "4", expect=2)
+    assert "no category has 4 or more panoramas (the most is 3" in result.output
+
+
+def test_one_name_in_two_places_is_refused_unless_left_out(nested_root, tmp_path):
+    (nested_root / "indoor" / "city").mkdir()
+    shutil.copy(nested_root / "indoor" / "room" / "studio.jpg", nested_root / "indoor" / "city" / "mall.jpg")
+    result = run_cli("prepare", "sun360", nested_root, tmp_path / "o.h5", *SMALL, expect=2)
+    assert "category 'city' is both indoor/city/ and outdoor/city/" in result.output
+    assert "Traceback" not in result.output
+    run_cli("prepare", "sun360", nested_root, tmp_path / "o.h5", *SMALL, "--categories", "room,sky")
+    assert open_viewgrid(tmp_path / "o.h5").meta.classes == ["room", "sky"]
+
+
+def test_a_manifest_refuses_category_options(nested_root, tmp_path):
+    out = tmp_path / "o.h5"
+    run_cli("prepare", "sun360", nested_root, out, *SMALL, "--quiet")
+    manifest = out.with_name("o.manifest.csv")
+    for option in (("--categories", "city"), ("--min-per-category", "2")):
+        result = run_cli("prepare", "sun360", nested_root, tmp_path / "m.h5", *SMALL,
+                         "--manifest", manifest, *option, expect=2)
+        assert "a --manifest has already chosen them" in result.output
+    # The manifest of a subset run is the way to reproduce that subset.
+    subset = tmp_path / "subset.h5"
+    run_cli("prepare", "sun360", nested_root, subset, *SMALL, "--categories", "room", "--quiet")
+    again = tmp_path / "again.h5"
+    run_cli("prepare", "sun360", nested_root, again, *SMALL, "--quiet",
+            "--manifest", subset.with_name("subset.manifest.csv"))
+    _assert_same(again, subset, scan_problems=False)
 
 
 # ------------------------------------------------------------------- resume, shards, merge
@@ -317,6 +440,49 @@ def test_scan_lists_duplicates_and_empty_folders(pano_root):
     assert paths == sorted(paths) and "beach/zz_copy.jpg" not in paths
     assert "notes.txt" not in paths
     assert {e.category for e in inventory.entries} == {"beach", "forest"}
+
+
+def test_small_categories_do_not_take_their_duplicates_along(tmp_path):
+    """A kept file that copies a file of a category left out is a panorama again, not a
+    'duplicate' of something the dataset no longer holds."""
+    for folder in ("a_small", "b_big"):
+        (tmp_path / folder).mkdir()
+    cv2.imwrite(str(tmp_path / "a_small" / "only.jpg"), _pano(1))
+    shutil.copy(tmp_path / "a_small" / "only.jpg", tmp_path / "b_big" / "copy.jpg")
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / "b_big" / f"p{i}.jpg"), _pano(10 + i))
+    assert "b_big/copy.jpg" in scan_panoramas(tmp_path).skipped
+    inventory = scan_panoramas(tmp_path, min_per_category=2)
+    assert [e.path for e in inventory.entries] == ["b_big/copy.jpg", "b_big/p0.jpg", "b_big/p1.jpg"]
+    assert list(inventory.skipped) == ["a_small/"]
+
+
+def test_linked_category_folders_are_followed_once(tmp_path):
+    store = tmp_path / "store" / "beach"
+    store.mkdir(parents=True)
+    cv2.imwrite(str(store / "p.jpg"), _pano(3))
+    root = tmp_path / "subset"
+    root.mkdir()
+    (root / "beach").symlink_to(store)
+    (root / "beach_again").symlink_to(store)  # the same real folder: scanned once
+    (store / "loop").symlink_to(root)  # a link loop must not recurse forever
+    assert [e.path for e in scan_panoramas(root).entries] == ["beach/p.jpg"]
+
+
+def test_category_lists_and_options_pin_the_job(tmp_path):
+    listing = tmp_path / "list.txt"
+    listing.write_text("b\n# a comment\n\na\n")
+    assert parse_categories(str(listing)) == ("b", "a")
+    assert parse_categories("b, a,") == ("b", "a")
+    key = Sun360Config(categories=("b", "a", "b")).job_key()
+    assert key["categories"] == ("a", "b") == Sun360Config(categories=["a", "b"]).categories
+    assert key != Sun360Config(categories=("a",)).job_key()
+    assert Sun360Config(min_per_category=5).job_key()["min_per_category"] == 5
+    listing.write_text("# nothing\n")
+    with pytest.raises(LarError, match="list.txt: lists no category names"):
+        parse_categories(str(listing))
+    with pytest.raises(LarError, match="sequence of names"):
+        Sun360Config(categories="beach")
 
 
 def test_assign_splits_is_seeded_and_keeps_row_order():

@@ -1,11 +1,12 @@
 """SUN360-style panoramas -> a view-grid file (``lar prepare sun360``; see docs/sun360.md).
 
-The pipeline: scan ``PANO_ROOT/<category>/*`` (or read a manifest), split it (seeded,
-stratified), then for every panorama decode + project + (weight-free) features in worker
-processes while the main process runs the CNN on batches. Every finished panorama is saved at
-once as a small part file in ``OUT.h5.parts/`` (temp name, then rename), so a job killed at any
-moment loses at most the panoramas in flight; rerunning the same command skips finished parts
-and finally assembles them, in manifest order, into ``OUT.h5`` (again temp name, then rename).
+The pipeline: scan the category folders below ``PANO_ROOT`` (or read a manifest), keep the
+chosen categories, split them (seeded, stratified), then for every panorama decode + project +
+(weight-free) features in worker processes while the main process runs the CNN on batches.
+Every finished panorama is saved at once as a small part file in ``OUT.h5.parts/`` (temp
+name, then rename), so a job killed at any moment loses at most the panoramas in flight;
+rerunning the same command skips finished parts and finally assembles them, in manifest order,
+into ``OUT.h5`` (again temp name, then rename).
 Shards (``--shard K/N``) run the same pipeline on every N-th manifest row; :func:`merge_shards`
 interleaves them back into the file a single run would have written.
 """
@@ -70,6 +71,8 @@ class Sun360Config:
     shard: tuple[int, int] | None = None  # (K, N), K counted from 1
     manifest: str | None = None
     dataset: str = "sun360"
+    categories: tuple[str, ...] | None = None  # folder names to keep; None: every category
+    min_per_category: int = 0  # leave out categories with fewer usable panoramas
 
     def __post_init__(self) -> None:
         """Refuse impossible settings here, so library callers get the CLI's messages."""
@@ -80,10 +83,30 @@ class Sun360Config:
             (self.batch_size >= 1, f"--batch-size must be at least 1, got {self.batch_size}"),
             (self.workers is None or self.workers >= 0, f"--workers must be >= 0: {self.workers}"),
             (min(self.grid) >= 1, f"--grid sizes must be positive, got {self.grid}"),
+            (self.min_per_category >= 0,
+             f"--min-per-category must be 0 or more, got {self.min_per_category}"),
+            (not (self.manifest and (self.categories is not None or self.min_per_category)),
+             "--categories and --min-per-category choose panoramas while scanning; a --manifest "
+             "has already chosen them (its rows are the selection)"),
         ]
         for ok, message in checks:
             if not ok:
                 raise LarError(message)
+        if self.categories is not None:
+            self._check_categories()
+
+    def _check_categories(self) -> None:
+        """Names are folder names, stored sorted and once each: the same selection written in
+        another order is the same job (``job_key``), so a resume is not refused for it."""
+        if isinstance(self.categories, str):
+            raise LarError("categories must be a sequence of names (see parse_categories)")
+        names = tuple(sorted(set(self.categories)))
+        if not names or "" in names:
+            raise LarError("--categories names no category (or an empty one)")
+        for name in names:
+            if "/" in name:
+                raise LarError(f"--categories: '{name}' is neither a file nor a category (folder) name")
+        object.__setattr__(self, "categories", names)  # frozen: normalised once, here
 
     def job_key(self) -> dict[str, Any]:
         """The options that change the output (not how many workers compute it)."""
@@ -113,37 +136,139 @@ class Inventory:
     skipped: dict[str, str] = field(default_factory=dict)  # relative path -> reason
 
 
-def scan_panoramas(root: Path, quiet: bool = False) -> Inventory:
-    """Find ``root/<category>/*.jpg|png``: hash each file, drop empty files and duplicates.
+@dataclass(frozen=True)
+class CategoryFolder:
+    """A folder below PANO_ROOT that holds panoramas directly: one category."""
 
-    Duplicates (same sha256) keep the first file in sorted order; empty category folders are
-    reported, because a category silently missing would change the class list.
+    rel: str  # its path below PANO_ROOT, with forward slashes (``indoor/bedroom``)
+    files: tuple[Path, ...]  # its image files, sorted by name
+
+    @property
+    def name(self) -> str:
+        """The class name: the folder's own name, wherever it sits."""
+        return self.rel.rsplit("/", 1)[-1]
+
+
+def find_category_folders(root: Path) -> tuple[list[CategoryFolder], list[str]]:
+    """Every folder below ``root`` that holds images, at any depth, in sorted path order (a
+    folder's own images before its subfolders'), and the folders that hold nothing at all.
+
+    SUN360 is distributed nested (``pano1024x512/indoor/bedroom/*.jpg``), so the category is
+    whichever folder holds the images; images directly in ``root`` belong to no category.
+    Symbolic links are followed (a hand-made subset is often a folder of links), each real
+    folder once, so a link loop cannot recurse forever.
+    """
+    folders: list[CategoryFolder] = []
+    empty: list[str] = []
+    visited: set[Path] = set()
+
+    def visit(folder: Path, rel: str) -> None:
+        real = folder.resolve()
+        if real in visited:
+            return
+        visited.add(real)
+        try:
+            children = sorted(folder.iterdir())
+        except OSError as exc:
+            raise file_error(folder, f"cannot be read ({exc.strerror})") from None
+        images = tuple(p for p in children if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        subfolders = [p for p in children if p.is_dir()]
+        if rel and images:
+            folders.append(CategoryFolder(rel, images))
+        elif rel and not subfolders:
+            empty.append(rel)
+        for sub in subfolders:
+            visit(sub, f"{rel}/{sub.name}" if rel else sub.name)
+
+    visit(root, "")
+    return folders, empty
+
+
+def select_categories(
+    root: Path, folders: list[CategoryFolder], requested: tuple[str, ...] | None
+) -> tuple[list[CategoryFolder], dict[str, str]]:
+    """The folders named by ``--categories`` (all when None), and the others with a reason.
+
+    A class is a folder name, so two chosen folders of one name (``indoor/x``, ``outdoor/x``)
+    would silently merge two scene types; that is refused, naming both. A name that is not
+    chosen cannot clash.
+    """
+    found = sorted({f.name for f in folders})
+    missing = [name for name in requested or () if name not in found]
+    if missing:
+        raise file_error(root, f"--categories: no folder named {', '.join(missing)} holds panoramas; "
+                               f"found: {', '.join(found)}")
+    keep = set(found if requested is None else requested)
+    chosen = [f for f in folders if f.name in keep]
+    left_out = {f"{f.rel}/": "category not selected (--categories)" for f in folders if f.name not in keep}
+    where: dict[str, str] = {}
+    for f in chosen:
+        if f.name in where:
+            raise file_error(root, f"category '{f.name}' is both {where[f.name]}/ and {f.rel}/ "
+                                   "(a class is a folder name: rename one, or leave it out with --categories)")
+        where[f.name] = f.rel
+    return chosen, left_out
+
+
+def _distinct_entries(
+    root: Path, folders: list[CategoryFolder], digests: dict[Path, str | None]
+) -> tuple[list[Entry], dict[str, str]]:
+    """Manifest rows of ``folders``' files, leaving out empty files (digest None) and
+    duplicates (same sha256; the first file in order is kept)."""
+    entries: list[Entry] = []
+    skipped: dict[str, str] = {}
+    first_of: dict[str, str] = {}
+    for path in (p for f in folders for p in f.files):
+        rel = path.relative_to(root).as_posix()
+        digest = digests[path]
+        if digest is None:
+            skipped[rel] = "empty file"
+        elif digest in first_of:
+            skipped[rel] = f"duplicate of {first_of[digest]}"
+        else:
+            first_of[digest] = rel
+            entries.append(Entry(rel, path.parent.name, "", digest))
+    return entries, skipped
+
+
+def scan_panoramas(
+    root: Path,
+    quiet: bool = False,
+    *,
+    categories: tuple[str, ...] | None = None,
+    min_per_category: int = 0,
+) -> Inventory:
+    """Find the panoramas of every category folder below ``root`` (or of ``categories``),
+    hash each file, drop empty files and duplicates, then categories with fewer than
+    ``min_per_category`` panoramas left.
+
+    Duplicates (same sha256) keep the first file in sorted order; empty category folders and
+    left-out categories are reported (``"<folder>/"`` -> reason), because a category silently
+    missing would change the class list. When small categories go, the duplicate check runs
+    again over what is left, so no kept file is dropped as a copy of a file that is not kept.
     """
     if not root.is_dir():
         raise file_error(root, "no such folder")
-    skipped: dict[str, str] = {}
-    files: list[Path] = []
-    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        found = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not found:
-            skipped[folder.name + "/"] = "empty category folder (no .jpg/.png files)"
-        files += found
-    entries: list[Entry] = []
-    first_of: dict[str, str] = {}
-    for path in progress(files, total=len(files), desc="hashing", quiet=quiet):
-        rel = path.relative_to(root).as_posix()
-        if path.stat().st_size == 0:
-            skipped[rel] = "empty file"
-            continue
-        digest = sha256_file(path)
-        if digest in first_of:
-            skipped[rel] = f"duplicate of {first_of[digest]}"
-            continue
-        first_of[digest] = rel
-        entries.append(Entry(rel, path.parent.name, "", digest))
+    folders, empty = find_category_folders(root)
+    chosen, skipped = select_categories(root, folders, categories)
+    skipped.update({f"{rel}/": "empty category folder (no .jpg/.png files)" for rel in empty})
+    files = [p for f in chosen for p in f.files]
+    digests = {path: sha256_file(path) if path.stat().st_size else None
+               for path in progress(files, total=len(files), desc="hashing", quiet=quiet)}
+    entries, dropped = _distinct_entries(root, chosen, digests)
+    counts = collections.Counter(e.category for e in entries)
+    small = [f for f in chosen if counts[f.name] < min_per_category]
+    if small:
+        skipped.update({f"{f.rel}/": f"fewer than {min_per_category} panoramas (has {counts[f.name]}; "
+                                     "--min-per-category)" for f in small})
+        chosen = [f for f in chosen if counts[f.name] >= min_per_category]
+        entries, dropped = _distinct_entries(root, chosen, digests)
     if not entries:
-        raise file_error(root, "no panoramas found (expected <category>/*.jpg or *.png)")
-    return Inventory(entries, skipped)
+        if small:
+            raise file_error(root, f"no category has {min_per_category} or more panoramas "
+                                   f"(the most is {max(counts.values(), default=0)}; see --min-per-category)")
+        raise file_error(root, "no panoramas found (expected <category>/*.jpg or *.png, at any depth)")
+    return Inventory(entries, {**skipped, **dropped})
 
 
 def assign_splits(entries: list[Entry], train: float, val: float, seed: int) -> list[Entry]:
@@ -402,6 +527,22 @@ class PrepareSummary:
     seconds: float
 
 
+def parse_categories(text: str) -> tuple[str, ...]:
+    """``--categories``: the lines of a file when ``text`` names one (blank lines and ``#``
+    comments ignored), otherwise comma-separated names (``bedroom,beach``)."""
+    path = Path(text)
+    if not path.is_file():
+        return tuple(name.strip() for name in text.split(",") if name.strip())
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise file_error(path, "is not a UTF-8 text file of category names") from None
+    names = tuple(name for name in (line.split("#", 1)[0].strip() for line in lines) if name)
+    if not names:
+        raise file_error(path, "lists no category names (one a line, # starts a comment)")
+    return names
+
+
 def parse_shard(text: str) -> tuple[int, int]:
     """``K/N`` -> (K, N) with 1 <= K <= N."""
     try:
@@ -430,7 +571,8 @@ def default_workers(extractor: FeatureExtractor, device: str) -> int:
 def _inventory(pano_root: Path, config: Sun360Config, quiet: bool) -> Inventory:
     if config.manifest:
         return read_manifest(Path(config.manifest), pano_root, quiet)
-    inventory = scan_panoramas(pano_root, quiet)
+    inventory = scan_panoramas(pano_root, quiet, categories=config.categories,
+                               min_per_category=config.min_per_category)
     inventory.entries = assign_splits(
         inventory.entries, config.train_fraction, config.val_fraction, config.seed
     )

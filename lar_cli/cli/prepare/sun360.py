@@ -7,7 +7,13 @@ from pathlib import Path
 import click
 
 from lar_cli.cli.common import quiet_option
-from lar_cli.data.sun360 import PrepareSummary, Sun360Config, parse_shard, prepare_sun360
+from lar_cli.data.sun360 import (
+    PrepareSummary,
+    Sun360Config,
+    parse_categories,
+    parse_shard,
+    prepare_sun360,
+)
 from lar_cli.errors import LarError
 
 _DEFAULT = Sun360Config()
@@ -30,9 +36,12 @@ def report(summary: PrepareSummary) -> str:
              f"manifest: {summary.manifest_path}"]
     if summary.resumed:
         lines.append(f"resumed: {summary.resumed} panoramas were already done")
-    if summary.skipped:
-        lines.append(f"left out {len(summary.skipped)} file(s):")
-        lines += [f"  {path}: {reason}" for path, reason in sorted(summary.skipped.items())]
+    folders = {path: reason for path, reason in summary.skipped.items() if path.endswith("/")}
+    files = {path: reason for path, reason in summary.skipped.items() if path not in folders}
+    for what, left_out in (("category folder(s)", folders), ("file(s)", files)):
+        if left_out:
+            lines.append(f"left out {len(left_out)} {what}:")
+            lines += [f"  {path}: {reason}" for path, reason in sorted(left_out.items())]
     return "\n".join(lines)
 
 
@@ -135,18 +144,36 @@ def report(summary: PrepareSummary) -> str:
     help="Reproduce the panoramas and split of this manifest.",
 )
 @click.option(
+    "--categories",
+    default=None,
+    metavar="A,B,...|FILE",
+    help="Only these categories (folder names): comma-separated, or a file with one a line.",
+)
+@click.option(
+    "--min-per-category",
+    type=int,
+    default=_DEFAULT.min_per_category,
+    show_default=True,
+    help="Leave out categories with fewer usable panoramas (0: keep all).",
+)
+@click.option(
     "--dataset",
     default=_DEFAULT.dataset,
     show_default=True,
     help="Dataset name recorded in the file.",
 )
 @quiet_option
-def command(pano_root: str, out: str, grid: str, shard: str | None, quiet: bool, **options) -> None:
-    """Render every panorama in PANO_ROOT/<category>/ as a grid of views, extract a feature per
-    view and write the view-grid file OUT (plus OUT.manifest.csv). Rerun the same command
-    after an interruption to resume."""
+def command(pano_root: str, out: str, grid: str, shard: str | None, categories: str | None,
+            quiet: bool, **options) -> None:
+    """Render every panorama below PANO_ROOT as a grid of views, extract a feature per view and
+    write the view-grid file OUT (plus OUT.manifest.csv). A category is a folder that holds
+    images, at any depth (PANO_ROOT/beach/ or PANO_ROOT/outdoor/beach/). Rerun the same
+    command after an interruption to resume."""
     config = Sun360Config(
-        grid=_grid(grid), shard=parse_shard(shard) if shard else None, **options
+        grid=_grid(grid),
+        shard=parse_shard(shard) if shard else None,
+        categories=parse_categories(categories) if categories is not None else None,
+        **options,
     )
     summary = prepare_sun360(Path(pano_root), Path(out), config, quiet=quiet)
     click.echo(report(summary))

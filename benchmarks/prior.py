@@ -39,8 +39,8 @@ def random_split(n: int, grid: int, feat_dim: int, n_classes: int, rng: np.rando
 def random_agent(args: argparse.Namespace, name: str, rng: np.random.Generator) -> InformationGainAgent:
     """An agent with the method's switches and defaults, random classifiers and pool."""
     method = get_method(name)
-    defaults = method.default_config("sun360")
-    n_poses, per_class = args.grid * args.grid, int(defaults["mc_pool_per_class"])
+    defaults = method.config_class.for_kind("sun360")
+    n_poses, per_class = args.grid * args.grid, defaults.mc_pool_per_class
     gen = torch.Generator().manual_seed(0)
     bank = PerPoseBank(
         torch.randn((n_poses, args.feature_dim, args.classes), generator=gen) * 0.05,
@@ -55,7 +55,7 @@ def random_agent(args: argparse.Namespace, name: str, rng: np.random.Generator) 
     )
     return InformationGainAgent(
         bank, pool, torch.full((args.classes,), -float(np.log(args.classes))),
-        method.fuse_views, method.early_stop, int(defaults["mc_samples"]), int(defaults["mc_chunk"]),
+        method.fuse_views, method.early_stop, defaults.mc_samples, defaults.mc_chunk,
     )
 
 
@@ -85,9 +85,9 @@ def time_training_epoch(args, rng: np.random.Generator) -> float:
     epoch's, as the run logs it: the first pays torch's one-time optimiser imports)."""
     train = random_split(args.train_instances, args.grid, args.feature_dim, args.classes, rng)
     empty = random_split(0, args.grid, args.feature_dim, args.classes, rng)
-    hparams = {**get_method("seqdp").default_config("sun360"), "epochs": 2}
+    config = get_method("seqdp").config_class.for_kind("sun360").with_values({"epochs": 2}, "benchmark")
     with tempfile.TemporaryDirectory() as tmp:
-        train_bank(RunDir(tmp), train, empty, args.classes, hparams, seed=0, quiet=True)
+        train_bank(RunDir(tmp), train, empty, args.classes, config, seed=0, quiet=True)
         return float(RunDir(tmp).read_metrics()[-1]["seconds"])
 
 

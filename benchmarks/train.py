@@ -31,9 +31,10 @@ from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
-from lar_cli.training.defaults import neural_defaults
+from lar_cli.training.configs import LookaheadConfig
 from lar_cli.training.loop import (
-    Recipe, build_spec, episode_accuracy, feature_statistics, fixed_episodes, make_optimizer, train_epoch,
+    Recipe, build_spec, episode_accuracy, feature_statistics, fixed_episodes, loss_options, make_optimizer,
+    train_epoch,
 )  # fmt: skip
 
 RECIPE = Recipe(policy="learned", memory=True, lookahead=True)  # the look-ahead active RNN
@@ -71,7 +72,7 @@ def step_flops(model, env, hp, batch: int, majority: int) -> int:
     inst = torch.arange(batch) % env.n_instances
     with FlopCounterMode(display=False) as counter:
         traj = model.rollout(env, inst, env.random_starts(inst, gen), 5, False, gen)
-        hybrid_loss(model, traj, env.labels[inst], majority, lam=1.5).total.backward()
+        hybrid_loss(model, traj, env.labels[inst], majority, **loss_options(hp)).total.backward()
     model.zero_grad(set_to_none=True)
     return counter.get_total_flops()
 
@@ -103,7 +104,7 @@ def main() -> None:
         torch.set_num_threads(threads)
         for batch in (int(x) for x in args.batches.split(",")):
             torch.manual_seed(0)
-            hp = dict(neural_defaults("sun360", True, True, True), batch_size=batch)
+            hp = LookaheadConfig.for_kind("sun360").with_values({"batch_size": batch}, "--batches")
             model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
             model.sensor.set_standardisation(*view_statistics)
             opt = make_optimizer(model, hp)

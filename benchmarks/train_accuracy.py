@@ -56,7 +56,7 @@ def main() -> None:
     for seed in range(args.seeds):
         for method in TRAINED:
             impl = get_method(method)
-            keys = impl.default_config(grid.meta.extra.get("kind", "sun360"))
+            keys = impl.config_class.keys()
             sets = [s for s in args.overrides if s.split("=")[0] in keys]
             began = time.perf_counter()
             run = train_run(args.data, method, args.out / f"{method}-{seed}", seed=seed, T=args.T,

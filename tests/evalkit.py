@@ -23,6 +23,7 @@ from lar_cli.env import ViewGridEnv, axis_motions
 from lar_cli.methods.base import Method, Rollout, TrainContext
 from lar_cli.provenance import sha256_file
 from lar_cli.runs import RunDir
+from lar_cli.training.configs import Config
 
 N_ELEV, N_AZIM, CLASSES = 3, 4, ["apple", "bear", "cup"]
 
@@ -99,6 +100,7 @@ class Template(Method):
     name = "template"
     label = "Template (test)"
     group = "ours"
+    config_class = Config
 
     def train(self, context: TrainContext) -> None:
         feats = torch.from_numpy(context.train.feats.astype(np.float32)).sum(dim=(1, 2))
@@ -118,6 +120,7 @@ class TemplateFirst(Method):
     label = "Template first view (test)"
     group = "ours"
     readout_of = "template"
+    config_class = Config
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> FirstViewAgent:
         return FirstViewAgent(Template().load_agent(run, device))
@@ -150,13 +153,15 @@ def make_run(run_dir: Path, data: Path, method: str, seed: int = 0, T: int | Non
     grid = open_viewgrid(data)
     T = T or grid.meta.default_T
     run = RunDir(run_dir)
+    impl = method_class(method)()
+    config = impl.config_class.for_kind("sun360")
     run.write_config({
         "method": method, "data": str(Path(data).resolve()), "data_sha256": sha256_file(data),
-        "dataset": grid.meta.dataset, "kind": "sun360", "seed": seed, "T": T, "hparams": {},
+        "dataset": grid.meta.dataset, "kind": "sun360", "seed": seed, "T": T, "hparams": config.to_dict(),
         "lar_version": "test",
     })
-    context = TrainContext(run, grid.meta, grid.load_split("train"), grid.load_split("val"), {}, seed, T)
-    method_class(method)().train(context)
+    context = TrainContext(run, grid.meta, grid.load_split("train"), grid.load_split("val"), config, seed, T)
+    impl.train(context)
     run.mark_finished({"seconds": 0})
     return Path(run_dir)
 

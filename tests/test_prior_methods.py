@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -21,10 +23,11 @@ from lar_cli.methods.prior import (
     likelihood_terms,
 )
 from lar_cli.runs import RunDir
+from lar_cli.training.configs import PriorConfig
 
 N_ELEV, N_AZIM, FEAT, N_CLASSES = 2, 4, 8, 3
 INFORMATIVE = (1, 2)  # the only pose whose view tells the classes apart
-FAST = {"lr": 0.05, "batch_size": 32, "epochs": 30, "patience": 5}
+FAST = PriorConfig(lr=0.05, batch_size=32, epochs=30, patience=5)
 
 
 def _meta() -> ViewGridMeta:
@@ -52,9 +55,8 @@ def trained(tmp_path_factory) -> RunDir:
     """One trained prior-method run on the toy grid (the three rows train the same way)."""
     method = get_method("seqdp")
     run = RunDir(tmp_path_factory.mktemp("prior") / "run")
-    hparams = {**method.default_config("sun360"), **FAST}
-    run.write_config({"method": "seqdp", "seed": 0, "T": 3, "kind": "sun360", "hparams": hparams})
-    method.train(TrainContext(run, _meta(), _split(90, 1), _split(30, 2), hparams, seed=0, T=3))
+    run.write_config({"method": "seqdp", "seed": 0, "T": 3, "kind": "sun360", "hparams": FAST.to_dict()})
+    method.train(TrainContext(run, _meta(), _split(90, 1), _split(30, 2), FAST, seed=0, T=3))
     return run
 
 
@@ -203,11 +205,11 @@ def test_rollouts_are_reproducible_for_a_seed(trained):
 
 def test_training_resumes_to_the_same_result_and_keeps_each_poses_best_epoch(tmp_path):
     train, val = _split(60, 5), _split(30, 6)
-    hparams = {**FAST, "l2": 1e-3, "epochs": 6, "patience": 100}
-    straight = train_bank(RunDir(tmp_path / "a"), train, val, N_CLASSES, hparams, seed=0)
+    config = replace(FAST, l2=1e-3, epochs=6, patience=100)
+    straight = train_bank(RunDir(tmp_path / "a"), train, val, N_CLASSES, config, seed=0)
     resumed_run = RunDir(tmp_path / "b")
-    train_bank(resumed_run, train, val, N_CLASSES, {**hparams, "epochs": 3}, seed=0)
-    resumed = train_bank(resumed_run, train, val, N_CLASSES, hparams, seed=0)
+    train_bank(resumed_run, train, val, N_CLASSES, replace(config, epochs=3), seed=0)
+    resumed = train_bank(resumed_run, train, val, N_CLASSES, config, seed=0)
     torch.testing.assert_close(resumed.weight, straight.weight)
     assert [r["epoch"] for r in resumed_run.read_metrics()] == [1, 2, 3, 4, 5, 6]
     # pure-noise poses overfit: their selected weights are an early epoch's, not the last one's
@@ -236,13 +238,14 @@ def test_pool_sampling_follows_the_belief():
     assert set(rows[1][drawn == 2].tolist()) == {3, 4, 5}  # every instance of a class is used
 
 
-def test_bad_options_are_one_line_errors(tmp_path):
-    method = get_method("transinformation")
-    run = RunDir(tmp_path / "run")
-    hparams = {**method.default_config("sun360"), "mc_samples": 0, "l2": -1.0}
-    with pytest.raises(LarError, match=r"mc_samples=0 \(must be > 0\), l2=-1.0 \(must be >= 0\)"):
-        method.train(TrainContext(run, _meta(), _split(6, 1), _split(3, 2), hparams, seed=0, T=3))
-    assert not run.has_checkpoint("last")  # refused before any work
+def test_bad_options_are_one_line_errors(trained, tmp_path):
+    with pytest.raises(LarError, match=r"^--set: bad option l2=-1.0 \(must be >= 0\), mc_samples=0 \(must be > 0\)$"):
+        PriorConfig.for_kind("sun360").with_values({"mc_samples": "0", "l2": "-1"}, "--set")
+    # a run whose config.json was edited by hand is refused by name when its agent is loaded
+    run = RunDir(tmp_path / "edited")
+    run.write_config({**trained.read_config(), "hparams": {**FAST.to_dict(), "mc_chunk": 2.5}})
+    with pytest.raises(LarError, match=r"edited/config.json: bad option mc_chunk=2.5 \(expected an integer\)"):
+        get_method("seqdp").load_agent(run)
 
 
 def test_a_pose_without_training_views_answers_with_the_prior(tmp_path):
@@ -250,7 +253,7 @@ def test_a_pose_without_training_views_answers_with_the_prior(tmp_path):
     valid[:, 0, 3] = False
     train = _split(60, 5, valid)
     train.labs[:] = np.r_[np.zeros(40, dtype=np.int64), np.ones(10, dtype=np.int64), np.full(10, 2)]
-    bank = train_bank(RunDir(tmp_path / "run"), train, _split(30, 6), N_CLASSES, {**FAST, "l2": 1e-3, "epochs": 2}, seed=0)
+    bank = train_bank(RunDir(tmp_path / "run"), train, _split(30, 6), N_CLASSES, replace(FAST, l2=1e-3, epochs=2), seed=0)
     posterior = bank.log_posteriors(torch.randn((5, FEAT)), torch.full((5,), 3)).exp()
     expected = torch.tensor([41.0, 11.0, 11.0]) / 63.0  # Laplace-smoothed training frequencies
     torch.testing.assert_close(posterior, expected.expand(5, 3), atol=1e-4, rtol=1e-4)

@@ -1,4 +1,4 @@
-"""The training driver and loop: config resolution, errors, determinism, early stopping."""
+"""The training driver and loop: errors, determinism, early stopping (configs: test_configs.py)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from lar_cli.errors import LarError
 from lar_cli.methods import get_method
 from lar_cli.runs import RunDir
 from lar_cli.training import train_run
-from lar_cli.training.defaults import dataset_kind, neural_defaults
-from lar_cli.training.driver import check_T, resolve_config
+from lar_cli.training.configs import dataset_kind
+from lar_cli.training.driver import check_T
 from tests._train_data import FAST, tiny_benchmark
 
 
@@ -30,31 +30,6 @@ def numbers(run: RunDir) -> list[dict]:
 
 def weights(run: RunDir, name: str = "last") -> dict[str, torch.Tensor]:
     return run.load_checkpoint(name)["model"]
-
-
-def test_config_resolution_order_types_and_unknown_keys(tmp_path):
-    defaults = {"lr": 0.1, "batch_size": 32, "proprio": True, "cell": "rnn"}
-    path = tmp_path / "c.json"
-    path.write_text(json.dumps({"lr": 0.5, "batch_size": 8}))
-    got = resolve_config(defaults, path, ["batch_size=4", "proprio=false", "cell=lstm"])
-    assert got == {"lr": 0.5, "batch_size": 4, "proprio": False, "cell": "lstm"}
-    with pytest.raises(LarError, match="unknown config key 'lrr'.*valid keys: batch_size, cell, lr"):
-        resolve_config(defaults, None, ["lrr=1"])
-    with pytest.raises(LarError, match="expected an integer"):
-        resolve_config(defaults, None, ["batch_size=2.5"])
-    path.write_text(json.dumps({"nope": 1}))
-    with pytest.raises(LarError, match="c.json: unknown config key 'nope'"):
-        resolve_config(defaults, path, [])
-
-
-def test_methods_only_expose_the_keys_they_use():
-    single = get_method("single-view").default_config("sun360")
-    active = get_method("active-rnn").default_config("sun360")
-    look = get_method("lookahead-active-rnn").default_config("sun360")
-    assert "cell" not in single and "baseline" not in single
-    assert "lambda" not in active and active["baseline"] == "batch"
-    assert look["lambda"] == 1.5 and set(active) < set(look)
-    assert neural_defaults("germs", True, True, False)["dropout"] > active["dropout"]
 
 
 def test_T_beyond_the_grid_is_refused():

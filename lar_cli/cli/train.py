@@ -7,8 +7,21 @@ import json
 import click
 
 from lar_cli.cli.common import quiet_option
-from lar_cli.methods import method_names
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.methods import get_method, method_names
 from lar_cli.training import train_run
+from lar_cli.training.configs import dataset_kind, options_text
+
+
+def print_options(data: str, method: str) -> None:
+    """Print METHOD's options with their defaults for DATA's dataset kind (which picks some)."""
+    impl = get_method(method)
+    kind = dataset_kind(open_viewgrid(data).meta)
+    if not impl.config_class.keys():
+        click.echo(f"{method} has no options")
+        return
+    click.echo(f"{method} options (--set key=value) and their defaults for a {kind} file:")
+    click.echo(options_text(impl.config_class.for_kind(kind)))
 
 
 @click.command("train")
@@ -21,14 +34,19 @@ from lar_cli.training import train_run
 @click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
               help="JSON file of hyper-parameters (a run's config.json works too).")  # fmt: skip
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override one hyper-parameter (repeatable); see the run's config.json for keys.")  # fmt: skip
+              help="Override one hyper-parameter (repeatable); --list-options shows the keys.")  # fmt: skip
+@click.option("--list-options", is_flag=True, help="Print the method's options and defaults for DATA, then exit.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run from its last checkpoint.")
 @click.option("--overwrite", is_flag=True, help="Delete an existing run in --out and start again.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @quiet_option
 def command(data: str, method: str, seed: int, T: int | None, out: str | None, config_file: str | None,
-            overrides: tuple[str, ...], resume: bool, overwrite: bool, device: str, quiet: bool) -> None:  # fmt: skip
+            overrides: tuple[str, ...], list_options: bool, resume: bool, overwrite: bool, device: str,
+            quiet: bool) -> None:  # fmt: skip
     """Train METHOD on the view grid DATA; early stopping on validation accuracy at step T."""
+    if list_options:
+        print_options(data, method)
+        return
     run = train_run(data, method, out=out, seed=seed, T=T, config_file=config_file,
                     overrides=overrides, resume=resume, overwrite=overwrite, device=device,
                     quiet=quiet)  # fmt: skip

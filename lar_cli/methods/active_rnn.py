@@ -2,6 +2,7 @@
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.configs import PolicyConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -11,3 +12,4 @@ class ActiveRNN(NeuralMethod):
     label = "Active RNN"
     group = "ours"
     recipe = Recipe(policy="learned", memory=True, lookahead=False)
+    config_class = PolicyConfig

@@ -10,13 +10,16 @@ and the prior information-theoretic methods alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import torch
 
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.runs import RunDir
+
+if TYPE_CHECKING:  # lar_cli.training imports this package; avoid the cycle at run time
+    from lar_cli.training.configs import Config
 
 
 @dataclass
@@ -51,7 +54,7 @@ class TrainContext:
     meta: ViewGridMeta
     train: SplitData
     val: SplitData
-    config: dict[str, Any]  # the method's resolved hyper-parameters (defaults + --config + --set)
+    config: Config  # the method's resolved hyper-parameters (defaults <- --config <- --set)
     seed: int
     T: int
     device: str = "cpu"
@@ -65,17 +68,9 @@ class Method:
     label: ClassVar[str]  # the row name in the results table
     group: ClassVar[str]  # "passive", "random", "prior" or "ours": the table's row groups
     readout_of: ClassVar[str | None] = None  # evaluated from another method's trained run
-
-    def default_config(self, dataset_kind: str) -> dict[str, Any]:
-        """Hyper-parameters for a dataset kind ("sun360", "germs", ...), overridable by --set."""
-        return {}
-
-    def check_config(self, hparams: dict[str, Any]) -> None:
-        """Raise a one-line LarError for option values the method cannot use.
-
-        The training driver calls it before it writes anything, so a bad --set never leaves a
-        half-started run directory behind.
-        """
+    # Its options: ``config_class.for_kind(kind)`` are the defaults, and building one validates
+    # it, so a bad --set is refused before the driver writes anything.
+    config_class: ClassVar[type[Config]]
 
     def train(self, context: TrainContext) -> None:
         """Train into ``context.run``, resumable from its last checkpoint."""

@@ -11,6 +11,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout, TrainContext
 from lar_cli.runs import RunDir
+from lar_cli.training.configs import Config
 
 
 class PriorAgent:
@@ -43,6 +44,7 @@ class Chance(Method):
     name = "chance"
     label = "Chance"
     group = "passive"
+    config_class = Config  # no options
 
     def train(self, context: TrainContext) -> None:
         prior = class_prior(torch.from_numpy(context.train.labs), len(context.meta.classes))

@@ -2,6 +2,7 @@
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.configs import LookaheadConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -11,3 +12,4 @@ class LookaheadActiveRNN(NeuralMethod):
     label = "Look-ahead active RNN"
     group = "ours"
     recipe = Recipe(policy="learned", memory=True, lookahead=True)
+    config_class = LookaheadConfig

@@ -2,6 +2,7 @@
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.configs import LookaheadConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -12,3 +13,4 @@ class LookaheadActiveRNNAverage(NeuralMethod):
     group = "ours"
     readout_of = "lookahead-active-rnn"
     recipe = Recipe(policy="learned", memory=True, lookahead=True, readout="average")
+    config_class = LookaheadConfig

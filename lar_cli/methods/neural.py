@@ -8,7 +8,7 @@ method's trained model in its own way.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 
@@ -16,7 +16,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.methods.base import Method, Rollout, TrainContext
 from lar_cli.models import ActiveRecognizer, answer
 from lar_cli.runs import RunDir
-from lar_cli.training.defaults import check_neural_config, neural_defaults
+from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.loop import Recipe, fit, load_model
 
 
@@ -48,17 +48,15 @@ class RecognizerAgent:
 
 
 class NeuralMethod(Method):
-    """A row of the table produced by the shared network; subclasses only set the recipe."""
+    """A row of the table produced by the shared network; subclasses set the recipe and its config.
+
+    The config class must match the recipe: MemoryConfig for a memory, PolicyConfig for a
+    learned policy, LookaheadConfig for look-ahead (tests/test_configs.py checks every method).
+    """
 
     recipe: ClassVar[Recipe]
+    config_class: ClassVar[type[NeuralConfig]]
     policy_override: ClassVar[str | None] = None  # e.g. random moves for a single-view net
-
-    def default_config(self, dataset_kind: str) -> dict[str, Any]:
-        r = self.recipe
-        return neural_defaults(dataset_kind, r.memory, r.policy == "learned", r.lookahead)
-
-    def check_config(self, hparams: dict[str, Any]) -> None:
-        check_neural_config(hparams)
 
     def train(self, context: TrainContext) -> None:
         fit(context, self.recipe)

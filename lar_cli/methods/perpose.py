@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch
@@ -28,6 +27,7 @@ import torch.nn.functional as F
 from lar_cli.data.viewgrid import SplitData
 from lar_cli.progress import progress
 from lar_cli.runs import RunDir
+from lar_cli.training.configs import PriorConfig
 
 _INSTANCE_CHUNK = 64  # instances per batched forward pass when only inference is needed
 
@@ -156,7 +156,7 @@ def train_bank(
     train: SplitData,
     val: SplitData,
     n_classes: int,
-    hparams: dict[str, Any],
+    config: PriorConfig,
     seed: int,
     device: str = "cpu",
     quiet: bool = False,
@@ -191,16 +191,16 @@ def train_bank(
     bank = PerPoseBank.from_state(state, dev)
     bank.weight.requires_grad_(True)
     bank.bias.requires_grad_(True)
-    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=float(hparams["lr"]))
+    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=config.lr)
     if state["optimizer"] is not None:
         optimizer.load_state_dict(state["optimizer"])
     best = PerPoseBank(state["best_weight"].to(dev), state["best_bias"].to(dev), bank.mean, bank.std)
     best_nll = state["best_nll"].to(dev)
     epoch, stale = int(state["epoch"]), int(state["stale"])
-    batch_size, l2 = int(hparams["batch_size"]), float(hparams["l2"])
+    batch_size, l2 = config.batch_size, config.l2
 
-    for epoch in progress(range(epoch, int(hparams["epochs"])), desc="per-pose classifiers", quiet=quiet):
-        if stale >= int(hparams["patience"]):
+    for epoch in progress(range(epoch, config.epochs), desc="per-pose classifiers", quiet=quiet):
+        if stale >= config.patience:
             break
         started = time.perf_counter()
         order = torch.randperm(len(train), generator=torch.Generator().manual_seed(seed + epoch)).numpy()

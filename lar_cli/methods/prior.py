@@ -25,17 +25,17 @@ twice.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import ClassVar, cast
 
 import torch
 
 from lar_cli.env import ViewGridEnv
-from lar_cli.errors import LarError
 from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout, TrainContext
 from lar_cli.methods.chance import class_prior
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, train_bank
 from lar_cli.runs import RunDir
+from lar_cli.training.configs import PriorConfig
 
 
 def entropy(log_p: torch.Tensor) -> torch.Tensor:
@@ -191,37 +191,18 @@ class PriorActiveMethod(Method):
     """Shared training and loading of the three rows; subclasses only set the two switches."""
 
     group = "prior"
+    config_class = PriorConfig
     fuse_views: ClassVar[bool]
     early_stop: ClassVar[bool]
 
-    def default_config(self, dataset_kind: str) -> dict[str, Any]:
-        return {
-            "lr": 1e-3,  # Adam, on each pose's mean log-loss
-            "l2": 1e-3,  # 0.5 * l2 * ||W_pose||^2 added to each pose's loss
-            "epochs": 30,
-            "patience": 5,  # stop when no pose's validation log-loss improved for this many epochs
-            "batch_size": 128,  # training instances (each with all its poses) per step
-            "mc_samples": 32,  # Monte Carlo draws per episode and step
-            "mc_pool_per_class": 100,  # training instances per class kept for the draws (<=0: all)
-            "mc_chunk": 256,  # episodes per batched information-gain evaluation (memory bound)
-        }
-
-    def check_config(self, hparams: dict[str, Any]) -> None:
-        """A one-line error for option values the code below cannot use."""
-        positive = ("lr", "epochs", "batch_size", "mc_samples", "mc_chunk")
-        bad = [f"{k}={hparams[k]} (must be > 0)" for k in positive if not hparams[k] > 0]
-        bad += [f"{k}={hparams[k]} (must be >= 0)" for k in ("l2", "patience") if not hparams[k] >= 0]
-        if bad:
-            raise LarError(f"{self.name}: bad option {', '.join(bad)}")
-
     def train(self, context: TrainContext) -> None:
-        self.check_config(context.config)
+        config = cast(PriorConfig, context.config)  # the driver built it from config_class
         n_classes = len(context.meta.classes)
         bank = train_bank(
-            context.run, context.train, context.val, n_classes, context.config,
+            context.run, context.train, context.val, n_classes, config,
             context.seed, context.device, context.quiet,
         )
-        rows = choose_pool(context.train.labs, int(context.config["mc_pool_per_class"]), context.seed)
+        rows = choose_pool(context.train.labs, config.mc_pool_per_class, context.seed)
         pool = build_pool(bank, context.train, rows, n_classes)
         prior = class_prior(torch.from_numpy(context.train.labs), n_classes).clamp(min=1e-6)
         context.run.save_checkpoint(
@@ -236,8 +217,9 @@ class PriorActiveMethod(Method):
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> InformationGainAgent:
         config = run.read_config()
-        hparams = {**self.default_config(str(config.get("kind", ""))), **config.get("hparams", {})}
-        self.check_config(hparams)
+        hparams = PriorConfig.for_kind(str(config.get("kind", ""))).with_values(
+            config.get("hparams", {}), str(run.config_path)
+        )
         state = run.load_checkpoint("best", device=device)
         log_prior = state["log_prior"].float()
         return InformationGainAgent(
@@ -246,8 +228,8 @@ class PriorActiveMethod(Method):
             log_prior=log_prior,
             fuse_views=self.fuse_views,
             early_stop=self.early_stop,
-            mc_samples=int(hparams["mc_samples"]),
-            chunk=int(hparams["mc_chunk"]),
+            mc_samples=hparams.mc_samples,
+            chunk=hparams.mc_chunk,
             seed=int(config.get("seed", 0)),
         )
 

@@ -6,6 +6,7 @@ view" by uniformly random moves and averaging the class likelihoods over the vie
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -16,4 +17,5 @@ class RandomAverage(NeuralMethod):
     group = "random"
     readout_of = "single-view"
     recipe = Recipe(policy="random", memory=False, lookahead=False, readout="average")
+    config_class = NeuralConfig
     policy_override = "random"

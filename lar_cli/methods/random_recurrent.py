@@ -2,6 +2,7 @@
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.configs import MemoryConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -11,3 +12,4 @@ class RandomRecurrent(NeuralMethod):
     label = "Random views (recurrent)"
     group = "random"
     recipe = Recipe(policy="random", memory=True, lookahead=False)
+    config_class = MemoryConfig

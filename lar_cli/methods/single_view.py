@@ -6,6 +6,7 @@ time it answers from the starting view alone, so its accuracy is the same at eve
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -15,3 +16,4 @@ class SingleView(NeuralMethod):
     label = "Single view (neural net)"
     group = "passive"
     recipe = Recipe(policy="random", memory=False, lookahead=False, readout="first")
+    config_class = NeuralConfig

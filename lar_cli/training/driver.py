@@ -1,7 +1,7 @@
 """``train_run``: from a view-grid file and a method name to a finished run directory.
 
 The driver owns everything that is the same for every method: validating the data, resolving
-the config (defaults <- --config file <- --set overrides), deciding whether a run directory may
+the typed config (defaults <- --config file <- --set overrides), deciding whether a run directory may
 be started, resumed or overwritten, recording provenance, and marking the run finished.
 """
 
@@ -21,70 +21,41 @@ from lar_cli.methods import get_method
 from lar_cli.methods.base import TrainContext
 from lar_cli.provenance import sha256_file, utc_now
 from lar_cli.runs import RunDir
-from lar_cli.training.defaults import dataset_kind
+from lar_cli.training.configs import C, dataset_kind
 
 # Keys of config.json that must agree for --resume to continue a run (not "created").
 _IDENTITY = ("method", "data_sha256", "seed", "T", "hparams")
 
 
-def parse_value(text: str, default: Any) -> Any:
-    """A --set value converted to the type of the key's default (bools accept true/false/1/0)."""
-    if isinstance(default, bool):
-        lowered = text.strip().lower()
-        if lowered in ("true", "1", "yes", "on"):
-            return True
-        if lowered in ("false", "0", "no", "off"):
-            return False
-        raise ValueError(f"expected true or false, got {text!r}")
-    if isinstance(default, (int, float)):
-        number = float(text)
-        if isinstance(default, int):
-            if not number.is_integer():
-                raise ValueError(f"expected an integer, got {text!r}")
-            return int(number)
-        return number
-    return text
+def read_config_file(path: Path) -> dict[str, Any]:
+    """The key: value pairs of a JSON config file, or of a run's config.json (its "hparams")."""
+    try:
+        loaded = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise file_error(path, "no such file") from None
+    except json.JSONDecodeError as exc:
+        raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    loaded = loaded.get("hparams", loaded) if isinstance(loaded, dict) else loaded
+    if not isinstance(loaded, dict):
+        raise file_error(path, "must hold a JSON object of key: value pairs")
+    return loaded
 
 
-def resolve_config(
-    defaults: dict[str, Any], config_file: str | Path | None, overrides: Sequence[str]
-) -> dict[str, Any]:
-    """defaults <- JSON config file <- ``key=value`` overrides; unknown keys are an error."""
-    config = dict(defaults)
-    valid = ", ".join(sorted(defaults)) or "none"
+def resolve_config(defaults: C, config_file: str | Path | None, overrides: Sequence[str]) -> C:
+    """defaults <- JSON config file <- ``key=value`` overrides, each parsed by its option's type.
 
-    def check(key: str, where: str) -> None:
-        if key not in defaults:
-            raise LarError(f"{where}: unknown config key '{key}' (valid keys: {valid})")
-
+    An error names where the bad value came from (the file, or --set) and lists every bad value.
+    """
+    config = defaults
     if config_file is not None:
-        path = Path(config_file)
-        try:
-            loaded = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise file_error(path, "no such file") from None
-        except json.JSONDecodeError as exc:
-            raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
-        if not isinstance(loaded, dict):
-            raise file_error(path, "must hold a JSON object of key: value pairs")
-        loaded = loaded.get("hparams", loaded)  # a run's config.json can be reused as is
-        for key, value in loaded.items():
-            check(key, str(path))
-            try:
-                config[key] = parse_value(str(value), defaults[key])
-            except ValueError as exc:
-                raise file_error(path, f"{key}: {exc}") from None
+        config = config.with_values(read_config_file(Path(config_file)), str(config_file))
+    values = {}
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
             raise LarError(f"--set {item}: expected key=value")
-        key = key.strip()
-        check(key, f"--set {item}")
-        try:
-            config[key] = parse_value(text, defaults[key])
-        except ValueError as exc:
-            raise LarError(f"--set {item}: {exc}") from None
-    return config
+        values[key.strip()] = text
+    return config.with_values(values, "--set") if values else config
 
 
 def check_T(T: int, grid_shape: tuple[int, int]) -> None:
@@ -175,8 +146,7 @@ def train_run(
         if grid.sizes[split] < 2:
             raise file_error(data_path, f"/{split}: {grid.sizes[split]} instances; training needs at least 2")
     kind = dataset_kind(meta)
-    hparams = resolve_config(impl.default_config(kind), config_file, overrides)
-    impl.check_config(hparams)
+    hparams = resolve_config(impl.config_class.for_kind(kind), config_file, overrides)
     config = {
         "method": method,
         "data": str(data_path.resolve()),
@@ -185,7 +155,7 @@ def train_run(
         "kind": kind,
         "seed": int(seed),
         "T": T,
-        "hparams": hparams,
+        "hparams": hparams.to_dict(),
         "lar_version": __version__,
         "created": utc_now(),
     }

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 
@@ -18,6 +18,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.progress import progress
 from lar_cli.runs import RunDir
+from lar_cli.training.configs import LookaheadConfig, MemoryConfig, NeuralConfig, PolicyConfig
 from lar_cli.training.objective import hybrid_loss
 
 if TYPE_CHECKING:  # the methods package imports this module; avoid the cycle at run time
@@ -36,24 +37,41 @@ class Recipe:
     readout: str = "step"  # how the agent reads per-step outputs (see lar_cli.models.answer)
 
 
-def build_spec(recipe: Recipe, hp: dict[str, Any], env: ViewGridEnv, T: int) -> ModelSpec:
-    """The architecture of ``recipe`` with hyper-parameters ``hp`` on ``env``'s data."""
+def build_spec(recipe: Recipe, hp: NeuralConfig, env: ViewGridEnv, T: int) -> ModelSpec:
+    """The architecture of ``recipe`` with hyper-parameters ``hp`` on ``env``'s data.
+
+    A config without a family's options has no such part: no memory (the single-view net), or
+    no actor (random moves; the spec's own actor defaults are then never used).
+    """
+    memory = hp if isinstance(hp, MemoryConfig) else None
+    actor = hp if isinstance(hp, PolicyConfig) else None
     return ModelSpec(
         feature_dim=env.feature_dim,
         n_moves=env.n_moves,
         n_classes=env.n_classes,
-        proprio_dim=env.proprio_dim if hp.get("proprio", False) else 0,
+        proprio_dim=env.proprio_dim if actor and actor.proprio else 0,
         n_steps=T if recipe.memory else 1,
-        hidden=int(hp["hidden"]),
-        motion_dim=int(hp["motion_dim"]) if recipe.memory else 0,
-        cell=str(hp["cell"]) if recipe.memory else "none",
-        dropout=float(hp["dropout"]),
-        view_dropout=float(hp["view_dropout"]),
+        hidden=hp.hidden,
+        motion_dim=hp.motion_dim if recipe.memory else 0,
+        cell=memory.cell if memory else "none",
+        dropout=hp.dropout,
+        view_dropout=hp.view_dropout,
         policy=recipe.policy,
-        actor_head=str(hp.get("actor_head", "softmax")),
-        actor_norm=bool(hp.get("actor_norm", False)),
+        actor_head=actor.actor_head if actor else ModelSpec.actor_head,
+        actor_norm=actor.actor_norm if actor else ModelSpec.actor_norm,
         lookahead=recipe.lookahead,
     )
+
+
+def loss_options(hp: NeuralConfig) -> dict[str, Any]:
+    """The options of :func:`hybrid_loss` that ``hp`` has; a method without an actor or a
+    LOOKAHEAD has no REINFORCE or look-ahead term, so the loss's own defaults are never used."""
+    options: dict[str, Any] = {}
+    if isinstance(hp, PolicyConfig):
+        options.update(reward_scale=hp.reward_scale, baseline=hp.baseline)
+    if isinstance(hp, LookaheadConfig):
+        options.update(lam=hp.lam, detach_target=hp.detach_target)
+    return options
 
 
 def fixed_episodes(
@@ -129,20 +147,21 @@ def train_epoch(
     model: ActiveRecognizer,
     optimizer: torch.optim.Optimizer,
     env: ViewGridEnv,
-    hp: dict[str, Any],
+    hp: NeuralConfig,
     T: int,
     majority: int,
     generator: torch.Generator,
 ) -> dict[str, Any]:
     """One epoch over the training instances (see :func:`epoch_order`), fresh random starts."""
     model.train()
-    order = epoch_order(env.n_instances, int(hp["min_epoch_episodes"]), generator, str(env.device))
-    batch_size = int(hp["batch_size"])
+    order = epoch_order(env.n_instances, hp.min_epoch_episodes, generator, str(env.device))
+    batch_size = hp.batch_size
     sums = {"loss": 0.0, "softmax": 0.0, "reinforce": 0.0, "lookahead": 0.0, "reward": 0.0}
     correct = torch.zeros(T, device=env.device)
     entropy = torch.zeros(max(T - 1, 0), device=env.device)
     moves = torch.zeros(env.n_moves, dtype=torch.long, device=env.device)
     actor = list(model.actor.parameters()) if model.actor is not None else []
+    clip = hp.policy_clip if isinstance(hp, PolicyConfig) else None  # only a learned policy has an actor
     n_batches = 0
     for lo in range(0, len(order), batch_size):
         instances = order[lo : lo + batch_size]
@@ -150,16 +169,11 @@ def train_epoch(
             continue
         starts = env.random_starts(instances, generator)
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
-        losses = hybrid_loss(
-            model, traj, env.labels[instances], majority,
-            lam=float(hp.get("lambda", 0.0)), reward_scale=float(hp.get("reward_scale", 1.0)),
-            baseline=str(hp.get("baseline", "majority")),
-            detach_target=bool(hp.get("detach_target", True)),
-        )
+        losses = hybrid_loss(model, traj, env.labels[instances], majority, **loss_options(hp))
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
-        if actor:
-            torch.nn.utils.clip_grad_norm_(actor, float(hp["policy_clip"]))
+        if actor and clip is not None:
+            torch.nn.utils.clip_grad_norm_(actor, clip)
         optimizer.step()
         n_batches += 1
         sums["loss"] += float(losses.total.detach())
@@ -221,38 +235,38 @@ def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRe
     return model.eval()
 
 
-def make_optimizer(model: ActiveRecognizer, hp: dict[str, Any]) -> torch.optim.SGD:
+def make_optimizer(model: ActiveRecognizer, hp: NeuralConfig) -> torch.optim.SGD:
     """SGD with momentum and weight decay, created once per run (its momentum is checkpointed).
 
     ``fused``: one kernel over all parameters, about 2.5x faster than ``foreach`` on CPU,
     where the latter falls back to one op per parameter tensor.
     """
     return torch.optim.SGD(
-        model.parameters(), lr=float(hp["lr"]), momentum=float(hp["momentum"]),
-        weight_decay=float(hp["weight_decay"]), fused=True,
+        model.parameters(), lr=hp.lr, momentum=hp.momentum, weight_decay=hp.weight_decay, fused=True,
     )  # fmt: skip
 
 
 def fit(context: "TrainContext", recipe: Recipe) -> None:
     """Train a neural method into ``context.run``, continuing from its last checkpoint if any."""
-    hp, run, device, T = context.config, context.run, context.device, context.T
-    if int(hp["threads"]) > 0:
-        torch.set_num_threads(int(hp["threads"]))
+    hp = cast(NeuralConfig, context.config)  # the driver built it from the method's config_class
+    run, device, T = context.run, context.device, context.T
+    if hp.threads > 0:
+        torch.set_num_threads(hp.threads)
     torch.manual_seed(context.seed)
     generator = torch.Generator(device).manual_seed(context.seed)
     env = ViewGridEnv(context.train, context.meta, device=device)
     val_env = ViewGridEnv(context.val, context.meta, device=device)
     model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
     optimizer = make_optimizer(model, hp)
-    if hp["standardise"] and not run.has_checkpoint("last"):  # a resumed run restores them
+    if hp.standardise and not run.has_checkpoint("last"):  # a resumed run restores them
         model.sensor.set_standardisation(*feature_statistics(env))
     state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())
-    val_instances, val_starts = fixed_episodes(val_env, int(hp["val_starts"]), context.seed, device)
-    epochs = range(int(state["epoch"]), int(hp["max_epochs"]))
+    val_instances, val_starts = fixed_episodes(val_env, hp.val_starts, context.seed, device)
+    epochs = range(int(state["epoch"]), hp.max_epochs)
     for epoch in progress(epochs, total=len(epochs), desc="train", quiet=context.quiet):
-        if state["bad_epochs"] >= int(hp["patience"]):
+        if state["bad_epochs"] >= hp.patience:
             break
         began = time.perf_counter()
         record = train_epoch(model, optimizer, env, hp, T, majority, generator)

@@ -1,0 +1,315 @@
+"""Every method's hyper-parameters: one typed, documented, validated dataclass per method family.
+
+A field is declared with :func:`option`: its default, a one-line meaning, and the range or the
+choices its value must be in. The meaning is what ``lar train --list-options`` prints and what
+the options tables of docs/training.md and docs/prior.md are generated from
+(:func:`refresh_tables`; a test keeps them equal), so code, help and docs cannot drift apart.
+``__post_init__`` parses every value by its field's type (a ``--set`` text or a JSON value may
+be given as is) and raises one :class:`LarError` naming every bad value at once.
+
+Neural defaults follow the paper and the group's later public code (SGD lr 7e-3, momentum 0.9,
+weight decay 5e-3, batch 32, hidden 256, lambda 1.5, policy gradient-norm clip 10), with the
+epoch budget chosen so that a run on the small built-in benchmark takes seconds. GERMS-like data
+(one degree of freedom, few instances) gets the "more aggressive regularisation" the paper says
+it needed (:meth:`Config.for_kind`).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import Field, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Callable, ClassVar, Mapping, TypeVar, get_type_hints
+
+from lar_cli.data.viewgrid import ViewGridMeta
+from lar_cli.errors import LarError
+from lar_cli.models.parts import ACTOR_HEADS, CELLS
+from lar_cli.provenance import write_text_atomic
+from lar_cli.training.objective import BASELINES
+
+KINDS = ("sun360", "germs")
+TRUE_WORDS = ("true", "1", "yes", "on")
+FALSE_WORDS = ("false", "0", "no", "off")
+
+
+def dataset_kind(meta: ViewGridMeta) -> str:
+    """"germs" for a one-axis grid (a turntable), "sun360" for a two-axis one.
+
+    A file may say so itself with ``extra["kind"]``; otherwise the grid's shape decides.
+    """
+    kind = meta.extra.get("kind")
+    if kind in KINDS:
+        return str(kind)
+    return "germs" if 1 in meta.grid.shape else "sun360"
+
+
+# ------------------------------------------------------------------------------ declaring options
+
+
+@dataclass(frozen=True)
+class Bound:
+    """A range a numeric option must be in: ``text`` is how errors and docs say it."""
+
+    text: str
+    holds: Callable[[float], bool]
+    reason: str = ""  # why, when the bound is not obvious
+
+
+POSITIVE = Bound("> 0", lambda v: v > 0)
+NON_NEGATIVE = Bound(">= 0", lambda v: v >= 0)
+PROBABILITY = Bound("in [0, 1)", lambda v: 0 <= v < 1)
+BATCH = Bound(">= 2", lambda v: v >= 2, "BatchNorm needs at least 2 episodes per batch")
+
+
+def option(default: Any, help: str, *, bound: Bound | None = None, choices: tuple[str, ...] = (),
+           key: str | None = None) -> Any:  # fmt: skip
+    """A config field: ``key`` is the user-facing name when the field's own cannot be it."""
+    return field(default=default, metadata={"help": help, "bound": bound, "choices": choices, "key": key})
+
+
+def user_key(f: Field) -> str:
+    """The name of a field in --set, --config files, config.json and the docs."""
+    return f.metadata.get("key") or f.name
+
+
+def parse_value(value: Any, kind: type) -> Any:
+    """``value`` (a --set text or a JSON value) as a ``kind``; ValueError says what was expected.
+
+    Bools accept true/false, 1/0, yes/no, on/off; an int refuses a fraction; numbers must be finite.
+    """
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        word = value.strip().lower() if isinstance(value, str) else None
+        if word in TRUE_WORDS or word in FALSE_WORDS:
+            return word in TRUE_WORDS
+        raise ValueError("expected true or false")
+    if kind in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise ValueError(f"expected {'an integer' if kind is int else 'a number'}")
+        try:
+            number = float(value)
+        except ValueError:
+            raise ValueError(f"expected {'an integer' if kind is int else 'a number'}") from None
+        if not math.isfinite(number):
+            raise ValueError("expected a finite number")
+        if kind is int:
+            if not number.is_integer():
+                raise ValueError("expected an integer")
+            return int(value) if isinstance(value, int) else int(number)
+        return number
+    if kind is str:
+        if not isinstance(value, str):
+            raise ValueError("expected a string")
+        return value.strip()
+    raise TypeError(f"options of type {kind} are not supported")
+
+
+def _problem(f: Field, value: Any) -> str | None:
+    """Why a parsed value is out of its field's range or choices, or None."""
+    choices, bound = f.metadata.get("choices"), f.metadata.get("bound")
+    if choices and value not in choices:
+        return f"choose from {', '.join(choices)}"
+    if bound is not None and not bound.holds(value):
+        return f"must be {bound.text}" + (f"; {bound.reason}" if bound.reason else "")
+    return None
+
+
+C = TypeVar("C", bound="Config")
+
+
+@dataclass(frozen=True)
+class Config:
+    """Hyper-parameters of a method. This class itself is the config of a method without options."""
+
+    # per dataset kind, the fields whose default differs from the class's own
+    PER_KIND: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    def __post_init__(self) -> None:
+        hints, bad = get_type_hints(type(self)), []
+        for f in fields(self):
+            raw = getattr(self, f.name)
+            try:
+                value = parse_value(raw, hints[f.name])
+            except ValueError as exc:
+                bad.append(f"{user_key(f)}={raw!r} ({exc})")
+                continue
+            object.__setattr__(self, f.name, value)
+            problem = _problem(f, value)
+            if problem:
+                bad.append(f"{user_key(f)}={value!r} ({problem})")
+        if bad:
+            raise LarError(f"bad option {', '.join(bad)}")
+
+    @classmethod
+    def for_kind(cls: type[C], kind: str) -> C:
+        """The defaults for a dataset kind ("sun360", "germs")."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in cls.PER_KIND.get(kind, {}).items() if k in names})
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        return [user_key(f) for f in fields(cls)]
+
+    def with_values(self: C, values: Mapping[str, Any], where: str) -> C:
+        """This config with options replaced (user key -> text or JSON value); errors begin with ``where``."""
+        names = {user_key(f): f.name for f in fields(self)}
+        unknown = [key for key in values if key not in names]
+        if unknown:
+            valid = f"valid keys: {', '.join(sorted(names))}" if names else "this method has no options"
+            plural = "s" if len(unknown) > 1 else ""
+            raise LarError(f"{where}: unknown config key{plural} {', '.join(map(repr, unknown))} ({valid})")
+        try:
+            return replace(self, **{names[key]: value for key, value in values.items()})
+        except LarError as exc:
+            raise LarError(f"{where}: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plain JSON dict stored as a run's ``hparams`` (user keys)."""
+        return {user_key(f): getattr(self, f.name) for f in fields(self)}
+
+
+# ------------------------------------------------------------------------------------- families
+
+
+@dataclass(frozen=True)
+class NeuralConfig(Config):
+    """Every neural method: the sensor, SGD, early stopping, threads."""
+
+    PER_KIND = {"sun360": {}, "germs": {"dropout": 0.5, "view_dropout": 0.2}}
+
+    hidden: int = option(256, "width of s_t and a_t", bound=POSITIVE)
+    motion_dim: int = option(16, "width of the sensor's motion pipeline (the single-view net has none)",
+                             bound=NON_NEGATIVE)  # fmt: skip
+    dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY)
+    view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY)
+    lr: float = option(7e-3, "SGD learning rate", bound=NON_NEGATIVE)
+    momentum: float = option(0.9, "SGD momentum (its buffers survive --resume)", bound=NON_NEGATIVE)
+    weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE)
+    batch_size: int = option(32, "episodes per SGD step", bound=BATCH)
+    max_epochs: int = option(60, "at most this many epochs", bound=POSITIVE)
+    min_epoch_episodes: int = option(2048, "an epoch repeats shuffled passes (fresh starts each) until it has"
+                                     " this many episodes", bound=POSITIVE)  # fmt: skip
+    standardise: bool = option(True, "standardise views with the training split's per-dimension mean and std")
+    patience: int = option(12, "stop after this many epochs without a better validation accuracy at step T",
+                           bound=NON_NEGATIVE)  # fmt: skip
+    val_starts: int = option(16, "random start poses per validation instance, drawn once per run", bound=POSITIVE)
+    threads: int = option(1, "torch intra-op threads (0: torch's default)", bound=NON_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class MemoryConfig(NeuralConfig):
+    """Neural methods with a recurrent memory (an AGGREGATOR over the views so far)."""
+
+    cell: str = option("rnn", "recurrent cell: rnn (the paper's a_t = ReLU(s_t + W a_{t-1})) or lstm",
+                       choices=tuple(c for c in CELLS if c != "none"))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PolicyConfig(MemoryConfig):
+    """Neural methods with a learned policy (ACTOR trained by REINFORCE)."""
+
+    actor_head: str = option("softmax", "the actor's output: softmax, or clamp (the paper figure's clamp + L1"
+                             " normalisation)", choices=ACTOR_HEADS)  # fmt: skip
+    actor_norm: bool = option(True, "LayerNorm on the actor's input; false is the paper's plain linear actor")
+    proprio: bool = option(True, "append proprioception (elevation / arm position) to ACTOR's and LOOKAHEAD's"
+                           " input")  # fmt: skip
+    policy_clip: float = option(10.0, "gradient-norm clip on the actor's weights", bound=POSITIVE)
+    reward_scale: float = option(1.0, "multiplies the REINFORCE reward R = correct(y_T) - baseline")
+    baseline: str = option("batch", "REINFORCE baseline: batch (leave-one-out batch mean) or majority (the"
+                           " paper's)", choices=BASELINES)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class LookaheadConfig(PolicyConfig):
+    """The look-ahead method: a LOOKAHEAD module and its forecast loss.
+
+    ``lam`` is the user's ``lambda`` (a Python keyword): the explicit key keeps every existing
+    run's config.json, every --config file and the paper's name valid.
+    """
+
+    lam: float = option(1.5, "weight of the look-ahead loss on SENSOR and AGGREGATOR", bound=NON_NEGATIVE,
+                        key="lambda")  # fmt: skip
+    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}")
+
+
+@dataclass(frozen=True)
+class PriorConfig(Config):
+    """The prior per-pose methods (Transinformation, SeqDP): classifier bank and Monte Carlo."""
+
+    lr: float = option(1e-3, "Adam learning rate of the per-pose classifiers", bound=POSITIVE)
+    l2: float = option(1e-3, "L2 strength on each pose's weights (0.5 · l2 · ‖W_pose‖² in its loss)",
+                       bound=NON_NEGATIVE)  # fmt: skip
+    epochs: int = option(30, "at most this many epochs", bound=POSITIVE)
+    patience: int = option(5, "stop when no pose's validation log-loss improved for this many epochs",
+                           bound=NON_NEGATIVE)  # fmt: skip
+    batch_size: int = option(128, "training instances (each with all its poses) per step", bound=POSITIVE)
+    mc_samples: int = option(32, "Monte Carlo draws per episode and step", bound=POSITIVE)
+    mc_pool_per_class: int = option(100, "training instances per class kept for the draws (<= 0: all)")
+    mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)",
+                           bound=POSITIVE)  # fmt: skip
+
+
+FAMILIES: dict[str, type[Config]] = {
+    cls.__name__: cls for cls in (NeuralConfig, MemoryConfig, PolicyConfig, LookaheadConfig, PriorConfig)
+}
+
+
+# --------------------------------------------------------------------------------- describing them
+
+
+def _type_text(f: Field, kind: type) -> str:
+    if f.metadata.get("choices"):
+        return " or ".join(f.metadata["choices"])
+    bound = f.metadata.get("bound")
+    return f"{kind.__name__} {bound.text}" if bound else kind.__name__
+
+
+def _value_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
+    """(field, type text) of ``cls``'s fields; only those it adds to its base with ``own_only``."""
+    hints = get_type_hints(cls)
+    inherited = {f.name for base in cls.__mro__[1:] if hasattr(base, "__dataclass_fields__")
+                 for f in fields(base)} if own_only else set()  # fmt: skip
+    return [(f, _type_text(f, hints[f.name])) for f in fields(cls) if f.name not in inherited]
+
+
+def options_table(cls: type[Config]) -> str:
+    """The markdown table of the options ``cls`` adds to its base: key, type, default, meaning."""
+    lines = ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
+    for f, type_text in _rows(cls, own_only=True):
+        default = _value_text(f.default)
+        per_kind = [f"{kind}: {_value_text(v[f.name])}" for kind, v in cls.PER_KIND.items() if f.name in v]
+        if per_kind:
+            default += f" ({', '.join(per_kind)})"
+        lines.append(f"| `{user_key(f)}` | {type_text} | {default} | {f.metadata['help']} |")
+    return "\n".join(lines)
+
+
+def options_text(config: Config) -> str:
+    """Plain-text columns of every option of ``config``: key, type, value, meaning."""
+    rows = [(user_key(f), type_text, _value_text(getattr(config, f.name)), f.metadata["help"])
+            for f, type_text in _rows(type(config), own_only=False)]  # fmt: skip
+    widths = [max(len(row[i]) for row in rows) for i in range(3)]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) + "  " + row[3] for row in rows)
+
+
+DOCS = ("docs/training.md", "docs/prior.md")  # the files whose options tables are generated
+_MARKER = re.compile(r"^<!-- options: (\w+) -->\n\n(?:\|.*\n)*", re.M)
+
+
+def refresh_tables(markdown: str) -> str:
+    """``markdown`` with the table after each ``<!-- options: FamilyName -->`` line regenerated."""
+    return _MARKER.sub(lambda m: f"<!-- options: {m.group(1)} -->\n\n{options_table(FAMILIES[m.group(1)])}\n", markdown)
+
+
+def refresh_docs(root: str | Path = ".") -> None:
+    """Regenerate the options tables of :data:`DOCS` under the repository ``root``."""
+    for path in (Path(root) / doc for doc in DOCS):
+        write_text_atomic(path, refresh_tables(path.read_text(encoding="utf-8")))

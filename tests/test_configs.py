@@ -203,3 +203,14 @@ def test_list_options_prints_the_methods_keys_and_defaults(data):
     baseline = next(line for line in lines if line.startswith("baseline "))
     assert baseline.split()[1:5] == ["majority", "or", "batch", "batch"]  # type, then the default
     assert run_cli("train", data, "--method", "chance", "--list-options").output == "chance has no options\n"
+
+
+def test_resume_compares_the_resolved_options_not_their_spelling(data, tmp_path):
+    out = tmp_path / "r"
+    sets = [a for s in (*FAST, "max_epochs=1") for a in ("--set", s)]
+    run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.007")
+    # the same values written differently (the default lr, a bool as "yes") resume
+    run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "standardise=yes", "--resume")
+    changed = run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.5", "--resume",
+                      expect=2)  # fmt: skip
+    assert "cannot resume: hparams changed" in changed.output

@@ -253,7 +253,8 @@ def test_a_pose_without_training_views_answers_with_the_prior(tmp_path):
     valid[:, 0, 3] = False
     train = _split(60, 5, valid)
     train.labs[:] = np.r_[np.zeros(40, dtype=np.int64), np.ones(10, dtype=np.int64), np.full(10, 2)]
-    bank = train_bank(RunDir(tmp_path / "run"), train, _split(30, 6), N_CLASSES, replace(FAST, l2=1e-3, epochs=2), seed=0)
+    config = replace(FAST, l2=1e-3, epochs=2)
+    bank = train_bank(RunDir(tmp_path / "run"), train, _split(30, 6), N_CLASSES, config, seed=0)
     posterior = bank.log_posteriors(torch.randn((5, FEAT)), torch.full((5,), 3)).exp()
     expected = torch.tensor([41.0, 11.0, 11.0]) / 63.0  # Laplace-smoothed training frequencies
     torch.testing.assert_close(posterior, expected.expand(5, 3), atol=1e-4, rtol=1e-4)

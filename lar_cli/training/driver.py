@@ -1,8 +1,9 @@
 """``train_run``: from a view-grid file and a method name to a finished run directory.
 
 The driver owns everything that is the same for every method: validating the data, resolving
-the typed config (defaults <- --config file <- --set overrides), deciding whether a run directory may
-be started, resumed or overwritten, recording provenance, and marking the run finished.
+the method's typed config (defaults <- --config file <- --set overrides), deciding whether a run
+directory may be started, resumed or overwritten, recording provenance, and marking the run
+finished.
 """
 
 from __future__ import annotations

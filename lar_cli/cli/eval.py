@@ -39,6 +39,12 @@ def command(run_dirs: tuple[str, ...], steps: str, starts: str, sample: bool, se
 
     Results are cached in each run directory and reused until the protocol or checkpoint changes.
     Rows of readout methods (e.g. random-average) come with the runs they read.
+
+    \b
+    Examples:
+      lar eval runs/la0                                  # one run
+      lar eval runs/ --table latex --out table1.tex      # every run under runs/, as LaTeX
+      lar eval runs/ --steps 1,2,3,4,5 --plot acc.png    # and accuracy against step
     """
     columns = parse_steps(steps)
     records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet)

@@ -31,6 +31,12 @@ def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: i
     """Reproduce Table 1 on the view-grid files DATA (the built-in benchmark without DATA).
 
     Finished runs are skipped, so an interrupted reproduction resumes when rerun.
+
+    \b
+    Examples:
+      lar reproduce --jobs 2                           # the built-in benchmark, into lar-out/
+      lar reproduce sun360.h5 germs.h5 --out table1     # your prepared files
+      lar reproduce sun360.h5 --launcher slurm --slurm-partition gpu
     """
     slurm = SlurmOptions(partition=slurm_partition, time_min=slurm_time, cpus=slurm_cpus)
     outcome, paths = reproduce(data, out, seeds, methods, n_jobs, launcher, slurm, parse_steps(steps),

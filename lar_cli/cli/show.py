@@ -11,9 +11,18 @@ from lar_cli.evaluation.pictures import show_run
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option("--instances", default=4, show_default=True, help="How many test instances to draw.")
 @click.option("--seed", default=0, show_default=True, help="Picks the instances and their start poses.")
-@click.option("--out", default="views.png", show_default=True, type=click.Path(dir_okay=False))
-@click.option("--device", default="cpu", show_default=True)
+@click.option("--out", default="views.png", show_default=True, type=click.Path(dir_okay=False),
+              help="The PNG to write.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 def command(run_dir: str, instances: int, seed: int, out: str, device: str) -> None:
     """Draw, for a few test instances, the view chosen at each step, its place on the pose grid
-    and the label believed after it (green when right, red when wrong)."""
+    and the label believed after it (green when right, red when wrong).
+
+    The views are drawn from the thumbnails stored in the run's view-grid file (`lar prepare
+    sun360 --thumbnails SIZE`; the built-in benchmark has them).
+
+    \b
+    Example:
+      lar show runs/la0 --instances 4 --out views.png
+    """
     click.echo(f"wrote {show_run(run_dir, out, instances, seed, device)}")

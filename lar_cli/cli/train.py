@@ -25,7 +25,7 @@ def print_options(data: str, method: str) -> None:
 
 
 @click.command("train")
-@click.argument("data", type=click.Path(dir_okay=False))
+@click.argument("data", type=click.Path(dir_okay=False), metavar="DATA.h5")
 @click.option("--method", required=True, help=f"One of: {', '.join(method_names())}.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Fixes every random choice.")
 @click.option("--T", "T", type=int, default=None, help="Episode length [default: the file's default_T].")
@@ -43,7 +43,15 @@ def print_options(data: str, method: str) -> None:
 def command(data: str, method: str, seed: int, T: int | None, out: str | None, config_file: str | None,
             overrides: tuple[str, ...], list_options: bool, resume: bool, overwrite: bool, device: str,
             quiet: bool) -> None:  # fmt: skip
-    """Train METHOD on the view grid DATA; early stopping on validation accuracy at step T."""
+    """Train METHOD on the view grid DATA; early stopping on validation accuracy at step T.
+
+    \b
+    Examples:
+      lar train sun360.h5 --method lookahead-active-rnn --seed 0 --out runs/la0
+      lar train sun360.h5 --method active-rnn --list-options     # the keys --set takes
+      lar train sun360.h5 --method active-rnn --set lr=0.01 --set baseline=majority
+      lar train sun360.h5 --method active-rnn --out runs/a0 --resume   # after an interruption
+    """
     if list_options:
         print_options(data, method)
         return

@@ -14,6 +14,7 @@ from lar_cli.data.synthetic import (
 )
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.errors import LarError
 from tests.conftest import run_cli
 
 N_CLASSES = 10
@@ -181,3 +182,10 @@ def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
     single = fit(np.concatenate([one_valid_view(train, rng) for _ in range(10)]), np.tile(train.labs, 10))
     acc_one = acc(single, one_valid_view(test, rng), test.labs)
     assert acc_all > acc_one + 0.15
+
+
+def test_a_failed_jpeg_encode_is_an_error_and_leaves_no_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(cv2, "imencode", lambda *args: (False, np.zeros(0, np.uint8)))
+    with pytest.raises(LarError, match="could not encode"):
+        write_synthetic_panoramas(tmp_path, categories=2, per_category=1, pano_size=(64, 32), quiet=True)
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()]

@@ -31,7 +31,7 @@ import scipy.io
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, create_viewgrid
 from lar_cli.env import block_motions
-from lar_cli.errors import LarError
+from lar_cli.errors import LarError, file_error
 from lar_cli.progress import progress
 from lar_cli.provenance import atomic_path, provenance
 
@@ -299,6 +299,15 @@ def render_panorama(
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
+def _jpeg_bytes(image: np.ndarray, target: Path) -> bytes:
+    """``image`` encoded as JPEG; OpenCV reports a failed encode only by a flag, and writing its
+    buffer regardless would leave a file that no reader can open."""
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    if not ok:
+        raise file_error(target, "OpenCV could not encode the panorama as JPEG")
+    return data.tobytes()
+
+
 def write_synthetic_panoramas(
     out_dir: str | Path,
     categories: int = 10,
@@ -328,8 +337,7 @@ def write_synthetic_panoramas(
         )
         target = folder / f"{names[labels[i]]}_{i % per_category:04d}.jpg"
         with atomic_path(target) as tmp:
-            ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 92])
-            tmp.write_bytes(data.tobytes())
+            tmp.write_bytes(_jpeg_bytes(image, target))
     recipe = dict(categories=categories, per_category=per_category, pano_size=list(pano_size),
                   seed=seed, signatures=signatures.tolist(), **provenance({"seed": seed}))  # fmt: skip
     (root / "recipe.json").write_text(json.dumps(recipe, indent=2) + "\n", encoding="utf-8")

@@ -12,7 +12,7 @@ from lar_cli.data.germs.binning import AngleBins, Video, angle_bins, class_table
 from lar_cli.data.germs.config import GermsConfig, check_config
 from lar_cli.data.germs.readers import FrameFile, read_frames
 from lar_cli.data.germs.sources import Source, find_sources
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta, write_viewgrid
+from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
 from lar_cli.env import axis_motions
 from lar_cli.errors import LarError, file_error
 from lar_cli.progress import progress
@@ -67,8 +67,7 @@ def _val_per_object(config: GermsConfig, has_val_source: bool) -> int:
 
 def read_sources(sources: list[Source | str | Path], config: GermsConfig) -> list[FrameFile]:
     """First pass over every source, train files first, each checked and of one feature size."""
-    order = ("train", "val", "test")
-    located = sorted(find_sources(sources), key=lambda item: (order.index(item[1]), str(item[0])))
+    located = sorted(find_sources(sources), key=lambda item: (SPLITS.index(item[1]), str(item[0])))
     files = [read_frames(path, split, config) for path, split in located]
     odd = [f for f in files if f.feature_dim != files[0].feature_dim]
     if odd:
@@ -115,7 +114,7 @@ def prepare_germs(
     for f, labels in progress(list(zip(files, per_file)), total=len(files), desc="germs files", quiet=quiet):
         videos += videos_of(f, labels, bins)
     assign_val(videos, val_per_object, config.seed)
-    splits = {s: _split_data(videos, s, bins.bins, files[0].feature_dim) for s in ("train", "val", "test")}
+    splits = {s: _split_data(videos, s, bins.bins, files[0].feature_dim) for s in SPLITS}
     filled = float(np.mean([v.valid.mean() for v in videos]))
     extra = {
         "angle_origin_deg": bins.origin_deg,

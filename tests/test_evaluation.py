@@ -132,6 +132,9 @@ def test_bad_runs_and_options_give_one_line_errors(tmp_path, toy_methods):
         find_runs([tmp_path / "g.h5"])
     with pytest.raises(LarError, match="--starts"):
         parse_starts("some")
+    with pytest.raises(LarError, match="at least 1 start"):
+        parse_starts("0")  # caught when the option is read, not after lar reproduce has trained
+    assert parse_starts("spread") == "spread" and parse_starts("7") == 7
     other = make_run(tmp_path / "run2", data, "chance")
     toy_grid(data, seed=9)  # the data file is rewritten after training
     result = run_cli("eval", other, expect=2)

@@ -18,6 +18,7 @@ from lar_cli.errors import LarError
 from lar_cli.methods.base import Agent
 from lar_cli.progress import progress
 
+START_SETS = ("all", "spread")
 SPREAD_STRIDE = 2  # later code by the paper's group: every second elevation and azimuth
 
 
@@ -37,10 +38,7 @@ class Protocol:
     chunk: int = 4096
 
     def __post_init__(self) -> None:
-        if isinstance(self.starts, str) and self.starts not in ("all", "spread"):
-            raise LarError(f"--starts must be 'all', 'spread' or a number, not '{self.starts}'")
-        if isinstance(self.starts, int) and self.starts < 1:
-            raise LarError(f"--starts needs at least 1 start per instance, not {self.starts}")
+        check_starts(self.starts)
         if self.chunk < 1:
             raise LarError(f"the evaluation chunk must hold at least one episode, not {self.chunk}")
 
@@ -48,14 +46,23 @@ class Protocol:
         return asdict(self)
 
 
+def check_starts(starts: str | int) -> str | int:
+    """``starts`` if it names a start set (see :class:`Protocol`), else a one-line error."""
+    if isinstance(starts, str) and starts not in START_SETS:
+        raise LarError(f"--starts must be 'all', 'spread' or a number, not '{starts}'")
+    if isinstance(starts, int) and starts < 1:
+        raise LarError(f"--starts needs at least 1 start per instance, not {starts}")
+    return starts
+
+
 def parse_starts(text: str) -> str | int:
-    """The ``--starts`` option: 'all', 'spread' or a positive integer."""
-    if text in ("all", "spread"):
-        return text
+    """The ``--starts`` option: 'all', 'spread' or a positive integer, checked as it is read so
+    that ``lar reproduce`` fails before it trains anything rather than when it evaluates."""
     try:
-        return int(text)
+        starts: str | int = int(text)
     except ValueError:
-        raise LarError(f"--starts must be 'all', 'spread' or a number, not '{text}'") from None
+        starts = text
+    return check_starts(starts)
 
 
 def episodes(env: ViewGridEnv, protocol: Protocol, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

@@ -86,18 +86,18 @@ class PerPoseBank:
         x = ((views - self.mean) / self.std).transpose(0, 1)
         return torch.baddbmm(self.bias[:, None, :], x, self.weight)
 
-    def log_posteriors(self, feats: torch.Tensor, flat_pose: torch.Tensor) -> torch.Tensor:
-        """log p(class | view, pose) for single views, (B, F) at (B,) flat poses -> (B, C).
+    def log_posteriors(self, feats: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """log p(class | view, pose) for single views, (B, F) at (B,) cells -> (B, C).
 
         Episodes are sorted by pose and each pose's contiguous block gets one matrix product
         (at most P of them however large B is), so no per-episode copy of a (F, C) weight
         matrix is ever made.
         """
-        order = torch.argsort(flat_pose)
-        poses, counts = torch.unique_consecutive(flat_pose[order], return_counts=True)
+        order = torch.argsort(cells)
+        present, counts = torch.unique_consecutive(cells[order], return_counts=True)
         blocks = ((feats[order] - self.mean) / self.std).split(counts.tolist())
         logits = torch.cat(
-            [block @ self.weight[p] + self.bias[p] for block, p in zip(blocks, poses.tolist())]
+            [block @ self.weight[c] + self.bias[c] for block, c in zip(blocks, present.tolist())]
         )
         out = torch.empty_like(logits)
         out[order] = torch.log_softmax(logits, dim=-1)

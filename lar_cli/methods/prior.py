@@ -113,17 +113,16 @@ class InformationGainAgent:
         self.mc_samples, self.chunk, self.seed = mc_samples, chunk, seed
 
     def information_gains(
-        self, log_belief: torch.Tensor, target_flat: torch.Tensor, generator: torch.Generator
+        self, log_belief: torch.Tensor, target_cells: torch.Tensor, generator: torch.Generator
     ) -> torch.Tensor:
-        """(B, C) beliefs, (B, M) candidate flat poses -> (B, M) estimated gains."""
+        """(B, C) beliefs, (B, M) candidate cells -> (B, M) estimated gains."""
         gains = []
         for lo in range(0, len(log_belief), self.chunk):
-            belief, targets = log_belief[lo : lo + self.chunk], target_flat[lo : lo + self.chunk]
+            belief, targets = log_belief[lo : lo + self.chunk], target_cells[lo : lo + self.chunk]
             rows = self.pool.sample(belief.exp(), self.mc_samples, generator)[:, None, :]  # (b, 1, S)
-            cells = targets[:, :, None]  # (b, M, 1)
-            cell = (rows * self.bank.n_poses + cells).reshape(-1)  # rows of the flat pool table
-            terms = self.terms.index_select(0, cell).reshape(*targets.shape, self.mc_samples, -1)
-            weight = self.valid.index_select(0, cell).reshape(terms.shape[:-1])  # (b, M, S)
+            pool_rows = (rows * self.bank.n_poses + targets[:, :, None]).reshape(-1)  # (b * M * S,)
+            terms = self.terms.index_select(0, pool_rows).reshape(*targets.shape, self.mc_samples, -1)
+            weight = self.valid.index_select(0, pool_rows).reshape(terms.shape[:-1])  # (b, M, S)
             gains.append(expected_information_gain(belief, terms, weight))
         return torch.cat(gains)
 
@@ -131,20 +130,18 @@ class InformationGainAgent:
         self,
         env: ViewGridEnv,
         instances: torch.Tensor,
-        poses: torch.Tensor,
+        cells: torch.Tensor,
         log_belief: torch.Tensor,
         visited: torch.Tensor,
         generator: torch.Generator,
     ) -> torch.Tensor:
-        """The next pose of each episode, (B, 2): the allowed move of largest expected gain."""
-        batch, n_moves = len(instances), env.n_moves
-        every = torch.arange(n_moves, device=env.device)
-        targets = env.move(poses.repeat_interleave(n_moves, dim=0), every.repeat(batch)).reshape(batch, n_moves, 2)
-        target_flat = targets[..., 0] * env.n_azim + targets[..., 1]
-        gains = self.information_gains(log_belief, target_flat, generator)
-        gains = torch.where(visited.gather(1, target_flat), torch.zeros_like(gains), gains)
-        gains = gains.masked_fill(~env.move_mask(instances, poses), -torch.inf)
-        return targets[torch.arange(batch, device=env.device), gains.argmax(dim=1)]
+        """The next cell of each episode, (B,): the allowed move of largest expected gain."""
+        every_move = torch.arange(env.n_moves, device=env.device)
+        targets = env.move_cells(cells[:, None], every_move)  # (B, M)
+        gains = self.information_gains(log_belief, targets, generator)
+        gains = torch.where(visited.gather(1, targets), torch.zeros_like(gains), gains)
+        gains = gains.masked_fill(~env.move_mask_cells(instances, cells), -torch.inf)
+        return targets.gather(1, gains.argmax(dim=1, keepdim=True)).squeeze(1)
 
     def rollout(
         self,
@@ -160,31 +157,29 @@ class InformationGainAgent:
         if generator is None:
             generator = torch.Generator(device=env.device).manual_seed(self.seed)
         batch, every = len(instances), torch.arange(len(instances), device=env.device)
-        poses = starts.clone()
+        cells = env.cell(starts)
         visited = torch.zeros((batch, env.n_elev * env.n_azim), dtype=torch.bool, device=env.device)
-        flat = poses[:, 0] * env.n_azim + poses[:, 1]
-        visited[every, flat] = True
-        belief = self.bank.log_posteriors(env.observe(instances, poses), flat)
-        beliefs, path = [belief], [poses]
+        visited[every, cells] = True
+        belief = self.bank.log_posteriors(env.observe_cells(instances, cells), cells)
+        beliefs, path = [belief], [cells]
         running = torch.ones(batch, dtype=torch.bool, device=env.device)
         for _ in range(1, T):
             idx = running.nonzero().squeeze(1)
             if len(idx):
                 old = belief[idx]
-                new_poses = self.choose(env, instances[idx], poses[idx], old, visited[idx], generator)
-                new_flat = new_poses[:, 0] * env.n_azim + new_poses[:, 1]
-                view = self.bank.log_posteriors(env.observe(instances[idx], new_poses), new_flat)
+                new_cells = self.choose(env, instances[idx], cells[idx], old, visited[idx], generator)
+                view = self.bank.log_posteriors(env.observe_cells(instances[idx], new_cells), new_cells)
                 if self.fuse_views:
-                    fresh = ~visited[idx, new_flat]
+                    fresh = ~visited[idx, new_cells]
                     view = torch.where(fresh[:, None], fuse(old, view, self.log_prior), old)
                 if self.early_stop:
                     running[idx] = view.argmax(1) != old.argmax(1)
-                visited[idx, new_flat] = True
+                visited[idx, new_cells] = True
                 belief = belief.index_copy(0, idx, view)
-                poses = poses.index_copy(0, idx, new_poses)
+                cells = cells.index_copy(0, idx, new_cells)
             beliefs.append(belief)
-            path.append(poses)
-        return Rollout(log_probs=torch.stack(beliefs, dim=1), poses=torch.stack(path, dim=1))
+            path.append(cells)
+        return Rollout(log_probs=torch.stack(beliefs, dim=1), poses=env.pose(torch.stack(path, dim=1)))
 
 
 class PriorActiveMethod(Method):

@@ -73,16 +73,16 @@ class TemplateAgent:
         moves = env.motions.tolist()
         forward, stay = moves.index([0, self.direction]), moves.index([0, 0])
         scores = torch.zeros((len(instances), env.n_classes))
-        log_probs, poses, pose = [], [], starts
+        log_probs, cells, cell = [], [], env.cell(starts)
         for t in range(T):
             if t:
-                allowed = env.move_mask(instances, pose)[:, forward]
+                allowed = env.move_mask_cells(instances, cell)[:, forward]
                 choice = torch.where(allowed, forward, stay)
-                pose = env.move(pose, choice)
-            scores = scores + env.observe(instances, pose) @ self.templates.T
+                cell = env.move_cells(cell, choice)
+            scores = scores + env.observe_cells(instances, cell) @ self.templates.T
             log_probs.append(torch.log_softmax(scores * 5.0, dim=1))
-            poses.append(pose)
-        return Rollout(torch.stack(log_probs, 1), torch.stack(poses, 1))
+            cells.append(cell)
+        return Rollout(torch.stack(log_probs, 1), env.pose(torch.stack(cells, 1)))
 
 
 class FirstViewAgent:

@@ -33,11 +33,11 @@ def test_motion_sets_match_the_paper():
 def test_azimuth_wraps_and_elevation_clamps():
     env = _env(wrap=(False, True))
     move = {tuple(m): i for i, m in enumerate(env.motions.tolist())}
-    poses = torch.tensor([[0, 0], [3, 5]])
-    down_left = env.move(poses[:1], torch.tensor([move[(-1, -1)]]))
-    assert down_left.tolist() == [[0, 5]]  # azimuth wrapped to the far side, elevation clamped
-    up_right = env.move(poses[1:], torch.tensor([move[(1, 1)]]))
-    assert up_right.tolist() == [[3, 0]]
+    cells = env.cell(torch.tensor([[0, 0], [3, 5]]))
+    down_left = env.move_cells(cells[:1], torch.tensor([move[(-1, -1)]]))
+    assert env.pose(down_left).tolist() == [[0, 5]]  # azimuth wrapped to the far side, elevation clamped
+    up_right = env.move_cells(cells[1:], torch.tensor([move[(1, 1)]]))
+    assert env.pose(up_right).tolist() == [[3, 0]]
 
 
 def test_wrap_override_is_respected():
@@ -49,13 +49,13 @@ def test_wrap_override_is_respected():
         wrap=(True, False),
     )
     move = {tuple(m): i for i, m in enumerate(env_wrapped.motions.tolist())}
-    out = env_wrapped.move(torch.tensor([[0, 0]]), torch.tensor([move[(-1, -1)]]))
-    assert out.tolist() == [[3, 0]]
+    out = env_wrapped.move_cells(torch.tensor([0]), torch.tensor([move[(-1, -1)]]))
+    assert env_wrapped.pose(out).tolist() == [[3, 0]]
 
 
 def test_observe_gathers_the_right_view():
     env = _env()
-    got = env.observe(torch.tensor([1, 0]), torch.tensor([[2, 3], [0, 1]]))
+    got = env.observe_cells(torch.tensor([1, 0]), env.cell(torch.tensor([[2, 3], [0, 1]])))
     assert got.dtype == torch.float32
     np.testing.assert_array_equal(got[0].numpy(), env.feats[1, 2, 3].float().numpy())
     np.testing.assert_array_equal(got[1].numpy(), env.feats[0, 0, 1].float().numpy())
@@ -69,9 +69,10 @@ def test_invalid_views_are_never_started_on_or_moved_to():
     instances = torch.tensor([0, 1] * 50)
     starts = env.random_starts(instances, gen)
     assert set(map(tuple, starts.tolist())) <= {(1, 2), (1, 3)}
+    cells = env.cell(starts)
     for _ in range(5):
-        starts = env.move(starts, env.random_moves(instances, starts, gen))
-        assert set(map(tuple, starts.tolist())) <= {(1, 2), (1, 3)}
+        cells = env.move_cells(cells, env.random_moves_cells(instances, cells, gen))
+        assert set(map(tuple, env.pose(cells).tolist())) <= {(1, 2), (1, 3)}
 
 
 def test_random_starts_are_seeded_and_spread():
@@ -85,5 +86,5 @@ def test_random_starts_are_seeded_and_spread():
 
 def test_proprioception_and_spread_starts():
     env = _env()
-    assert env.proprio(torch.tensor([[0, 1], [3, 2]])).squeeze(1).tolist() == [-1.0, 1.0]
+    assert env.proprio_cells(env.cell(torch.tensor([[0, 1], [3, 2]]))).squeeze(1).tolist() == [-1.0, 1.0]
     assert env.spread_starts(2).tolist() == [[0, 0], [0, 2], [0, 4], [2, 0], [2, 2], [2, 4]]

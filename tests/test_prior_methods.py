@@ -97,17 +97,17 @@ def test_fusion_equals_the_closed_form_product_of_posteriors_over_the_prior(trai
     starts = env.random_starts(instances, torch.Generator().manual_seed(4))
     agent = _agent(trained, "seqdp")
     rollout = agent.rollout(env, instances, starts, T=4, generator=torch.Generator().manual_seed(1))
+    cells = env.cell(rollout.poses)  # (B, T)
     per_view = torch.stack(
         [
-            agent.bank.log_posteriors(env.observe(instances, rollout.poses[:, t]), rollout.poses[:, t, 0] * N_AZIM + rollout.poses[:, t, 1])
+            agent.bank.log_posteriors(env.observe_cells(instances, cells[:, t]), cells[:, t])
             for t in range(4)
         ],
         dim=1,
     )  # (B, T, C)
-    flat = rollout.poses[..., 0] * N_AZIM + rollout.poses[..., 1]
-    first_visit = torch.ones_like(flat, dtype=torch.bool)
+    first_visit = torch.ones_like(cells, dtype=torch.bool)
     for t in range(1, 4):  # a revisited pose's evidence is already in the belief
-        first_visit[:, t] = (flat[:, :t] != flat[:, t : t + 1]).all(1)
+        first_visit[:, t] = (cells[:, :t] != cells[:, t : t + 1]).all(1)
     for t in range(4):
         used = first_visit[:, : t + 1, None].float()
         closed = torch.log_softmax(
@@ -167,8 +167,7 @@ def test_early_stop_keeps_answer_and_pose_once_the_hypothesis_repeats():
         assert torch.equal(stopping.log_probs[:, t], stopping.log_probs[:, 1])
     assert torch.equal(running.log_probs[:, 1], stopping.log_probs[:, 1])
     # without the stop it keeps choosing unseen poses, each making the fused belief surer
-    flat = running.poses[..., 0] * N_AZIM + running.poses[..., 1]
-    assert all(len(set(row)) == 5 for row in flat.tolist())
+    assert all(len(set(row)) == 5 for row in env.cell(running.poses).tolist())
     assert (running.log_probs[:, 4, 0] > running.log_probs[:, 1, 0]).all()
 
 
@@ -177,7 +176,7 @@ def test_transinformation_answers_with_the_current_view_only(trained):
     agent = _agent(trained, "transinformation")
     rollout = agent.rollout(env, instances, starts, T=3, generator=torch.Generator().manual_seed(0))
     last = rollout.poses[:, 2]
-    alone = agent.bank.log_posteriors(env.observe(instances, last), last[:, 0] * N_AZIM + last[:, 1])
+    alone = agent.bank.log_posteriors(env.observe_cells(instances, env.cell(last)), env.cell(last))
     torch.testing.assert_close(rollout.log_probs[:, 2], alone)
 
 

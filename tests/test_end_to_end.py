@@ -9,15 +9,35 @@ import pytest
 from lar_cli.reproduce import prepare_builtin_benchmark
 from tests.conftest import run_cli
 
-QUICK = ("--set", "max_epochs=3", "--set", "min_epoch_episodes=64", "--set", "hidden=32")
+pytestmark = pytest.mark.slow  # every test here prepares panoramas and trains for real (~1 min in all)
+
+# Enough training to be well above chance on the benchmark below, a few seconds per run.
+QUICK = ("--set", "max_epochs=10", "--set", "min_epoch_episodes=256", "--set", "hidden=32")
+CHANCE = 100.0 / 3  # three balanced categories
+# The paper's own recipe, where the project's defaults differ (docs/training.md says why they do).
+PAPER_RECIPE = {"baseline": "majority", "actor_head": "clamp", "detach_target": False}
 
 
 @pytest.fixture(scope="module")
 def builtin(tmp_path_factory):
-    """A tiny built-in benchmark made by the real pipeline (panoramas -> hog view grid)."""
+    """A small built-in benchmark made by the real pipeline (panoramas -> hog view grid).
+
+    24 panoramas per category is about the fewest that generalise: with 12 (27 training scenes)
+    every method stays at chance on the test split whatever the training budget.
+    """
     out = tmp_path_factory.mktemp("builtin")
-    sun360, _ = prepare_builtin_benchmark(out, categories=3, per_category=12, objects=4, quiet=True)
+    sun360, _ = prepare_builtin_benchmark(out, categories=3, per_category=24, objects=4, quiet=True)
     return sun360
+
+
+def table_rows(table: str) -> dict[str, list[float]]:
+    """The accuracy cells of each row of a Markdown results table, by method label."""
+    rows = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.split("|")[1:-1]]
+        if len(cells) > 2 and cells[1] not in ("method", "---"):
+            rows[cells[1]] = [float(c.strip("*").split("±")[0]) for c in cells[2:]]
+    return rows
 
 
 def test_train_eval_show_on_prepared_panoramas(builtin, tmp_path):
@@ -28,15 +48,35 @@ def test_train_eval_show_on_prepared_panoramas(builtin, tmp_path):
         assert config["method"] == method and (runs / method / "finished.json").is_file()
     table = run_cli("eval", runs / "single-view", runs / "active-rnn", "--steps", "1,3", "--table", "md",
                     "--plot", tmp_path / "acc.png", "--quiet").output  # fmt: skip
-    rows = {line.split("|")[2].strip(): line for line in table.splitlines() if line.startswith("|")}
+    rows = table_rows(table)
     assert {"Single view (neural net)", "Random views (average)", "Active RNN"} <= set(rows)
-    cells = [float(c.strip().strip("*")) for c in rows["Active RNN"].split("|")[3:5]]
-    assert all(0.0 <= c <= 100.0 for c in cells)
+    single, _ = rows["Single view (neural net)"]
+    active_1, active_3 = rows["Active RNN"]
+    # Measured over 12 training seeds (and 6 more on panoramas of another seed): single view
+    # 45-58 %, active RNN after 3 views 52-67 %, 3 views beat 1 by 3-11 points and the single
+    # view by 2-18. Chance is 33 %; the bounds leave room for other seeds, and a learner that
+    # does not learn, forgets its views or looks badly fails them.
+    assert single > CHANCE + 7, table
+    assert active_3 > CHANCE + 12, table
+    assert active_3 >= active_1 + 1, f"a 3rd view did not help:\n{table}"
+    assert active_3 >= single - 3, f"3 views are worse than one:\n{table}"
     assert (tmp_path / "acc.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     run_cli("show", runs / "active-rnn", "--instances", 2, "--out", tmp_path / "views.png")
     assert (tmp_path / "views.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cached = runs / "active-rnn" / "eval.json"
     assert cached.is_file()
+
+
+def test_the_papers_literal_recipe_trains_and_beats_chance(builtin, tmp_path):
+    run = tmp_path / "paper"
+    sets = [arg for key, value in PAPER_RECIPE.items() for arg in ("--set", f"{key}={str(value).lower()}")]
+    run_cli("train", builtin, "--method", "lookahead-active-rnn", "--out", run, "--T", 3, *QUICK, *sets, "--quiet")
+    config = json.loads((run / "config.json").read_text())
+    assert {key: config["hparams"][key] for key in PAPER_RECIPE} == PAPER_RECIPE
+    assert (run / "finished.json").is_file()
+    table = run_cli("eval", run, "--steps", "1,3", "--table", "md", "--quiet").output
+    # measured over 8 seeds: 49-72 % after 3 views (chance 33 %)
+    assert table_rows(table)["Look-ahead active RNN"][1] > CHANCE + 7, table
 
 
 def test_train_a_prior_method_through_the_cli(builtin, tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 
@@ -56,18 +57,35 @@ def test_same_seed_same_numbers_other_seed_other_numbers(data, tmp_path):
 
 
 def test_metrics_show_losses_accuracies_and_the_policy(data, tmp_path):
-    run = train_run(data, "lookahead-active-rnn", tmp_path / "r", T=3, overrides=FAST, quiet=True)
-    record = run.read_metrics()[-1]
-    assert len(record["train_acc"]) == 3 and len(record["val_acc"]) == 3
-    assert len(record["policy_entropy"]) == 2 and all(0 < h <= 3.56 for h in record["policy_entropy"])
-    n_moves = 35
-    assert len(record["move_hist"]) == n_moves and sum(record["move_hist"]) == 42 * 2  # 42 train instances
-    assert record["lookahead"] > 0 and record["softmax"] > 0
+    T, n_moves, train_instances, val_instances, val_starts = 3, 35, 42, 6, 2
+    # 256 episodes an epoch (7 passes over the 42 training instances): enough SGD steps for the
+    # trends below. Over 10 seeds the look-ahead loss fell by 17-36 % from the first epoch to
+    # the last, the softmax loss by 0.7-0.9 and the training accuracy at T rose by 17-31 points.
+    run = train_run(data, "lookahead-active-rnn", tmp_path / "r", T=T, quiet=True,
+                    overrides=[*FAST, "min_epoch_episodes=256"])  # fmt: skip
+    records = run.read_metrics()
+    first, last = records[0], records[-1]
+    episodes = train_instances * math.ceil(256 / train_instances)
+    for record in records:
+        assert len(record["train_acc"]) == T and len(record["val_acc"]) == T
+        assert all(0.0 <= a <= 1.0 for a in record["train_acc"] + record["val_acc"])
+        # one entropy per chosen move, of a distribution over the 35 moves
+        assert len(record["policy_entropy"]) == T - 1
+        assert all(0.0 < h <= math.log(n_moves) for h in record["policy_entropy"])
+        # every sampled training move and every greedy validation move is counted once
+        assert len(record["move_hist"]) == n_moves and sum(record["move_hist"]) == episodes * (T - 1)
+        assert sum(record["val_move_hist"]) == val_instances * val_starts * (T - 1)
+        # a cosine distance is in [0, 2], summed over the T - 1 forecasts
+        assert 0.0 <= record["lookahead"] <= 2.0 * (T - 1)
+        assert record["softmax"] > 0
+    assert last["lookahead"] < 0.9 * first["lookahead"]
+    assert last["softmax"] < first["softmax"] - 0.3
+    assert last["train_acc"][-1] > first["train_acc"][-1] + 0.08
     config = json.loads(run.config_path.read_text())
     assert config["hparams"]["lambda"] == 1.5 and config["kind"] == "sun360"
     summary = json.loads(run.finished_path.read_text())
     assert summary["epochs"] == 4 and summary["best_val_acc"] == max(
-        (r["val_acc"] for r in run.read_metrics()), key=lambda v: v[-1]
+        (r["val_acc"] for r in records), key=lambda v: v[-1]
     )
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
@@ -15,3 +17,39 @@ def tiny_benchmark(folder: Path) -> Path:
     return write_synthetic_viewgrid(
         folder / "tiny.h5", instances=60, classes=3, grid=(4, 6), dim=16, seed=0, quiet=True
     )
+
+
+def one_row_benchmark(folder: Path, instances: int = 240, classes: int = 4, dim: int = 16, seed: int = 0) -> Path:
+    """A view grid where only elevation row 0 tells the class: a policy must learn where to look.
+
+    5 elevations x 3 azimuths, both axes wrapping, moves (d_elev, d_azim) in {-2..2} x {-1..1}:
+    from every row exactly one d_elev reaches row 0, so a random move finds it one time in five,
+    while an agent that reads its elevation (proprioception) or the row's own background can
+    always get there in one move. Row 0 shows the class's prototype; every other row shows a
+    row-specific background, the same for every class. Start poses are uniform, so 4 in 5
+    episodes start on an uninformative row.
+    """
+    from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
+    from lar_cli.data.synthetic import split_sizes
+    from lar_cli.env import block_motions
+
+    n_elev, n_azim = 5, 3
+    rng = np.random.default_rng(seed)
+    prototypes = rng.normal(size=(classes, dim))
+    backgrounds = rng.normal(size=(n_elev, dim))
+    labels = rng.permutation(np.arange(instances) % classes)
+    feats = np.broadcast_to(backgrounds[None, :, None, :], (instances, n_elev, n_azim, dim)).copy()
+    feats[:, 0] = prototypes[labels][:, None, :]
+    feats += 0.5 * rng.normal(size=feats.shape)
+    grid = GridSpec(tuple(range(0, 360, 360 // n_elev)), tuple(range(0, 360, 360 // n_azim)), True, True)
+    meta = ViewGridMeta("one-row", grid, [f"class_{c}" for c in range(classes)], dim, block_motions(2, 1),
+                        default_T=2, proprio_axis="elevation")  # fmt: skip
+    splits, start = {}, 0
+    for name, size in zip(SPLITS, split_sizes(instances).values()):
+        part = slice(start, start + size)
+        splits[name] = SplitData(feats[part].astype(np.float16), labels[part].astype(np.int64),
+                                 [f"one-row/{i:04d}" for i in range(part.start, part.stop)])  # fmt: skip
+        start += size
+    path = folder / "one-row.h5"
+    write_viewgrid(path, meta, splits)
+    return path

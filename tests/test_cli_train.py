@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
 import time
 
 import pytest
@@ -81,26 +82,43 @@ def _numbers(run: RunDir) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "seconds"} for r in run.read_metrics()]
 
 
+def _kill_after_epochs(proc: subprocess.Popen, run: RunDir, epochs: int, timeout: float) -> None:
+    """SIGKILL ``proc`` as soon as ``run`` has logged ``epochs`` epochs; fail clearly if it
+    ends first or never gets there (the process is killed whatever happens)."""
+    try:
+        deadline = time.monotonic() + timeout
+        while _logged(run) < epochs and proc.poll() is None:
+            if time.monotonic() > deadline:
+                pytest.fail(f"{_logged(run)} epochs logged in {timeout:.0f} s, waiting for {epochs}")
+            time.sleep(0.01)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        _, stderr = proc.communicate(timeout=30)  # reaps it and closes its pipes
+    if proc.returncode != -signal.SIGKILL:
+        pytest.fail(f"the run ended with exit {proc.returncode} after {_logged(run)} epochs before it could be"
+                    f" killed (make it longer if it finished):\n{stderr}")  # fmt: skip
+
+
+@pytest.mark.slow
 def test_resume_after_sigkill_matches_an_uninterrupted_run(data, tmp_path):
+    # 40 epochs of ~0.1-0.25 s: the kill after the 3rd leaves seconds of run to interrupt
+    epochs = 40
     args = ["--method", "lookahead-active-rnn", "--T", "3", "--seed", "5", "--quiet",
-            *_sets(*FAST, "max_epochs=40", "patience=100", "val_starts=8")]  # fmt: skip
+            *_sets(*FAST, f"max_epochs={epochs}", "patience=100", "val_starts=8")]  # fmt: skip
     killed = RunDir(tmp_path / "killed")
-    proc = lar_subprocess("train", data, "--out", killed.path, *args)
-    deadline = time.monotonic() + 60
-    while _logged(killed) < 3 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
+    _kill_after_epochs(lar_subprocess("train", data, "--out", killed.path, *args), killed, 3, timeout=120)
     before = killed.read_metrics()
-    assert 3 <= len(before) < 40 and not killed.is_finished()
+    assert 3 <= len(before) < epochs and not killed.is_finished()
     run_cli("train", data, "--out", killed.path, *args, "--resume")
     # the epochs finished before the kill were kept, not recomputed (their timings survive)
     kept = len(before) - 1  # the last line may have been logged after the last checkpoint
     assert [r["seconds"] for r in killed.read_metrics()[:kept]] == [r["seconds"] for r in before[:kept]]
     clean = RunDir(tmp_path / "clean")
     run_cli("train", data, "--out", clean.path, *args)
-    assert killed.is_finished() and len(_numbers(killed)) == 40
+    assert killed.is_finished() and len(_numbers(killed)) == epochs
     assert _numbers(killed) == _numbers(clean)
     for name in ("last", "best"):
         a, b = killed.load_checkpoint(name)["model"], clean.load_checkpoint(name)["model"]

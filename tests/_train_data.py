@@ -1,4 +1,4 @@
-"""A tiny built-in benchmark file for the training tests (written once per test module)."""
+"""Small view-grid files for the training tests (each written once per test module)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lar_cli.data.synthetic import write_synthetic_viewgrid
+from lar_cli.data.synthetic import split_sizes, write_synthetic_viewgrid
+from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
+from lar_cli.env import block_motions
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
 FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2", "min_epoch_episodes=1")
@@ -29,10 +31,6 @@ def one_row_benchmark(folder: Path, instances: int = 240, classes: int = 4, dim:
     row-specific background, the same for every class. Start poses are uniform, so 4 in 5
     episodes start on an uninformative row.
     """
-    from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
-    from lar_cli.data.synthetic import split_sizes
-    from lar_cli.env import block_motions
-
     n_elev, n_azim = 5, 3
     rng = np.random.default_rng(seed)
     prototypes = rng.normal(size=(classes, dim))
@@ -44,12 +42,12 @@ def one_row_benchmark(folder: Path, instances: int = 240, classes: int = 4, dim:
     grid = GridSpec(tuple(range(0, 360, 360 // n_elev)), tuple(range(0, 360, 360 // n_azim)), True, True)
     meta = ViewGridMeta("one-row", grid, [f"class_{c}" for c in range(classes)], dim, block_motions(2, 1),
                         default_T=2, proprio_axis="elevation")  # fmt: skip
-    splits, start = {}, 0
-    for name, size in zip(SPLITS, split_sizes(instances).values()):
-        part = slice(start, start + size)
+    sizes, splits, start = split_sizes(instances), {}, 0
+    for name in SPLITS:
+        part = slice(start, start + sizes[name])
         splits[name] = SplitData(feats[part].astype(np.float16), labels[part].astype(np.int64),
                                  [f"one-row/{i:04d}" for i in range(part.start, part.stop)])  # fmt: skip
-        start += size
+        start += sizes[name]
     path = folder / "one-row.h5"
     write_viewgrid(path, meta, splits)
     return path

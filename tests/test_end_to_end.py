@@ -22,8 +22,9 @@ PAPER_RECIPE = {"baseline": "majority", "actor_head": "clamp", "detach_target": 
 def builtin(tmp_path_factory):
     """A small built-in benchmark made by the real pipeline (panoramas -> hog view grid).
 
-    24 panoramas per category is about the fewest that generalise: with 12 (27 training scenes)
-    every method stays at chance on the test split whatever the training budget.
+    24 panoramas per category is about the fewest that generalise: with 12 or 16 per category
+    (27 or 36 training scenes) the test accuracy stayed at 24-43 % (chance 33 %) with 3 to 15
+    epochs, so no test could tell a learner that learns from one that does not.
     """
     out = tmp_path_factory.mktemp("builtin")
     sun360, _ = prepare_builtin_benchmark(out, categories=3, per_category=24, objects=4, quiet=True)

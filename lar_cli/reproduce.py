@@ -11,7 +11,6 @@ final tables cost nothing when rerun.
 from __future__ import annotations
 
 import concurrent.futures as futures
-import multiprocessing
 import os
 import time
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.errors import LarError, file_error
 from lar_cli.evaluation import build_table, evaluate_runs, render
 from lar_cli.methods import get_method, method_names
+from lar_cli.processes import worker_pool
 from lar_cli.progress import progress
 from lar_cli.evaluation.evaluate import data_sha256
 from lar_cli.provenance import utc_now, write_json_atomic, write_text_atomic
@@ -141,16 +141,13 @@ class Outcome:
 
 
 def _local(todo: list[Job], trainer: Trainer, n_jobs: int, outcome: Outcome, quiet: bool) -> None:
+    """Train the jobs in ``n_jobs`` worker processes; an interruption ends the runs in flight
+    (they resume from their last checkpoint) and keeps the finished ones."""
     threads = job_threads(n_jobs)
-    context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch threads
-    with futures.ProcessPoolExecutor(max_workers=n_jobs, mp_context=context) as pool:
+    with worker_pool(n_jobs) as pool:
         pending = {pool.submit(_run_one, job, trainer, threads): job for job in todo}
-        try:
-            for future in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
-                _record(pending[future], future.result, outcome, quiet)
-        except KeyboardInterrupt:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+        for future in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
+            _record(pending[future], future.result, outcome, quiet)
 
 
 def _slurm(todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOptions, outcome: Outcome,

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -35,6 +37,58 @@ def lar_subprocess(*args: str, **kwargs) -> subprocess.Popen:
         text=True,
         **kwargs,
     )
+
+
+def _stat(pid: int) -> tuple[str, int, int] | None:
+    """(state, parent pid, start time) of a process from /proc, or None when it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    fields = text[text.rindex(")") + 2:].split()  # the name in parentheses may hold spaces
+    return fields[0], int(fields[1]), int(fields[19])
+
+
+def process_tree(pid: int) -> set[tuple[int, int]]:
+    """Every live descendant of ``pid`` as (pid, start time): the pair stays unique even if
+    the pid is reused after the process ends."""
+    parent_of = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and (stat := _stat(int(entry.name))) and stat[0] != "Z":
+            parent_of[int(entry.name)] = stat
+    tree, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, (_, ppid, _) in parent_of.items() if ppid in frontier}
+        tree |= {(p, parent_of[p][2]) for p in frontier}
+    return tree
+
+
+def still_running(processes: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    """Those of ``processes`` that are still running (a zombie has stopped: only its exit
+    status waits for a parent that may never come)."""
+    return {(pid, start) for pid, start in processes
+            if (stat := _stat(pid)) is not None and stat[2] == start and stat[0] != "Z"}
+
+
+def wait_for(condition, timeout: float, what: str) -> None:
+    """Poll ``condition()`` until it holds; fail naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def kill_group(proc: subprocess.Popen) -> None:
+    """Kill whatever is left of a process started with ``start_new_session=True``."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.communicate()
+
+
+needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads processes from /proc")
 
 
 @pytest.fixture

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import signal
+
 import click
 
 from lar_cli.errors import LarError
+from lar_cli.processes import Terminated
 
 
 class LarGroup(click.Group):
@@ -15,14 +18,19 @@ class LarGroup(click.Group):
             return super().invoke(ctx)
         except LarError as exc:
             raise UserError(str(exc)) from None
-        except KeyboardInterrupt:
-            raise UserError(
-                "interrupted; finished work is kept, rerun the same command to resume", code=130
-            ) from None
+        except KeyboardInterrupt as exc:
+            raise interrupted(exc) from None
+
+
+def interrupted(exc: KeyboardInterrupt) -> UserError:
+    """Ctrl-C exits 130 and SIGTERM 143 (128 + the signal, as shells report them), one line each."""
+    signum = exc.signum if isinstance(exc, Terminated) else signal.SIGINT
+    how = "interrupted" if signum == signal.SIGINT else f"terminated ({signal.Signals(signum).name})"
+    return UserError(f"{how}; finished work is kept, rerun the same command to resume", code=128 + signum)
 
 
 class UserError(click.ClickException):
-    """A one-line error with a chosen exit status (2 for bad input, 130 for Ctrl-C)."""
+    """A one-line error with a chosen exit status (2 for bad input, 130 for Ctrl-C, 143 for SIGTERM)."""
 
     def __init__(self, message: str, code: int = 2):
         super().__init__(message)

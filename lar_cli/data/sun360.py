@@ -13,14 +13,13 @@ interleaves them back into the file a single run would have written.
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
 import json
-import multiprocessing
 import os
 import shutil
-import signal
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -42,6 +41,7 @@ from lar_cli.data.viewgrid import (
 )
 from lar_cli.errors import LarError, file_error
 from lar_cli.env import block_motions
+from lar_cli.processes import worker_pool
 from lar_cli.progress import progress
 from lar_cli.provenance import atomic_path, provenance, sha256_file, write_json_atomic
 
@@ -281,7 +281,6 @@ def _init_worker(spec: RenderSpec) -> None:
     global _WORKER_SPEC
     _WORKER_SPEC = spec
     cv2.setNumThreads(1)  # parallelism comes from the processes
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
 
 
 def _render_in_worker(row: int, path: str) -> Rendered:
@@ -301,9 +300,8 @@ def rendered_stream(
         for row, path in tasks:
             yield render(spec, row, path)
         return
-    ctx = multiprocessing.get_context("spawn")  # fork after torch/OpenCV threads can hang
     try:
-        with ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(spec,)) as pool:
+        with worker_pool(workers, _init_worker, (spec,)) as pool:
             pending: collections.deque[Future] = collections.deque()
             for row, path in tasks:
                 pending.append(pool.submit(_render_in_worker, row, str(path)))
@@ -498,15 +496,16 @@ def _render_parts(store: PartStore, tasks: list[tuple[int, Path]], grid: GridSpe
     workers = config.workers
     if workers is None:
         workers = default_workers(extractor, config.device)
-    stream = rendered_stream(spec, tasks, workers)
-    for result in progress(stream, total=len(tasks), desc="panoramas", quiet=quiet):
-        if result.error:
-            store.save_skip(result.row, result.error)
-            continue
-        feats = result.feats
-        if feats is None:
-            feats = extract(extractor, result.views, config.batch_size)
-        store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
+    # closing: an interruption here (Ctrl-C during the CNN) stops the workers now, not at exit
+    with contextlib.closing(rendered_stream(spec, tasks, workers)) as stream:
+        for result in progress(stream, total=len(tasks), desc="panoramas", quiet=quiet):
+            if result.error:
+                store.save_skip(result.row, result.error)
+                continue
+            feats = result.feats
+            if feats is None:
+                feats = extract(extractor, result.views, config.batch_size)
+            store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
 
 
 def _meta(config: Sun360Config, grid: GridSpec, classes: list[str],

@@ -5,8 +5,9 @@ of stopping a command used to leave those workers behind, idle and holding their
 ``kill -9`` of the main process (or a job manager that signals only it), and a ``SIGTERM``,
 whose default action ends Python without running ``finally`` blocks or pool shutdowns.
 
-- :func:`worker_pool` starts every worker with :func:`die_with_parent`, so the kernel (or, off
-  Linux, a watchdog thread) ends the worker as soon as its parent is gone, however it died;
+- :func:`worker_pool` starts every worker with :func:`die_with_parent`, so the kernel (or, on
+  other Unix systems, a watchdog thread) ends the worker as soon as its parent is gone, however
+  it died;
   and when the block it guards is interrupted it ends its workers at once instead of waiting
   for the work in flight.
 - :func:`terminate_like_ctrl_c` makes ``SIGTERM`` raise :class:`Terminated`, a
@@ -66,7 +67,8 @@ def _kernel_kills_us_with_parent() -> bool:
 
 
 def _exit_when_orphaned(parent_pid: int) -> None:
-    """Poll the parent's pid: an orphan is adopted by another process, so ``getppid`` changes."""
+    """Poll the parent's pid: on Unix an orphan is adopted by another process, so ``getppid``
+    changes (Windows keeps reporting the dead parent: there this never fires)."""
     while os.getppid() == parent_pid:
         time.sleep(WATCHDOG_PERIOD_S)
     os._exit(1)

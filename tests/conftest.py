@@ -79,13 +79,13 @@ def wait_for(condition, timeout: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def kill_group(proc: subprocess.Popen) -> None:
-    """Kill whatever is left of a process started with ``start_new_session=True``."""
+def kill_group(proc: subprocess.Popen) -> tuple[str, str]:
+    """Kill whatever is left of a process started with ``start_new_session=True``; its output."""
     try:
         os.killpg(proc.pid, signal.SIGKILL)
     except ProcessLookupError:
         pass
-    proc.communicate()
+    return proc.communicate()
 
 
 needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads processes from /proc")

@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import signal
-import time
 from pathlib import Path
 
 import cv2
@@ -29,7 +28,7 @@ from lar_cli.data.sun360 import (
 )
 from lar_cli.data.viewgrid import SPLITS, open_viewgrid
 from lar_cli.env import block_motions
-from tests.conftest import lar_subprocess, run_cli
+from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
 
 FAST = ("--backbone", "hog", "--view-size", "16", "--thumbnails", "8", "--quiet")
 N_PER_CLASS = 24
@@ -245,26 +244,31 @@ def test_missing_googlenet_weights_fail_before_any_work(pano_root, tmp_path, mon
 
 
 def _interrupt_mid_run(pano_root: Path, out: Path, sig: int):
-    """Start the job as a real process and send ``sig`` once a few panoramas are done."""
+    """Start the job as a real process with two workers and send ``sig`` to its main process
+    alone (as a job manager might) once a few panoramas are done; the workers and the rest of
+    the process tree must end with it."""
     parts = out.with_name(out.name + ".parts")
-    proc = lar_subprocess("prepare", "sun360", pano_root, out, *FAST, "--workers", "1",
+    proc = lar_subprocess("prepare", "sun360", pano_root, out, *FAST, "--workers", "2",
                           start_new_session=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and len(list(parts.glob("*.npz"))) < 5:
-        time.sleep(0.01)
-    if sig == signal.SIGKILL:
-        os.killpg(proc.pid, sig)  # the job and its worker, mid-run
-    else:
+    try:
+        wait_for(lambda: len(list(parts.glob("*.npz"))) >= 5, 120, "five finished panoramas")
+        tree = process_tree(proc.pid)
         os.kill(proc.pid, sig)
-    _, stderr = proc.communicate(timeout=60)
+        proc.wait(timeout=60)  # not its pipes yet: orphans would hold them open
+        wait_for(lambda: not still_running(tree), 10, f"the workers to end after {sig!r}")
+    finally:
+        _, stderr = kill_group(proc)
+    assert len(tree) >= 2, "the two workers were running"
     done = len(list(parts.glob("*.npz")))
     assert 5 <= done < 2 * N_PER_CLASS and not out.exists(), "the interruption must land mid-run"
     return proc.returncode, stderr
 
 
+@needs_proc
 def test_killed_job_resumes_to_the_same_file(pano_root, reference, tmp_path):
     out = tmp_path / "killed.h5"
-    _interrupt_mid_run(pano_root, out, signal.SIGKILL)
+    code, _ = _interrupt_mid_run(pano_root, out, signal.SIGKILL)  # its workers die with it
+    assert code == -signal.SIGKILL
     # What a kill can leave: a half-written part and a half-written final file.
     (tmp_path / "killed.h5.parts" / "0000000.tmp.npz").write_bytes(b"half")
     stale = tmp_path / ".killed.h5.tmp-99999"
@@ -275,12 +279,16 @@ def test_killed_job_resumes_to_the_same_file(pano_root, reference, tmp_path):
     _assert_same(out, reference)
 
 
-def test_ctrl_c_stops_cleanly_and_resumes(pano_root, reference, tmp_path):
+@needs_proc
+@pytest.mark.parametrize("sig, code, message", [(signal.SIGINT, 130, "interrupted"),
+                                                (signal.SIGTERM, 143, "terminated (SIGTERM)")],
+                         ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_stops_cleanly_and_resumes(pano_root, reference, tmp_path, sig, code, message):
     out = tmp_path / "int.h5"
-    code, stderr = _interrupt_mid_run(pano_root, out, signal.SIGINT)
-    assert code == 130 and "rerun the same command to resume" in stderr
-    assert "Traceback" not in stderr
-    run_cli("prepare", "sun360", pano_root, out, *FAST, "--workers", "1")
+    returncode, stderr = _interrupt_mid_run(pano_root, out, sig)
+    assert returncode == code and stderr.strip() == (
+        f"Error: {message}; finished work is kept, rerun the same command to resume")
+    run_cli("prepare", "sun360", pano_root, out, *FAST, "--workers", "0")
     _assert_same(out, reference)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 
 import pytest
 
@@ -12,7 +13,7 @@ from lar_cli import methods as registry
 from lar_cli import reproduce as rep
 from lar_cli.errors import LarError
 from lar_cli.runs import RunDir
-from tests.conftest import run_cli
+from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
 from tests.evalkit import make_run, stand_in_trainer, toy_grid, toy_methods  # noqa: F401
 
 
@@ -119,3 +120,51 @@ def test_builtin_benchmark_runs_the_real_preparation_pipeline(tmp_path):
     stamp = [f.stat().st_mtime_ns for f in files]
     assert rep.prepare_builtin_benchmark(tmp_path, categories=3, per_category=5, objects=4, quiet=True) == files
     assert [f.stat().st_mtime_ns for f in files] == stamp  # reused, not rebuilt
+
+
+# ------------------------------------------------------------ interrupted, as real processes
+
+SEEDS = 20  # "chance" trains in a blink: many runs keep the pool busy while the signal lands
+
+
+def _signal_mid_run(tmp_path, sig: int) -> tuple[list, int, str]:
+    """Run ``lar reproduce --jobs 2`` as a real process, send ``sig`` to its main process alone
+    once a run has finished, and check that its whole process tree ended.
+
+    Returns the command's arguments, its exit status and its stderr."""
+    data = toy_grid(tmp_path / "toy.h5")
+    out = tmp_path / "out"
+    args = ["reproduce", data, "--methods", "chance", "--seeds", str(SEEDS), "--out", out, "--quiet"]
+    proc = lar_subprocess(*args, "--jobs", "2", start_new_session=True)
+    try:
+        wait_for(lambda: any(out.glob("runs/toy/chance/seed*/finished.json")), 120, "a finished run")
+        tree = process_tree(proc.pid)
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=60)  # not its pipes yet: orphans would hold them open
+        wait_for(lambda: not still_running(tree), 10, f"the training processes to end after {sig!r}")
+    finally:
+        _, stderr = kill_group(proc)
+    assert len(tree) >= 2, "the two training processes were running"
+    assert not (out / "results.md").exists() and len(_finished(out)) < SEEDS, "the signal must land mid-run"
+    return args, proc.returncode, stderr
+
+
+def _finished(out) -> list:
+    return list(out.glob("runs/toy/chance/seed*/finished.json"))
+
+
+@needs_proc
+def test_killed_reproduce_leaves_no_training_process_behind(tmp_path):
+    _, code, _ = _signal_mid_run(tmp_path, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+
+
+@needs_proc
+def test_sigterm_stops_reproduce_cleanly_and_the_rerun_keeps_finished_runs(tmp_path):
+    args, code, stderr = _signal_mid_run(tmp_path, signal.SIGTERM)
+    assert code == 143
+    assert stderr.strip() == "Error: terminated (SIGTERM); finished work is kept, rerun the same command to resume"
+    finished = len(_finished(tmp_path / "out"))
+    assert finished >= 1
+    again = run_cli(*args[:-1]).output  # one job at a time: nothing to spawn
+    assert f"{SEEDS - finished} runs trained, {finished} already finished" in again

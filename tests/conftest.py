@@ -39,13 +39,13 @@ def lar_subprocess(*args: str, **kwargs) -> subprocess.Popen:
     )
 
 
-<<<<<<< HEAD
 @pytest.fixture(autouse=True)
 def no_downloads(monkeypatch) -> None:
     """Tests never reach the network: weights that are not cached are an error, not a download
     (tests/test_weights_download.py lifts this to download from local files)."""
     monkeypatch.setenv("LAR_OFFLINE", "1")
-=======
+
+
 def _stat(pid: int) -> tuple[str, int, int] | None:
     """(state, parent pid, start time) of a process from /proc, or None when it is gone."""
     try:
@@ -96,7 +96,6 @@ def kill_group(proc: subprocess.Popen) -> tuple[str, str]:
 
 
 needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads processes from /proc")
->>>>>>> no-orphans
 
 
 @pytest.fixture

@@ -29,12 +29,8 @@ from lar_cli.data.sun360 import (
 )
 from lar_cli.data.viewgrid import SPLITS, open_viewgrid
 from lar_cli.env import block_motions
-<<<<<<< HEAD
 from lar_cli.errors import LarError
-from tests.conftest import lar_subprocess, run_cli
-=======
 from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
->>>>>>> no-orphans
 
 FAST = ("--backbone", "hog", "--view-size", "16", "--thumbnails", "8", "--quiet")
 N_PER_CLASS = 24

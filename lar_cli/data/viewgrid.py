@@ -12,12 +12,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import h5py
 import numpy as np
 
 from lar_cli.errors import LarError, file_error
+from lar_cli.progress import progress
 from lar_cli.provenance import atomic_path
 
 FORMAT_NAME = "lar-viewgrid"
@@ -160,10 +161,41 @@ def write_viewgrid(path: str | Path, meta: ViewGridMeta, splits: dict[str, Split
                     group["views"][...] = data.views
 
 
+def write_instances(
+    out_path: Path,
+    meta: ViewGridMeta,
+    thumb: tuple[int, int] | None,
+    labels: dict[str, list[int]],
+    ids: dict[str, list[str]],
+    arrays: Callable[[str, int], dict[str, np.ndarray]],
+    quiet: bool = False,
+) -> None:
+    """Write a view-grid file one instance at a time (memory stays flat), atomically.
+
+    ``arrays(split, i)`` gives instance i's ``feats`` (and ``thumbs``): parts of a job, or
+    instances of shard files being merged.
+    """
+    sizes = {s: len(labels[s]) for s in SPLITS}
+    with atomic_path(out_path) as tmp:
+        with create_viewgrid(tmp, meta, sizes, thumb) as handle:
+            for split in SPLITS:
+                if not sizes[split]:
+                    continue
+                group = handle[split]
+                for i in progress(range(sizes[split]), sizes[split], f"writing {split}", quiet):
+                    item = arrays(split, i)
+                    group["feats"][i] = item["feats"]
+                    if thumb:
+                        group["views"][i] = item["thumbs"]
+                group["labs"][...] = np.asarray(labels[split], dtype=np.int64)
+                group["ids"][...] = np.asarray(ids[split], dtype=object)
+
+
 # ------------------------------------------------------------------------------------------ read
 
 
-def _decode(value: Any) -> Any:
+def decode_bytes(value: Any) -> Any:
+    """UTF-8 bytes (how h5py hands back a stored string) as ``str``; any other value as it is."""
     return value.decode("utf-8") if isinstance(value, bytes) else value
 
 
@@ -190,10 +222,10 @@ class ViewGrid:
     def _attr(self, handle: h5py.File, key: str) -> Any:
         if key not in handle.attrs:
             raise self._fail(f"attribute '{key}'", "missing (not a lar view-grid file?)")
-        return _decode(handle.attrs[key])
+        return decode_bytes(handle.attrs[key])
 
     def _read_meta(self, handle: h5py.File) -> ViewGridMeta:
-        if _decode(handle.attrs.get("format", "")) != FORMAT_NAME:
+        if decode_bytes(handle.attrs.get("format", "")) != FORMAT_NAME:
             raise self._fail("attribute 'format'", f"is not '{FORMAT_NAME}' (not a lar view-grid file)")
         version = int(self._attr(handle, "format_version"))
         if version != FORMAT_VERSION:
@@ -212,7 +244,7 @@ class ViewGrid:
             raise self._fail("attribute 'proprio_axis'", f"'{proprio}' is not one of {PROPRIO_AXES}")
         if "classes" not in handle:
             raise self._fail("/classes", "missing")
-        classes = [_decode(c) for c in handle["classes"][()]]
+        classes = [decode_bytes(c) for c in handle["classes"][()]]
         motions = np.asarray(self._attr(handle, "motions"), dtype=np.int64).reshape(-1, 2)
         prov_keys = ("lar_version", "created", "config", "inputs_sha256")
         return ViewGridMeta(
@@ -227,8 +259,8 @@ class ViewGrid:
             weights_sha256=str(self._attr(handle, "weights_sha256")),
             fov_deg=float(self._attr(handle, "fov_deg")),
             view_size=tuple(int(x) for x in self._attr(handle, "view_size")),
-            provenance={k: str(_decode(handle.attrs[k])) for k in prov_keys if k in handle.attrs},
-            extra=json.loads(_decode(handle.attrs.get("extra", "{}"))),
+            provenance={k: str(decode_bytes(handle.attrs[k])) for k in prov_keys if k in handle.attrs},
+            extra=json.loads(decode_bytes(handle.attrs.get("extra", "{}"))),
         )
 
     def _validate_splits(self, handle: h5py.File) -> dict[str, int]:
@@ -279,7 +311,7 @@ class ViewGrid:
             if feats.size:
                 dset.read_direct(feats)
             labs = group["labs"][()].astype(np.int64)
-            ids = [_decode(x) for x in group["ids"][()]]
+            ids = [decode_bytes(x) for x in group["ids"][()]]
             valid = group["valid"][()].astype(bool) if "valid" in group else None
             views = group["views"][()] if with_views and "views" in group else None
         if with_views and views is None:

@@ -1,0 +1,209 @@
+"""``prepare_sun360``: the options, then inventory -> render into parts -> one view-grid file."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lar_cli.data.features import FeatureExtractor, build_extractor
+from lar_cli.data.projection import sun360_grid
+from lar_cli.data.sun360.inventory import (
+    Inventory,
+    assign_splits,
+    manifest_path_for,
+    read_manifest,
+    scan_panoramas,
+    write_manifest,
+)
+from lar_cli.data.sun360.parts import PartStore
+from lar_cli.data.sun360.rendering import RenderSpec, default_workers, extract, rendered_stream
+from lar_cli.data.sun360.shards import shard_rows
+from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, write_instances
+from lar_cli.env import block_motions
+from lar_cli.errors import LarError
+from lar_cli.progress import progress
+from lar_cli.provenance import provenance, sha256_file
+
+
+@dataclass(frozen=True)
+class Sun360Config:
+    """Every option of ``lar prepare sun360``; the defaults are the paper's setting."""
+
+    grid: tuple[int, int] = (12, 12)
+    fov_deg: float = 45.0
+    view_size: int = 224
+    backbone: str = "googlenet"
+    weights: str | None = None
+    offline: bool = False  # never download missing ImageNet weights (LAR_OFFLINE=1 too)
+    precision: str = "auto"
+    thumbnails: int = 0
+    train_fraction: float = 0.8
+    val_fraction: float = 0.1  # of the training part
+    seed: int = 0
+    batch_size: int = 48
+    workers: int | None = None  # None: as many as make sense for the backbone
+    device: str = "cpu"
+    shard: tuple[int, int] | None = None  # (K, N), K counted from 1
+    manifest: str | None = None
+    dataset: str = "sun360"
+    categories: tuple[str, ...] | None = None  # folder names to keep; None: every category
+    min_per_category: int = 0  # leave out categories with fewer usable panoramas
+
+    def __post_init__(self) -> None:
+        """Refuse impossible settings here, so library callers get the CLI's messages."""
+        checks = [
+            (0 < self.fov_deg < 180, f"--fov must be between 0 and 180 deg, got {self.fov_deg}"),
+            (self.view_size >= 8, f"--view-size must be at least 8 pixels, got {self.view_size}"),
+            (self.thumbnails >= 0, f"--thumbnails must be 0 or a size, got {self.thumbnails}"),
+            (self.batch_size >= 1, f"--batch-size must be at least 1, got {self.batch_size}"),
+            (self.workers is None or self.workers >= 0, f"--workers must be >= 0: {self.workers}"),
+            (min(self.grid) >= 1, f"--grid sizes must be positive, got {self.grid}"),
+            (self.min_per_category >= 0,
+             f"--min-per-category must be 0 or more, got {self.min_per_category}"),
+            (not (self.manifest and (self.categories is not None or self.min_per_category)),
+             "--categories and --min-per-category choose panoramas while scanning; a --manifest "
+             "has already chosen them (its rows are the selection)"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise LarError(message)
+        if self.categories is not None:
+            self._check_categories()
+
+    def _check_categories(self) -> None:
+        """Names are folder names, stored sorted and once each: the same selection written in
+        another order is the same job (``job_key``), so a resume is not refused for it."""
+        if isinstance(self.categories, str):
+            raise LarError("categories must be a sequence of names (see parse_categories)")
+        names = tuple(sorted(set(self.categories)))
+        if not names or "" in names:
+            raise LarError("--categories names no category (or an empty one)")
+        for name in names:
+            if "/" in name:
+                raise LarError(f"--categories: '{name}' is neither a file nor a category (folder) name")
+        object.__setattr__(self, "categories", names)  # frozen: normalised once, here
+
+    def job_key(self) -> dict[str, Any]:
+        """The options that change the output (not how many workers compute it, nor whether
+        the weights could be downloaded: their sha256 is part of the job anyway)."""
+        key = asdict(self)
+        key.pop("workers")
+        key.pop("offline")
+        return key
+
+
+@dataclass
+class PrepareSummary:
+    """What a run did, for the CLI's report and for callers such as ``lar reproduce``."""
+
+    out_path: Path
+    manifest_path: Path
+    sizes: dict[str, int]
+    skipped: dict[str, str]
+    resumed: int  # panoramas found finished from an earlier, interrupted run
+    seconds: float
+
+
+def _inventory(pano_root: Path, config: Sun360Config, quiet: bool) -> Inventory:
+    if config.manifest:
+        return read_manifest(Path(config.manifest), pano_root, quiet)
+    inventory = scan_panoramas(pano_root, quiet, categories=config.categories,
+                               min_per_category=config.min_per_category)
+    inventory.entries = assign_splits(
+        inventory.entries, config.train_fraction, config.val_fraction, config.seed
+    )
+    return inventory
+
+
+def prepare_sun360(
+    pano_root: str | Path, out_path: str | Path, config: Sun360Config, quiet: bool = False
+) -> PrepareSummary:
+    """Build (or resume building) the view-grid file ``out_path`` from a panorama folder."""
+    start = time.monotonic()
+    pano_root, out_path = Path(pano_root), Path(out_path)
+    inventory = _inventory(pano_root, config, quiet)
+    entries = inventory.entries
+    extractor = build_extractor(
+        config.backbone, config.weights, config.device, config.precision, config.seed,
+        offline=config.offline, quiet=quiet,
+    )
+    manifest_path = manifest_path_for(out_path)
+    write_manifest(manifest_path, entries)
+    manifest_sha = sha256_file(manifest_path)
+    grid = sun360_grid(*config.grid)
+    rows = shard_rows(len(entries), config.shard)
+    job = {"config": config.job_key(), "manifest_sha256": manifest_sha,
+           "weights_sha256": extractor.weights_sha256}
+    store = PartStore(out_path, job)
+    todo = [r for r in rows if not store.done(r)]
+    tasks = [(r, pano_root / entries[r].path) for r in todo]
+    _render_parts(store, tasks, grid, extractor, config, quiet)
+
+    skipped = dict(inventory.skipped)
+    for r in rows:
+        reason = store.skip_reason(r)
+        if reason is not None:
+            skipped[entries[r].path] = reason
+    kept = {s: [r for r in rows if entries[r].split == s and entries[r].path not in skipped]
+            for s in SPLITS}
+    classes = sorted({e.category for e in entries})
+    meta = _meta(config, grid, classes, extractor, manifest_sha, skipped)
+    if config.shard is not None:
+        meta.extra["shard"] = {"index": config.shard[0], "count": config.shard[1], "rows": kept}
+    labels = {s: [classes.index(entries[r].category) for r in kept[s]] for s in SPLITS}
+    ids = {s: [entries[r].path for r in kept[s]] for s in SPLITS}
+    thumb = (config.thumbnails, config.thumbnails) if config.thumbnails else None
+    write_instances(out_path, meta, thumb, labels, ids,
+                    lambda s, i: store.load(kept[s][i]), quiet)
+    store.remove()
+    sizes = {s: len(kept[s]) for s in SPLITS}
+    return PrepareSummary(out_path, manifest_path, sizes, skipped, len(rows) - len(todo),
+                          time.monotonic() - start)
+
+
+def _render_parts(store: PartStore, tasks: list[tuple[int, Path]], grid: GridSpec,
+                  extractor: FeatureExtractor, config: Sun360Config, quiet: bool) -> None:
+    """Render, featurise and save every task; CNN inference here overlaps the workers."""
+    spec = RenderSpec(grid, config.fov_deg, config.view_size, config.thumbnails,
+                      extractor if extractor.in_worker else None)
+    workers = config.workers
+    if workers is None:
+        workers = default_workers(extractor, config.device)
+    # closing: an interruption here (Ctrl-C during the CNN) stops the workers now, not at exit
+    with contextlib.closing(rendered_stream(spec, tasks, workers)) as stream:
+        for result in progress(stream, total=len(tasks), desc="panoramas", quiet=quiet):
+            if result.error:
+                store.save_skip(result.row, result.error)
+                continue
+            feats = result.feats
+            if feats is None:
+                feats = extract(extractor, result.views, config.batch_size)
+            store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
+
+
+def _meta(config: Sun360Config, grid: GridSpec, classes: list[str],
+          extractor: FeatureExtractor, manifest_sha: str, skipped: dict[str, str]) -> ViewGridMeta:
+    """The file's metadata: the paper's episode setting plus how the features were made."""
+    return ViewGridMeta(
+        dataset=config.dataset,
+        grid=grid,
+        classes=classes,
+        feature_dim=extractor.dim,
+        motions=block_motions(2, 3),  # the paper's 5 x 7 block of moves
+        default_T=5,
+        proprio_axis="elevation",
+        backbone=extractor.name,
+        weights_sha256=extractor.weights_sha256,
+        fov_deg=config.fov_deg,
+        view_size=(config.view_size, config.view_size),
+        provenance=provenance(
+            asdict(config), {"manifest": manifest_sha, "weights": extractor.weights_sha256}
+        ),
+        extra={"weights": extractor.weights_label, "manifest_sha256": manifest_sha,
+               "skipped": dict(sorted(skipped.items()))},
+    )

@@ -1,0 +1,152 @@
+"""One panorama turned into views (and, for weight-free backbones, features), in worker processes.
+
+Workers decode and project; the main process runs a CNN on what they hand back, so rendering
+overlaps inference. :func:`rendered_stream` keeps a bounded window of panoramas in flight.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+from concurrent.futures import Future
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from lar_cli.data.features import FeatureExtractor
+from lar_cli.data.projection import project_views
+from lar_cli.data.viewgrid import GridSpec
+from lar_cli.errors import LarError
+from lar_cli.processes import worker_pool
+
+ASPECT_TOLERANCE = 0.01  # width / height may be 2 +- 1 %: resized SUN360 files are exactly 2:1
+
+
+class PanoramaError(Exception):
+    """A panorama that cannot be used; the message is the reason listed in the output."""
+
+
+def load_panorama(path: Path) -> np.ndarray:
+    """Decode to RGB uint8 (H, W, 3): grey becomes three channels, 16-bit is scaled to 8-bit,
+    alpha is dropped; anything not 2:1 is refused (it does not cover the sphere)."""
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise PanoramaError("cannot be decoded (corrupt or not an image)")
+    if img.dtype == np.uint16:
+        img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise PanoramaError(f"unsupported pixel type {img.dtype}")
+    if img.ndim == 2 or img.shape[2] == 1:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    else:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    h, w = img.shape[:2]
+    if abs(w / h - 2) > 2 * ASPECT_TOLERANCE:
+        raise PanoramaError(f"{w}x{h} is not a 2:1 equirectangular panorama")
+    return img
+
+
+@dataclass(frozen=True)
+class RenderSpec:
+    """What a worker needs to turn a panorama file into views (and weight-free features)."""
+
+    grid: GridSpec
+    fov_deg: float
+    view_size: int
+    thumbnails: int
+    extractor: FeatureExtractor | None  # set when it runs in the workers
+
+
+@dataclass
+class Rendered:
+    """A worker's answer for one manifest row."""
+
+    row: int
+    error: str = ""
+    views: np.ndarray | None = None  # (n_views, h, w, 3) when the main process extracts
+    feats: np.ndarray | None = None  # (n_views, F) when the worker did
+    thumbs: np.ndarray | None = None  # (n_elev, n_azim, s, s, 3)
+
+
+def render(spec: RenderSpec, row: int, path: Path) -> Rendered:
+    """Decode, project and (for weight-free backbones) featurise one panorama."""
+    try:
+        pano = load_panorama(path)
+    except PanoramaError as exc:
+        return Rendered(row, error=str(exc))
+    views = project_views(pano, spec.grid, spec.fov_deg, (spec.view_size, spec.view_size))
+    flat = views.reshape(-1, *views.shape[2:])
+    thumbs = None
+    if spec.thumbnails:
+        size = (spec.thumbnails, spec.thumbnails)
+        small = [cv2.resize(v, size, interpolation=cv2.INTER_AREA) for v in flat]
+        thumbs = np.stack(small).reshape(*views.shape[:2], *size, 3)
+    if spec.extractor is not None:
+        return Rendered(row, feats=spec.extractor(flat), thumbs=thumbs)
+    return Rendered(row, views=flat, thumbs=thumbs)
+
+
+_WORKER_SPEC: RenderSpec | None = None
+
+
+def _init_worker(spec: RenderSpec) -> None:
+    global _WORKER_SPEC
+    _WORKER_SPEC = spec
+    cv2.setNumThreads(1)  # parallelism comes from the processes
+
+
+def _render_in_worker(row: int, path: str) -> Rendered:
+    assert _WORKER_SPEC is not None
+    return render(_WORKER_SPEC, row, Path(path))
+
+
+def rendered_stream(
+    spec: RenderSpec, tasks: list[tuple[int, Path]], workers: int
+) -> Iterator[Rendered]:
+    """Render ``tasks`` in order, with at most ``2 * workers`` panoramas in flight.
+
+    The bounded window keeps memory flat however many panoramas there are, and lets the
+    workers render ahead while the caller runs the CNN on the previous results.
+    """
+    if workers == 0:
+        for row, path in tasks:
+            yield render(spec, row, path)
+        return
+    try:
+        with worker_pool(workers, _init_worker, (spec,)) as pool:
+            pending: collections.deque[Future] = collections.deque()
+            for row, path in tasks:
+                pending.append(pool.submit(_render_in_worker, row, str(path)))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+    except BrokenProcessPool:
+        raise LarError(
+            "a worker process died (out of memory?); finished panoramas are kept, "
+            "rerun the same command to resume"
+        ) from None
+
+
+def extract(extractor: FeatureExtractor, views: np.ndarray, batch_size: int) -> np.ndarray:
+    """Features of one panorama's views in fixed batches (so results never depend on which
+    other panoramas were in flight: a resumed or sharded run gives identical numbers)."""
+    return np.concatenate(
+        [extractor(views[i : i + batch_size]) for i in range(0, len(views), batch_size)]
+    )
+
+
+def default_workers(extractor: FeatureExtractor, device: str) -> int:
+    """Weight-free backbones, or a CNN on a GPU: every core renders. A CNN on the CPU needs
+    the cores itself, and one or two workers keep it fed (rendering is a few % of its time)."""
+    cores = os.cpu_count() or 1
+    if extractor.in_worker or device.startswith("cuda"):
+        return max(1, cores - (0 if extractor.in_worker else 1))
+    return max(1, min(2, cores // 4))

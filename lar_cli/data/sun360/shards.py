@@ -1,0 +1,100 @@
+"""Shards: ``--shard K/N`` renders every N-th manifest row; :func:`merge_shards` interleaves
+the N files back into the file a single run would have written."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from lar_cli.data.viewgrid import SPLITS, ViewGrid, ViewGridMeta, decode_bytes, open_viewgrid, write_instances
+from lar_cli.errors import LarError, file_error
+from lar_cli.provenance import provenance, sha256_file
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``K/N`` -> (K, N) with 1 <= K <= N."""
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise LarError(f"--shard must look like K/N (e.g. 2/8), got '{text}'") from None
+    if not 1 <= k <= n:
+        raise LarError(f"--shard {text}: K must be between 1 and N")
+    return k, n
+
+
+def shard_rows(n_rows: int, shard: tuple[int, int] | None) -> list[int]:
+    """Manifest rows one job renders: all of them, or every N-th one for shard K/N."""
+    if shard is None:
+        return list(range(n_rows))
+    k, n = shard
+    return [i for i in range(n_rows) if i % n == k - 1]
+
+
+def merge_shards(shard_paths: list[Path], out_path: Path, quiet: bool = False) -> dict[str, int]:
+    """Join the files of ``--shard 1/N`` .. ``N/N`` into the file one run would have written."""
+    grids = [open_viewgrid(p) for p in shard_paths]
+    infos = []
+    for grid in grids:
+        info = grid.meta.extra.get("shard")
+        if not info:
+            raise file_error(grid.path, "not a shard (it was prepared without --shard K/N)")
+        infos.append(info)
+    count = infos[0]["count"]
+    indices = sorted(info["index"] for info in infos)
+    if indices != list(range(1, count + 1)):
+        missing = sorted(set(range(1, count + 1)) - set(indices))
+        raise LarError(
+            f"merge needs each of shards 1..{count} exactly once; got {indices}"
+            + (f" (missing {', '.join(map(str, missing))})" if missing else "")
+        )
+    first = grids[0].meta
+    for grid in grids[1:]:
+        _check_same_job(first, grids[0].has_views, grid)
+    skipped: dict[str, str] = {}
+    for grid in grids:
+        skipped.update(grid.meta.extra["skipped"])
+    extra = {k: v for k, v in first.extra.items() if k != "shard"}
+    extra["skipped"] = dict(sorted(skipped.items()))
+    config = json.loads(first.provenance.get("config", "{}"))
+    config["shard"] = None
+    inputs = {g.path.name: sha256_file(g.path) for g in grids}
+    meta = replace(first, extra=extra, provenance=provenance(config, inputs))
+    # Global manifest row -> (shard, position in that shard), split by split.
+    where = {s: sorted((row, k, i) for k, info in enumerate(infos)
+                       for i, row in enumerate(info["rows"][s])) for s in SPLITS}
+    handles = [h5py.File(g.path, "r") for g in grids]
+    try:
+        labels = {s: [int(handles[k][s]["labs"][i]) for _, k, i in where[s]] for s in SPLITS}
+        ids = {s: [decode_bytes(handles[k][s]["ids"][i]) for _, k, i in where[s]] for s in SPLITS}
+        thumb = tuple(handles[0]["train"]["views"].shape[3:5]) if grids[0].has_views else None
+
+        def arrays(split: str, i: int) -> dict[str, np.ndarray]:
+            _, k, j = where[split][i]
+            group = handles[k][split]
+            item = {"feats": group["feats"][j]}
+            if thumb:
+                item["thumbs"] = group["views"][j]
+            return item
+
+        write_instances(out_path, meta, thumb, labels, ids, arrays, quiet)
+    finally:
+        for handle in handles:
+            handle.close()
+    return {s: len(where[s]) for s in SPLITS}
+
+
+def _check_same_job(first: ViewGridMeta, first_has_views: bool, grid: ViewGrid) -> None:
+    """Shards of one job share the manifest, the grid, the backbone and its weights."""
+    meta = grid.meta
+    for key in ("classes", "grid", "feature_dim", "backbone", "weights_sha256", "fov_deg",
+                "view_size", "dataset"):
+        if getattr(meta, key) != getattr(first, key):
+            raise file_error(grid.path, f"{key} differs from the first shard's: not the same job")
+    if grid.has_views != first_has_views:
+        raise file_error(grid.path, "thumbnails differ from the first shard's: not the same job")
+    if meta.extra.get("manifest_sha256") != first.extra.get("manifest_sha256"):
+        raise file_error(grid.path, "made from another manifest than the first shard's")

@@ -8,7 +8,7 @@ import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv, block_motions
-from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, answer
+from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, Trajectory, answer
 from lar_cli.training.objective import hybrid_loss, scale_grad
 
 
@@ -48,8 +48,7 @@ def test_rnn_cell_is_the_papers_recurrence():
 def test_actor_is_a_distribution_over_allowed_moves(head):
     actor = Actor(6, 1, 5, head)
     mask = torch.tensor([[True, False, True, True, False]] * 4)
-    logp = actor(torch.randn(4, 6), torch.zeros(4, 1), mask)
-    probs = logp.exp()
+    probs = actor(torch.randn(4, 6), torch.zeros(4, 1), mask).probs
     torch.testing.assert_close(probs.sum(dim=1), torch.ones(4))
     assert (probs[~mask] == 0).all() and (probs[mask] > 0).all()
 
@@ -96,95 +95,63 @@ def test_a_single_classifier_trains_on_every_step_as_one_batch():
         ClassifierBank(4, 3, 2)(torch.randn(6, 3, 4))  # 2 heads cannot be trained on 3 steps
 
 
-def test_shared_batch_norm_normalises_each_step_like_successive_batchnorm_calls():
-    from lar_cli.models.parts import per_step_batch_norm
-
-    x = torch.randn(8, 3, 4) * torch.tensor([1.0, 2.0, 3.0])[None, :, None] + 5
-    weight, bias = torch.rand(4) + 0.5, torch.randn(4)
-    mean, var = torch.zeros(4), torch.ones(4)
-    out = per_step_batch_norm(x, weight, bias, mean, var, True, 0.1, 1e-5)
-    for t in range(3):
-        ref = torch.nn.functional.batch_norm(x[:, t], None, None, weight, bias, True, 0.1, 1e-5)
-        torch.testing.assert_close(out[:, t], ref)
-    reference = torch.nn.BatchNorm1d(4)
-    for t in range(3):
-        reference(x[:, t])
-    torch.testing.assert_close(mean, reference.running_mean)
-    torch.testing.assert_close(var, reference.running_var)
-
-
-def test_relu_recurrence_gradient_equals_autograd_through_the_loop():
-    from lar_cli.models.parts import _ReluRecurrence
+@pytest.mark.parametrize("update", [True, False])
+def test_step_batch_norm_of_an_episode_is_batchnorm1d_at_every_step(update):
+    from lar_cli.models.parts import StepBatchNorm
 
     torch.manual_seed(0)
-    s = torch.randn(4, 5, 6, dtype=torch.double, requires_grad=True)
-    weight = (torch.randn(6, 6, dtype=torch.double) * 0.5).requires_grad_()
-    bias = torch.randn(6, dtype=torch.double, requires_grad=True)
-    assert torch.autograd.gradcheck(_ReluRecurrence.apply, (s, weight, bias))
-    a, steps = torch.zeros(4, 6, dtype=torch.double), []
-    for t in range(5):  # the paper's cell, one step at a time
-        a = torch.relu(s[:, t] + a @ weight + bias)
-        steps.append(a)
-    torch.testing.assert_close(_ReluRecurrence.apply(s, weight, bias), torch.stack(steps, dim=1))
-
-
-@pytest.mark.parametrize("train", [True, False])
-def test_known_sensor_has_the_gradient_of_the_sensor(train):
-    """The hand-written backward pass equals autograd's through the sensor's forward pass."""
-    from lar_cli.models import Sensor
-
-    torch.manual_seed(0)
-    sensor = Sensor(6, 5, 3, dropout=0.5, view_dropout=0.3).train(train)
-    sensor.norm.running_mean.normal_(), sensor.norm.running_var.uniform_(0.5, 2.0)
-    views, rows = torch.randn(7, 4, 6), torch.randn(7, 4, 5, requires_grad=True)
-    view_mask, merge_mask = sensor.dropout_masks(7, 4, torch.device("cpu"))
-    weight = torch.randn(7, 4, 5)
-
-    def gradients(s: torch.Tensor) -> list[torch.Tensor]:
-        grads = torch.autograd.grad((s * weight).sum(), [rows, *sensor.parameters()], allow_unused=True)
-        return [torch.zeros(()) if g is None else g for g in grads]
-
-    statistics = [b.clone() for b in sensor.buffers()]
-    expected = gradients(sensor.forward_views(sensor.prepare(views, view_mask), rows, merge_mask)[0])
-    for buffer, saved in zip(sensor.buffers(), statistics):
-        buffer.copy_(saved)
+    x = (torch.randn(8, 3, 4) * torch.tensor([1.0, 2.0, 3.0])[None, :, None] + 5).requires_grad_()
+    norm, reference = StepBatchNorm(4), torch.nn.BatchNorm1d(4)
     with torch.no_grad():
-        s, tape = sensor.forward_views(sensor.prepare(views, view_mask), rows, merge_mask)
-    attached = sensor.differentiable(s, rows, tape)
-    assert torch.equal(attached, s) and attached.requires_grad
-    got = gradients(attached)
-    assert any(g.abs().sum() > 0 for g in got[1:]) and got[0].abs().sum() > 0
-    for g, e in zip(got, expected, strict=True):
-        torch.testing.assert_close(g, e, atol=1e-5, rtol=1e-4)
+        norm.weight.uniform_(0.5, 1.5), norm.bias.normal_()
+    reference.load_state_dict(norm.state_dict())
+    upstream = torch.randn(8, 3, 4)
+    out = norm(x, update_statistics=update)
+    expected = torch.stack([reference(x[:, t]) for t in range(3)], dim=1)
+    torch.testing.assert_close(out, expected)
+    params = (x, norm.weight, norm.bias)
+    got = torch.autograd.grad((out * upstream).sum(), params)
+    want = torch.autograd.grad((expected * upstream).sum(), (x, reference.weight, reference.bias))
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w)
+    if update:  # the running statistics end where three BatchNorm1d calls leave them
+        for name, buffer in reference.named_buffers():
+            torch.testing.assert_close(getattr(norm, name), buffer)
+    else:
+        assert (norm.running_mean == 0).all() and (norm.running_var == 1).all()
+    reference.load_state_dict(norm.state_dict())
+    norm.eval(), reference.eval()  # every step with the running statistics
+    torch.testing.assert_close(norm(x), torch.stack([reference(x[:, t]) for t in range(3)], dim=1))
 
 
 @pytest.mark.parametrize("policy", ["learned", "random"])
 def test_gradients_of_two_rollouts_accumulate(policy):
-    """A second training rollout (which updates the running statistics) does not invalidate the first."""
+    """A second training rollout (which updates the running statistics) leaves the first one's graph
+    intact: the gradient of both losses together is the sum of their separate gradients."""
     env = toy_env(n=12)
-    model = toy_model(env, policy=policy).train()
+    model = toy_model(env, policy=policy, dropout=0.3).train()
     inst = torch.arange(12)
-    losses = []
-    for seed in (1, 2):
+
+    def loss(seed: int) -> torch.Tensor:
+        torch.manual_seed(seed)
         starts = env.random_starts(inst, torch.Generator().manual_seed(seed))
         traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(seed))
-        losses.append(hybrid_loss(model, traj, env.labels[inst], 0).total)
-    (losses[0] + losses[1]).backward()
-    assert model.sensor.view.weight.grad.abs().sum() > 0
+        return hybrid_loss(model, traj, env.labels[inst], 0).total
 
+    def gradients(*losses: torch.Tensor) -> dict[str, torch.Tensor]:
+        model.zero_grad()
+        sum(losses).backward()
+        return {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
 
-def test_relu_recurrence_reuses_known_aggregates_with_the_same_gradient():
-    from lar_cli.models.parts import _ReluRecurrence
-
-    torch.manual_seed(0)
-    s, weight, bias = torch.randn(4, 3, 6, requires_grad=True), torch.randn(6, 6) * 0.5, torch.randn(6)
-    weight.requires_grad_(), bias.requires_grad_()
-    upstream = torch.randn(4, 3, 6)
-    computed = _ReluRecurrence.apply(s, weight, bias)
-    expected = torch.autograd.grad((computed * upstream).sum(), (s, weight, bias))
-    reused = _ReluRecurrence.apply(s, weight, bias, computed.detach() + 0)
-    torch.testing.assert_close(reused, computed)
-    torch.testing.assert_close(torch.autograd.grad((reused * upstream).sum(), (s, weight, bias)), expected)
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    separate = [gradients(loss(1))]
+    separate.append(gradients(loss(2)))
+    model.load_state_dict(state)  # the same running statistics before the first rollout
+    together = gradients(loss(1), loss(2))
+    assert together.keys() == separate[0].keys() and len(together) > 5
+    for name, grad in together.items():
+        torch.testing.assert_close(grad, separate[0][name] + separate[1][name], msg=name)
+    assert not torch.allclose(separate[0]["sensor.view.weight"], separate[1]["sensor.view.weight"])
 
 
 @pytest.mark.parametrize("cell", ["rnn", "lstm"])
@@ -202,7 +169,7 @@ def test_a_differentiable_rollout_explores_the_episode_a_plain_one_does(cell):
     assert traj.aggregates.requires_grad and torch.equal(traj.moves, plain.moves)
     torch.testing.assert_close(traj.aggregates, plain.aggregates, atol=1e-5, rtol=1e-5)
     first = model.actor(plain.aggregates[:, 0], traj.proprio[:, 0], None)
-    torch.testing.assert_close(traj.move_log_probs[:, 0], first.gather(1, traj.moves[:, :1]).squeeze(1))
+    torch.testing.assert_close(traj.move_log_probs[:, 0], first.log_prob(traj.moves[:, 0]))
 
 
 def test_rollout_is_batched_deterministic_and_follows_its_moves():
@@ -222,8 +189,8 @@ def test_rollout_is_batched_deterministic_and_follows_its_moves():
     # greedy moves are the arg-max of the policy at the previous aggregate
     model.eval()
     greedy = model.rollout(env, inst, starts, 2, True, torch.Generator())
-    logp = model.actor(greedy.aggregates[:, 0], greedy.proprio[:, 0], None)
-    assert torch.equal(greedy.moves[:, 0], logp.argmax(dim=1))
+    policy = model.actor(greedy.aggregates[:, 0], greedy.proprio[:, 0], None)
+    assert torch.equal(greedy.moves[:, 0], policy.logits.argmax(dim=1))
 
 
 def test_masked_views_are_never_visited_by_the_learned_policy():
@@ -245,9 +212,9 @@ def test_sensor_merge_is_a_linear_map_of_view_and_motion_together():
     table = sensor.motion_table(moves)
     torch.testing.assert_close(table[0], sensor.motion(torch.zeros(2)))  # row 0: no motion
     view = torch.randn(3, 5)
-    joint = torch.cat([sensor.view.weight, sensor.motion[2].weight.T], dim=0)  # Linear(concat), (in, out)
-    pre = torch.cat([view, sensor.motion[:2](moves.float())], dim=1) @ joint + sensor.view.bias
-    s, _ = sensor.step(view, table[1:], (None, None))
+    joint = torch.cat([sensor.view.weight, sensor.motion[2].weight], dim=1)  # Linear(concat)
+    pre = torch.cat([view, sensor.motion[:2](moves.float())], dim=1) @ joint.T + sensor.view.bias
+    s = sensor(sensor.prepare(view, None), table[1:], None)
     torch.testing.assert_close(s, sensor.norm(sensor.fuse(torch.relu(pre))))
     assert Sensor(5, 8, 0, 0.0, 0.0).motion_table(moves) is None  # the single-view net ignores motion
 
@@ -355,9 +322,10 @@ def test_actor_norm_makes_the_policy_independent_of_the_aggregate_scale():
     actor = Actor(6, 0, 5, "softmax", normalize=True)
     a = torch.relu(torch.randn(4, 6)) + 0.1
     empty = torch.zeros(4, 0)
-    torch.testing.assert_close(actor(a, empty, None), actor(10 * a, empty, None), atol=1e-4, rtol=1e-4)
+    scaled = actor(10 * a, empty, None).logits
+    torch.testing.assert_close(actor(a, empty, None).logits, scaled, atol=1e-4, rtol=1e-4)
     plain = Actor(6, 0, 5, "softmax")
-    assert not torch.allclose(plain(a, empty, None), plain(10 * a, empty, None))
+    assert not torch.allclose(plain(a, empty, None).logits, plain(10 * a, empty, None).logits)
 
 
 def test_gumbel_sampling_follows_the_distribution_and_the_generator():
@@ -375,12 +343,45 @@ def test_gumbel_sampling_follows_the_distribution_and_the_generator():
     assert torch.equal(draws, draw(0)) and not torch.equal(draws, draw(1))
 
 
-@pytest.mark.parametrize("cell,dropout", [("rnn", 0.0), ("lstm", 0.0), ("rnn", 0.4)])
-def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout):
-    """Attaching the explored values is an optimisation: every parameter gets the gradient
-    that differentiating the explored episode step by step gives."""
+def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
+    """The episode that took ``moves``, computed step by step with autograd: the straightforward
+    graph that the batched replay must equal (``dropout``: the episode's masks)."""
+    view_mask, merge_mask = dropout
+    table = model.sensor.motion_table(env.motions)
+    state = model.aggregator.initial(len(inst), env.device)
+    poses, aggregates, log_probs, entropy = [starts], [], [], []
+    proprio = lambda pose: env.proprio(pose)[:, : model.spec.proprio_dim]  # noqa: E731
+    for t in range(moves.shape[1] + 1):
+        rows = table[0].expand(len(inst), -1)
+        if t:
+            if model.actor is not None:
+                policy = model.actor(aggregates[-1], proprio(poses[-1]), None)
+                log_probs.append(policy.log_prob(moves[:, t - 1]))
+                entropy.append(policy.entropy().detach())
+            poses.append(env.move(poses[-1], moves[:, t - 1]))
+            rows = table[moves[:, t - 1] + 1]
+        views = model.sensor.prepare(env.observe(inst, poses[-1]), None if view_mask is None else view_mask[:, t])
+        s = model.sensor(views, rows, None if merge_mask is None else merge_mask[:, t])
+        a, state = model.aggregator(s, state)
+        aggregates.append(a)
+    over_time = lambda steps: torch.stack(steps, dim=1) if steps else None  # noqa: E731
+    motions = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
+    return Trajectory(
+        over_time(aggregates), over_time(poses), moves, motions, over_time([proprio(p) for p in poses]),
+        over_time(log_probs), over_time(entropy),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "cell,dropout,policy",
+    [("rnn", 0.0, "learned"), ("lstm", 0.0, "learned"), ("rnn", 0.4, "learned"), ("lstm", 0.4, "random"),
+     ("rnn", 0.4, "random")],
+)  # fmt: skip
+def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout, policy):
+    """Exploring then replaying is an optimisation: every parameter gets the gradient, and the
+    running statistics the values, that a step-by-step rollout with autograd gives."""
     env = toy_env(n=12)
-    model = toy_model(env, cell=cell, lookahead=True, dropout=dropout, view_dropout=dropout).train()
+    model = toy_model(env, cell=cell, lookahead=True, dropout=dropout, view_dropout=dropout, policy=policy).train()
     inst = torch.arange(12)
     starts = env.random_starts(inst, torch.Generator().manual_seed(1))
 
@@ -389,23 +390,26 @@ def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout)
         hybrid_loss(model, trajectory, env.labels[inst], 0, lam=1.5, baseline="batch").total.backward()
         return {name: p.grad.clone() for name, p in model.named_parameters()}
 
+    before = {k: v.clone() for k, v in model.state_dict().items()}
     torch.manual_seed(7)
-    replayed = gradients(model.rollout(env, inst, starts, 3, True, torch.Generator()))
+    replayed = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(2))
+    replayed_grads, replayed_state = gradients(replayed), {k: v.clone() for k, v in model.state_dict().items()}
+    model.load_state_dict(before)
     torch.manual_seed(7)
-    episode = model._explore(
-        env, inst, starts, 3, True, torch.Generator(), "learned", False, model.sensor.motion_table(env.motions)
-    )  # with autograd
-    reference = episode.trajectory
-    reference.move_log_probs, reference.entropy = model._policy(reference, None)
+    masks = model.sensor.dropout_masks(12, 3, env.device)
+    reference = stepwise_trajectory(model, env, inst, starts, replayed.moves, masks)
+    torch.testing.assert_close(replayed.aggregates, reference.aggregates)
     stepwise = gradients(reference)
-    assert stepwise.keys() == replayed.keys()
+    assert stepwise.keys() == replayed_grads.keys()
     for name, grad in stepwise.items():
         assert grad.abs().sum() > 0, name
-        torch.testing.assert_close(replayed[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+        torch.testing.assert_close(replayed_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(replayed_state[name], value, msg=name)
 
 
 @pytest.mark.parametrize("train", [True, False])
-def test_random_moves_are_seen_all_at_once_as_step_by_step(train):
+def test_random_moves_are_sensed_all_at_once_as_step_by_step(train):
     env = toy_env(n=12)
     model = toy_model(env, policy="random").train(train)
     inst = torch.arange(12)
@@ -414,16 +418,10 @@ def test_random_moves_are_seen_all_at_once_as_step_by_step(train):
     assert traj.aggregates.requires_grad
     with torch.no_grad():
         stepwise = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(4))
+        assert torch.equal(stepwise.moves, traj.moves)
         torch.testing.assert_close(stepwise.aggregates, traj.aggregates, atol=1e-5, rtol=1e-5)
-        table = model.sensor.motion_table(env.motions)
-        state, rows = model.aggregator.initial(12, env.device), table[0].expand(12, -1)
-        for t in range(3):
-            if t:
-                rows = table[traj.moves[:, t - 1] + 1]
-                assert torch.equal(traj.poses[:, t], env.move(traj.poses[:, t - 1], traj.moves[:, t - 1]))
-            s, _ = model.sensor.step(env.observe(inst, traj.poses[:, t]), rows, (None, None))
-            a, state = model.aggregator(s, state)
-            torch.testing.assert_close(traj.aggregates[:, t], a, atol=1e-5, rtol=1e-5)
+        for t in range(2):
+            assert torch.equal(traj.poses[:, t + 1], env.move(traj.poses[:, t], traj.moves[:, t]))
 
 
 def test_a_loaded_sensor_standardises_with_the_loaded_statistics():

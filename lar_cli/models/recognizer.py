@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from lar_cli.env import ViewGridEnv
-from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor, SensorTape
+from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor
 
 POLICIES = ("learned", "random")
 READOUTS = ("step", "average", "first")
@@ -91,12 +91,13 @@ class Trajectory:
 
 @dataclass
 class _Episode:
-    """An explored episode and what making it differentiable needs: the sensor's s_t and tape."""
+    """An explored episode and what replaying it with gradients needs (no tensor here has a graph)."""
 
     trajectory: Trajectory
-    masks: list[torch.Tensor] | None  # (B, M) allowed moves at each choice, where views are masked
-    s: torch.Tensor | None  # (B, T, H): the sensor's output at each step
-    tape: SensorTape | None  # what the sensor's backward pass needs (see parts.SensorTape)
+    cells: torch.Tensor  # (B, T): the grid cell of each view
+    allowed: torch.Tensor | None  # (B, T-1, M): the allowed moves at each choice, where views are masked
+    prepared: torch.Tensor | None  # (B, T, F): the sensor's input at each step, where exploring sensed it
+    dropout: tuple[torch.Tensor | None, torch.Tensor | None]  # the episode's masks (see Sensor.dropout_masks)
 
 
 class ActiveRecognizer(nn.Module):
@@ -128,29 +129,23 @@ class ActiveRecognizer(nn.Module):
         """Run a batch of T-step episodes; moves from the actor (arg-max or sampled) or random.
 
         Moves are never differentiated (REINFORCE treats them as samples), so the episode is
-        explored step by step without recording gradients, keeping what the backward pass
-        needs; when gradients are wanted the explored values are then attached to the
-        weights by a few hand-differentiated autograd nodes (:meth:`_attach`). A training
-        step is bound by the number of small ops: this records a handful of autograd nodes
-        per batch instead of a dozen per step, and never computes the forward pass twice.
-        Random moves do not depend on what was seen, so when training them, exploring walks
-        the grid first and then senses all T views at once. (Evaluation keeps the
-        step-by-step pass: its batches are large, and one pass over all B x T views at once
-        was slower than T passes over cache-sized ones.)
+        explored step by step without autograd (:meth:`_explore`), recording the views seen,
+        the moves and the dropout masks. When gradients are wanted, the explored episode is
+        then replayed with autograd (:meth:`_replay`): the sensor over all B x T views at
+        once, the recurrence over the T steps, the policy over all B x (T-1) choices. A
+        training step is bound by the number of small ops; the replay records a few dozen
+        autograd nodes per batch instead of a few dozen per step. Evaluation only explores.
         """
         policy = policy or self.spec.policy
         if policy == "learned" and self.actor is None:
             raise ValueError("this model has no actor; roll it out with policy='random'")
-        attach = torch.is_grad_enabled()
+        replay = torch.is_grad_enabled()
         table = self.sensor.motion_table(env.motions)  # with gradients where they are wanted
         with torch.no_grad():
-            episode = self._explore(env, instances, starts, T, greedy, generator, policy, attach, table)
-        if attach:
-            episode.trajectory.aggregates = self._attach(table, episode)
-        trajectory = episode.trajectory
-        if attach and policy == "learned" and T > 1:  # only the training losses use them
-            trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.masks)
-        return trajectory
+            episode = self._explore(env, instances, starts, T, greedy, generator, policy, replay, table)
+        if replay:
+            self._replay(env, instances, table, episode, policy)
+        return episode.trajectory
 
     def _explore(
         self,
@@ -161,26 +156,27 @@ class ActiveRecognizer(nn.Module):
         greedy: bool,
         generator: torch.Generator,
         policy: str,
-        keep_tape: bool,
+        replay: bool,
         table: torch.Tensor | None,
     ) -> _Episode:
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
-        ``keep_tape`` keeps the sensor's s_t and tape for :meth:`_attach`. Random moves need
-        no view, so with gradients to come the walk comes first and the views are sensed after.
-        ``table``: the sensor's :meth:`~Sensor.motion_table` for the env's moves.
+        Sensing updates the sensor's running statistics once per step, as a step-by-step
+        rollout does. ``replay``: keep the sensor's input for :meth:`_replay`. Random moves
+        need no view, so with a replay to come they are only walked here, and the replay
+        senses all views. ``table``: the sensor's :meth:`~Sensor.motion_table` for the env's moves.
         """
         batch = len(instances)
+        learned, masked = policy == "learned", env.valid is not None
+        sense = learned or not replay
+        dropout = self.sensor.dropout_masks(batch, T, env.device)
+        noise = gumbel_noise((T - 1, batch, env.n_moves), generator, env.device) if learned and not greedy else None
         state = self.aggregator.initial(batch, env.device)
         a = state[0]
         cells, first_rows = env.cell(starts), env.first_rows(instances)
         motion = None if table is None else table[0].expand(batch, -1)  # row 0: the first view's "no motion"
-        view_masks, merge_masks = self.sensor.dropout_masks(batch, T, env.device)
-        learned, masked = policy == "learned", env.valid is not None
-        blind = keep_tape and not learned
-        noise = gumbel_noise((T - 1, batch, env.n_moves), generator, env.device) if learned and not greedy else None
-        aggregates, path, moves, proprios, masks, sensed, tapes = [], [], [], [], [], [], []
-        prepared = torch.empty((batch, T, env.feature_dim), device=env.device) if keep_tape and not blind else None
+        prepared = torch.empty((batch, T, env.feature_dim), device=env.device) if replay and sense else None
+        aggregates, path, moves, proprios, allowed = [], [], [], [], []
         proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
         for t in range(T):
             if t:
@@ -188,7 +184,7 @@ class ActiveRecognizer(nn.Module):
                     mask = env.move_mask_cells(instances, cells) if masked else None
                     choice = self.actor.unnormalised(a, proprios[-1], mask)
                     move = choice.argmax(dim=1) if greedy else sample(choice, noise[t - 1])
-                    masks.append(mask)
+                    allowed.append(mask)
                 else:
                     move = env.random_moves_cells(instances, cells, generator)
                 cells = env.move_cells(cells, move)
@@ -197,27 +193,13 @@ class ActiveRecognizer(nn.Module):
                 moves.append(move)
             path.append(cells)
             proprios.append(proprio)
-            if blind:
-                continue
-            step_masks = (_at(view_masks, t), _at(merge_masks, t))
-            views = env.stored_views(first_rows + cells)
-            s, tape = self.sensor.step(views, motion, step_masks, _at(prepared, t))
-            a, state = self.aggregator(s, state)
-            aggregates.append(a)
-            if keep_tape:
-                sensed.append(s)
-                tapes.append(tape)
+            if sense:
+                views = self.sensor.prepare(env.stored_views(first_rows + cells), _at(dropout[0], t), _at(prepared, t))
+                a, state = self.aggregator(self.sensor(views, motion, _at(dropout[1], t)), state)
+                aggregates.append(a)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
         cells = _over_time(path)
-        s, tape = None, None
-        if blind:  # every view of the walk at once
-            seen = env.stored_views((first_rows[:, None] + cells).reshape(-1)).view(batch, T, -1)
-            s, tape = self.sensor.forward_views(
-                self.sensor.prepare(seen, view_masks), _motion_rows(table, taken), merge_masks
-            )  # fmt: skip
-        elif keep_tape:
-            s, tape = _over_time(sensed), SensorTape.over_time(prepared, tapes, merge_masks)
         trajectory = Trajectory(
             aggregates=_over_time(aggregates),
             poses=env.pose(cells),
@@ -227,33 +209,36 @@ class ActiveRecognizer(nn.Module):
             move_log_probs=None,
             entropy=None,
         )
-        return _Episode(trajectory, masks if masked and learned else None, s, tape)
+        return _Episode(trajectory, cells, _over_time(allowed) if learned and masked else None, prepared, dropout)
 
-    def _attach(self, table: torch.Tensor | None, episode: _Episode) -> torch.Tensor:
-        """a_1..a_T (B, T, H) of an explored episode, attached to the sensor's and aggregator's weights."""
-        rows = _motion_rows(table, episode.trajectory.moves)
-        s = self.sensor.differentiable(episode.s, rows, episode.tape)
-        return self.aggregator.replay(s, episode.trajectory.aggregates)
+    def _replay(
+        self, env: ViewGridEnv, instances: torch.Tensor, table: torch.Tensor | None, episode: _Episode, policy: str
+    ) -> None:
+        """Recompute the explored episode's a_t (and log pi of its moves) with autograd, in place.
 
-    def _policy(
-        self, trajectory: Trajectory, masks: list[torch.Tensor] | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        The sensor's batch-norm normalises each step with its own batch statistics, so this is
+        the step-by-step graph's forward pass over the same views, moves and dropout masks
+        (tests/test_models.py compares every parameter's gradient with it).
+        """
+        trajectory, (view_mask, merge_mask) = episode.trajectory, episode.dropout
+        prepared, sensed = episode.prepared, episode.prepared is not None
+        if not sensed:  # the random walk: every view at once
+            batch, steps = episode.cells.shape
+            rows = env.first_rows(instances)[:, None] + episode.cells
+            prepared = self.sensor.prepare(env.stored_views(rows.reshape(-1)).view(batch, steps, -1), view_mask)
+        s = self.sensor(prepared, _motion_rows(table, trajectory.moves), merge_mask, update_statistics=not sensed)
+        trajectory.aggregates = self.aggregator.sequence(s)
+        if policy == "learned" and trajectory.moves.shape[1]:  # only the training losses use them
+            trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.allowed)
+
+    def _policy(self, trajectory: Trajectory, allowed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """log pi of the moves taken and the policy's entropy at every choice, (B, T-1) each.
 
-        The rollout chooses each move without recording gradients; the policy is evaluated
-        again here, over all B x (T-1) choices in one batch, to differentiate it. The actor
-        treats rows independently (LayerNorm, Linear), so this is the very distribution the
-        moves were sampled from, at a fraction of the per-step autograd overhead.
+        The actor treats every choice independently (LayerNorm, Linear), so it is evaluated
+        once over all B x (T-1) choices: the very distributions the moves were drawn from.
         """
-        a = trajectory.aggregates[:, :-1]
-        batch, choices, hidden = a.shape
-        mask = None if masks is None else torch.stack(masks, dim=1).reshape(batch * choices, -1)
-        log_probs = self.actor(
-            a.reshape(batch * choices, hidden), trajectory.proprio[:, :-1].reshape(batch * choices, -1), mask
-        )
-        taken = log_probs.gather(1, trajectory.moves.reshape(-1, 1)).reshape(batch, choices)
-        entropy = torch.special.entr(log_probs.detach().exp()).sum(dim=1).reshape(batch, choices)
-        return taken, entropy
+        policy = self.actor(trajectory.aggregates[:, :-1], trajectory.proprio[:, :-1], allowed)
+        return policy.log_prob(trajectory.moves), policy.entropy().detach()
 
     def classify(self, trajectory: Trajectory) -> torch.Tensor:
         """Class scores after every step, (B, T, C), each from its own classifier."""

@@ -115,8 +115,8 @@ def test_step_batch_norm_of_an_episode_is_batchnorm1d_at_every_step(update):
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w)
     if update:  # the running statistics end where three BatchNorm1d calls leave them
-        for name, buffer in reference.named_buffers():
-            torch.testing.assert_close(getattr(norm, name), buffer)
+        torch.testing.assert_close(norm.running_mean, reference.running_mean)
+        torch.testing.assert_close(norm.running_var, reference.running_var)
     else:
         assert (norm.running_mean == 0).all() and (norm.running_var == 1).all()
     reference.load_state_dict(norm.state_dict())
@@ -405,7 +405,8 @@ def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout,
         assert grad.abs().sum() > 0, name
         torch.testing.assert_close(replayed_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
     for name, value in model.state_dict().items():
-        torch.testing.assert_close(replayed_state[name], value, msg=name)
+        if not name.endswith("num_batches_tracked"):  # (not counted, see StepBatchNorm)
+            torch.testing.assert_close(replayed_state[name], value, msg=name)
 
 
 @pytest.mark.parametrize("train", [True, False])

@@ -25,14 +25,14 @@ class StepBatchNorm(nn.BatchNorm1d):
     steps (one autograd node instead of T). ``update_statistics``: the running statistics end
     where T successive BatchNorm1d calls on steps 1..T leave them; off where the explore pass
     has already made those calls. Eval mode uses the running statistics for every step.
+    ``num_batches_tracked`` is not counted: with a fixed momentum BatchNorm1d never reads it,
+    and a step of the rollout is bound by its number of small ops.
     """
 
     def forward(self, x: torch.Tensor, update_statistics: bool = True) -> torch.Tensor:
-        if x.dim() == 2:  # one step: exactly BatchNorm1d
+        if x.dim() == 2:  # one step: BatchNorm1d
             track = update_statistics or not self.training
             running = (self.running_mean, self.running_var) if track else (None, None)
-            if track and self.training:
-                self.num_batches_tracked.add_(1)
             return F.batch_norm(x, *running, self.weight, self.bias, self.training, self.momentum, self.eps)
         batch, steps, hidden = x.shape
         if not self.training:
@@ -52,7 +52,6 @@ class StepBatchNorm(nn.BatchNorm1d):
         """What BatchNorm1d does to its running statistics on x[:, 1], ..., x[:, T], in that order."""
         for t in range(steps.shape[1]):
             F.batch_norm(steps[:, t], self.running_mean, self.running_var, None, None, True, self.momentum, self.eps)
-        self.num_batches_tracked.add_(steps.shape[1])
 
 
 def dropout_mask(shape: tuple[int, ...], p: float, device: torch.device) -> torch.Tensor | None:
@@ -119,6 +118,7 @@ class Sensor(nn.Module):
     def prepare(self, views: torch.Tensor, mask: torch.Tensor | None, out: torch.Tensor | None = None) -> torch.Tensor:
         """Standardised (and dropped-out) float32 views of any float dtype: the view projection's input.
 
+
         ``out``: where to write them (exploring writes each step's into one (B, T, F) tensor,
         which the replay then reads).
         """
@@ -174,12 +174,24 @@ class Aggregator(nn.Module):
         return s, state
 
     def sequence(self, s: torch.Tensor) -> torch.Tensor:
-        """a_1..a_T (B, T, H) from s_1..s_T (B, T, H), one step after the other from a_0 = 0."""
+        """a_1..a_T (B, T, H) from s_1..s_T (B, T, H), one step after the other from a_0 = 0.
+
+        The ReLU cell is :meth:`forward`'s a_t = ReLU(s_t + W a_{t-1} + b) in fewer autograd
+        nodes: the bias is added to every step at once, a_1 = ReLU(s_1 + b) skips the product
+        with a_0 = 0, and ``unbind`` splits the steps in one node (indexing s[:, t] would be T,
+        each with a (B, T, H) gradient of its own).
+        """
         if self.cell == "none":
             return s
+        if self.cell == "rnn":
+            steps = (s + self.recur.bias).unbind(dim=1)
+            out = [torch.relu(steps[0])]
+            for shifted in steps[1:]:
+                out.append(torch.relu(torch.addmm(shifted, out[-1], self.recur.weight.t())))
+            return torch.stack(out, dim=1)
         state, out = self.initial(s.shape[0], s.device), []
-        for t in range(s.shape[1]):
-            a, state = self(s[:, t], state)
+        for step in s.unbind(dim=1):
+            a, state = self(step, state)
             out.append(a)
         return torch.stack(out, dim=1)
 
@@ -210,7 +222,7 @@ class Actor(nn.Module):
         self.linear = nn.Linear(hidden + proprio_dim, n_moves)
 
     def forward(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> Categorical:
-        return Categorical(logits=self.unnormalised(a, proprio, mask))
+        return Categorical(logits=self.unnormalised(a, proprio, mask), validate_args=False)
 
     def unnormalised(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """The log-probabilities up to a constant per row: all that sampling or an arg-max needs."""

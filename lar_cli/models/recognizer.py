@@ -238,7 +238,9 @@ class ActiveRecognizer(nn.Module):
         once over all B x (T-1) choices: the very distributions the moves were drawn from.
         """
         policy = self.actor(trajectory.aggregates[:, :-1], trajectory.proprio[:, :-1], allowed)
-        return policy.log_prob(trajectory.moves), policy.entropy().detach()
+        with torch.no_grad():  # for monitoring only
+            entropy = policy.entropy()
+        return policy.log_prob(trajectory.moves), entropy
 
     def classify(self, trajectory: Trajectory) -> torch.Tensor:
         """Class scores after every step, (B, T, C), each from its own classifier."""

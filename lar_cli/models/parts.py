@@ -222,6 +222,8 @@ class Actor(nn.Module):
         self.linear = nn.Linear(hidden + proprio_dim, n_moves)
 
     def forward(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> Categorical:
+        # No argument validation: the logits are this layer's output, the moves were drawn from
+        # them, and checking both took a third of the policy's share of a step (README_train.md).
         return Categorical(logits=self.unnormalised(a, proprio, mask), validate_args=False)
 
     def unnormalised(self, a: torch.Tensor, proprio: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:

@@ -23,8 +23,11 @@ READOUTS = ("step", "average", "first")
 def gumbel_noise(shape: tuple[int, ...], generator: torch.Generator, device: torch.device) -> torch.Tensor:
     """Standard Gumbel noise: arg-max(log p + noise) is an exact draw from p (the Gumbel-max trick).
 
-    Drawn for a whole episode at once, it makes each step's sampling a single add and arg-max:
-    several times cheaper than ``torch.multinomial`` for small (batch x moves) matrices.
+    Drawn for a whole episode at once, it makes each step's sampling a single add and arg-max.
+    Exploring samples this way rather than with ``Categorical.sample``, which draws from torch's
+    global generator only (a rollout's moves follow its ``generator``) and took 473 against
+    23 us a step at batch 32 (benchmarks/README_train.md); the log-probabilities and the
+    entropy that training differentiates come from ``Categorical`` (:meth:`ActiveRecognizer._policy`).
     """
     uniform = torch.rand(shape, generator=generator, device=device)
     return -torch.log(-torch.log(uniform.clamp_min(1e-20)))
@@ -94,6 +97,7 @@ class _Episode:
     """An explored episode and what replaying it with gradients needs (no tensor here has a graph)."""
 
     trajectory: Trajectory
+    policy: str  # "learned" or "random"
     cells: torch.Tensor  # (B, T): the grid cell of each view
     allowed: torch.Tensor | None  # (B, T-1, M): the allowed moves at each choice, where views are masked
     prepared: torch.Tensor | None  # (B, T, F): the sensor's input at each step, where exploring sensed it
@@ -140,11 +144,10 @@ class ActiveRecognizer(nn.Module):
         if policy == "learned" and self.actor is None:
             raise ValueError("this model has no actor; roll it out with policy='random'")
         replay = torch.is_grad_enabled()
-        table = self.sensor.motion_table(env.motions)  # with gradients where they are wanted
         with torch.no_grad():
-            episode = self._explore(env, instances, starts, T, greedy, generator, policy, replay, table)
+            episode = self._explore(env, instances, starts, T, greedy, generator, policy, replay)
         if replay:
-            self._replay(env, instances, table, episode, policy)
+            self._replay(env, instances, episode)
         return episode.trajectory
 
     def _explore(
@@ -157,20 +160,20 @@ class ActiveRecognizer(nn.Module):
         generator: torch.Generator,
         policy: str,
         replay: bool,
-        table: torch.Tensor | None,
     ) -> _Episode:
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
         Sensing updates the sensor's running statistics once per step, as a step-by-step
         rollout does. ``replay``: keep the sensor's input for :meth:`_replay`. Random moves
         need no view, so with a replay to come they are only walked here, and the replay
-        senses all views. ``table``: the sensor's :meth:`~Sensor.motion_table` for the env's moves.
+        senses all views.
         """
         batch = len(instances)
         learned, masked = policy == "learned", env.valid is not None
         sense = learned or not replay
         dropout = self.sensor.dropout_masks(batch, T, env.device)
         noise = gumbel_noise((T - 1, batch, env.n_moves), generator, env.device) if learned and not greedy else None
+        table = self.sensor.motion_table(env.motions)
         state = self.aggregator.initial(batch, env.device)
         a = state[0]
         cells, first_rows = env.cell(starts), env.first_rows(instances)
@@ -209,11 +212,9 @@ class ActiveRecognizer(nn.Module):
             move_log_probs=None,
             entropy=None,
         )
-        return _Episode(trajectory, cells, _over_time(allowed) if learned and masked else None, prepared, dropout)
+        return _Episode(trajectory, policy, cells, _over_time(allowed) if learned and masked else None, prepared, dropout)
 
-    def _replay(
-        self, env: ViewGridEnv, instances: torch.Tensor, table: torch.Tensor | None, episode: _Episode, policy: str
-    ) -> None:
+    def _replay(self, env: ViewGridEnv, instances: torch.Tensor, episode: _Episode) -> None:
         """Recompute the explored episode's a_t (and log pi of its moves) with autograd, in place.
 
         The sensor's batch-norm normalises each step with its own batch statistics, so this is
@@ -221,6 +222,7 @@ class ActiveRecognizer(nn.Module):
         (tests/test_models.py compares every parameter's gradient with it).
         """
         trajectory, (view_mask, merge_mask) = episode.trajectory, episode.dropout
+        table = self.sensor.motion_table(env.motions)
         prepared, sensed = episode.prepared, episode.prepared is not None
         if not sensed:  # the random walk: every view at once
             batch, steps = episode.cells.shape
@@ -228,7 +230,7 @@ class ActiveRecognizer(nn.Module):
             prepared = self.sensor.prepare(env.stored_views(rows.reshape(-1)).view(batch, steps, -1), view_mask)
         s = self.sensor(prepared, _motion_rows(table, trajectory.moves), merge_mask, update_statistics=not sensed)
         trajectory.aggregates = self.aggregator.sequence(s)
-        if policy == "learned" and trajectory.moves.shape[1]:  # only the training losses use them
+        if episode.policy == "learned" and trajectory.moves.shape[1]:  # only the training losses use them
             trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.allowed)
 
     def _policy(self, trajectory: Trajectory, allowed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:

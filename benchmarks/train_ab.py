@@ -36,8 +36,10 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.training import loop
 from lar_cli.training.defaults import neural_defaults
 
-RECIPES = {"lookahead": dict(policy="learned", memory=True, lookahead=True), "random-recurrent":
-           dict(policy="random", memory=True, lookahead=False)}  # fmt: skip
+RECIPES = {
+    "lookahead": {"policy": "learned", "memory": True, "lookahead": True},
+    "random-recurrent": {"policy": "random", "memory": True, "lookahead": False},
+}
 
 
 def import_other(root: Path) -> ModuleType:
@@ -147,7 +149,8 @@ def main() -> None:
     view_statistics = loop.feature_statistics(env)
     majority = int(torch.bincount(env.labels).argmax())
     print(f"this: {loop.__file__}\nother: {other_code.__file__}")
-    print("| threads | batch | recipe | other, s per 7200 episodes (median) | this | ratio this/other (median, quartiles) |")
+    print("| threads | batch | recipe | other, s per 7200 episodes (median) | this |"
+          " ratio this/other (median, quartiles) |")  # fmt: skip
     print("|---|---|---|---|---|---|")
     evaluated = None  # the first look-ahead pair, trained a little, for --eval
     for config in args.configs.split(","):

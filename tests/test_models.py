@@ -95,8 +95,8 @@ def test_a_single_classifier_trains_on_every_step_as_one_batch():
         ClassifierBank(4, 3, 2)(torch.randn(6, 3, 4))  # 2 heads cannot be trained on 3 steps
 
 
-@pytest.mark.parametrize("update", [True, False])
-def test_step_batch_norm_of_an_episode_is_batchnorm1d_at_every_step(update):
+@pytest.mark.parametrize("counted", [0, 2, 3])
+def test_step_batch_norm_of_an_episode_is_batchnorm1d_at_every_step(counted):
     from lar_cli.models.parts import StepBatchNorm
 
     torch.manual_seed(0)
@@ -106,7 +106,7 @@ def test_step_batch_norm_of_an_episode_is_batchnorm1d_at_every_step(update):
         norm.weight.uniform_(0.5, 1.5), norm.bias.normal_()
     reference.load_state_dict(norm.state_dict())
     upstream = torch.randn(8, 3, 4)
-    out = norm(x, update_statistics=update)
+    out = norm(x, counted)
     expected = torch.stack([reference(x[:, t]) for t in range(3)], dim=1)
     torch.testing.assert_close(out, expected)
     params = (x, norm.weight, norm.bias)
@@ -114,11 +114,12 @@ def test_step_batch_norm_of_an_episode_is_batchnorm1d_at_every_step(update):
     want = torch.autograd.grad((expected * upstream).sum(), (x, reference.weight, reference.bias))
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w)
-    if update:  # the running statistics end where three BatchNorm1d calls leave them
-        torch.testing.assert_close(norm.running_mean, reference.running_mean)
-        torch.testing.assert_close(norm.running_var, reference.running_var)
-    else:
-        assert (norm.running_mean == 0).all() and (norm.running_var == 1).all()
+    # the running statistics end where BatchNorm1d calls on the steps not yet counted leave them
+    uncounted = torch.nn.BatchNorm1d(4)
+    for t in range(counted, 3):
+        uncounted(x[:, t])
+    torch.testing.assert_close(norm.running_mean, uncounted.running_mean)
+    torch.testing.assert_close(norm.running_var, uncounted.running_var)
     reference.load_state_dict(norm.state_dict())
     norm.eval(), reference.eval()  # every step with the running statistics
     torch.testing.assert_close(norm(x), torch.stack([reference(x[:, t]) for t in range(3)], dim=1))
@@ -350,12 +351,11 @@ def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
     table = model.sensor.motion_table(env.motions)
     state = model.aggregator.initial(len(inst), env.device)
     poses, aggregates, log_probs, entropy = [starts], [], [], []
-    proprio = lambda pose: env.proprio(pose)[:, : model.spec.proprio_dim]  # noqa: E731
     for t in range(moves.shape[1] + 1):
         rows = table[0].expand(len(inst), -1)
         if t:
             if model.actor is not None:
-                policy = model.actor(aggregates[-1], proprio(poses[-1]), None)
+                policy = model.actor(aggregates[-1], env.proprio(poses[-1])[:, : model.spec.proprio_dim], None)
                 log_probs.append(policy.log_prob(moves[:, t - 1]))
                 entropy.append(policy.entropy().detach())
             poses.append(env.move(poses[-1], moves[:, t - 1]))
@@ -364,11 +364,11 @@ def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
         s = model.sensor(views, rows, None if merge_mask is None else merge_mask[:, t])
         a, state = model.aggregator(s, state)
         aggregates.append(a)
-    over_time = lambda steps: torch.stack(steps, dim=1) if steps else None  # noqa: E731
     motions = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
+    proprio = [env.proprio(pose)[:, : model.spec.proprio_dim] for pose in poses]
     return Trajectory(
-        over_time(aggregates), over_time(poses), moves, motions, over_time([proprio(p) for p in poses]),
-        over_time(log_probs), over_time(entropy),
+        torch.stack(aggregates, dim=1), torch.stack(poses, dim=1), moves, motions, torch.stack(proprio, dim=1),
+        torch.stack(log_probs, dim=1) if log_probs else None, torch.stack(entropy, dim=1) if entropy else None,
     )  # fmt: skip
 
 

@@ -22,16 +22,16 @@ class StepBatchNorm(nn.BatchNorm1d):
     explored episode is replayed with gradients; both must compute what a BatchNorm1d called
     at every step computes. In training mode each step t is normalised with the statistics of
     x[:, t] over the batch: seen as B rows of T*H channels, one ``F.batch_norm`` does all T
-    steps (one autograd node instead of T). ``update_statistics``: the running statistics end
-    where T successive BatchNorm1d calls on steps 1..T leave them; off where the explore pass
-    has already made those calls. Eval mode uses the running statistics for every step.
+    steps (one autograd node instead of T). The running statistics end where successive
+    BatchNorm1d calls on the steps leave them; ``counted``: how many leading steps the explore
+    pass already counted that way. Eval mode uses the running statistics for every step.
     ``num_batches_tracked`` is not counted: with a fixed momentum BatchNorm1d never reads it,
     and a step of the rollout is bound by its number of small ops.
     """
 
-    def forward(self, x: torch.Tensor, update_statistics: bool = True) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, counted: int = 0) -> torch.Tensor:
         if x.dim() == 2:  # one step: BatchNorm1d
-            track = update_statistics or not self.training
+            track = counted == 0 or not self.training
             running = (self.running_mean, self.running_var) if track else (None, None)
             return F.batch_norm(x, *running, self.weight, self.bias, self.training, self.momentum, self.eps)
         batch, steps, hidden = x.shape
@@ -39,8 +39,7 @@ class StepBatchNorm(nn.BatchNorm1d):
             flat = x.reshape(batch * steps, hidden)
             out = F.batch_norm(flat, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
             return out.view_as(x)
-        if update_statistics:
-            self._update_running_statistics(x.detach())
+        self._update_running_statistics(x.detach()[:, counted:])
         out = F.batch_norm(
             x.reshape(batch, steps * hidden), None, None, self.weight.repeat(steps), self.bias.repeat(steps),
             True, 0.0, self.eps,
@@ -130,13 +129,16 @@ class Sensor(nn.Module):
         prepared: torch.Tensor,
         motion_rows: torch.Tensor | None,
         merge_mask: torch.Tensor | None,
-        update_statistics: bool = True,
+        counted: int = 0,
     ) -> torch.Tensor:
-        """s for prepared views (see :meth:`prepare`), one step's (B, F) or every step's (B, T, F)."""
+        """s for prepared views (see :meth:`prepare`), one step's (B, F) or every step's (B, T, F).
+
+        ``counted``: see :class:`StepBatchNorm`.
+        """
         merged = self.view(prepared)
         if motion_rows is not None:
             merged = merged + motion_rows
-        s = self.norm(self.fuse(torch.relu(merged)), update_statistics)
+        s = self.norm(self.fuse(torch.relu(merged)), counted)
         return s if merge_mask is None else s * merge_mask
 
 

@@ -164,9 +164,9 @@ class ActiveRecognizer(nn.Module):
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
         Sensing updates the sensor's running statistics once per step, as a step-by-step
-        rollout does. ``replay``: keep the sensor's input for :meth:`_replay`. Random moves
-        need no view, so with a replay to come they are only walked here, and the replay
-        senses all views.
+        rollout does. ``replay``: keep the sensor's input for :meth:`_replay`, which then also
+        senses the last view (a_T chooses no move). Random moves need no view, so with a
+        replay to come they are only walked here, and the replay senses all views.
         """
         batch = len(instances)
         learned, masked = policy == "learned", env.valid is not None
@@ -198,8 +198,9 @@ class ActiveRecognizer(nn.Module):
             proprios.append(proprio)
             if sense:
                 views = self.sensor.prepare(env.stored_views(first_rows + cells), _at(dropout[0], t), _at(prepared, t))
-                a, state = self.aggregator(self.sensor(views, motion, _at(dropout[1], t)), state)
-                aggregates.append(a)
+                if not replay or t < T - 1:  # a_T chooses no move: a replay computes it anyway
+                    a, state = self.aggregator(self.sensor(views, motion, _at(dropout[1], t)), state)
+                    aggregates.append(a)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
         cells = _over_time(path)
@@ -212,7 +213,8 @@ class ActiveRecognizer(nn.Module):
             move_log_probs=None,
             entropy=None,
         )
-        return _Episode(trajectory, policy, cells, _over_time(allowed) if learned and masked else None, prepared, dropout)
+        allowed = _over_time(allowed) if learned and masked else None
+        return _Episode(trajectory, policy, cells, allowed, prepared, dropout)
 
     def _replay(self, env: ViewGridEnv, instances: torch.Tensor, episode: _Episode) -> None:
         """Recompute the explored episode's a_t (and log pi of its moves) with autograd, in place.
@@ -223,12 +225,13 @@ class ActiveRecognizer(nn.Module):
         """
         trajectory, (view_mask, merge_mask) = episode.trajectory, episode.dropout
         table = self.sensor.motion_table(env.motions)
-        prepared, sensed = episode.prepared, episode.prepared is not None
-        if not sensed:  # the random walk: every view at once
-            batch, steps = episode.cells.shape
+        prepared, batch, steps = episode.prepared, *episode.cells.shape
+        counted = steps - 1  # the steps whose views exploring sensed (see _explore)
+        if prepared is None:  # the random walk: every view at once
             rows = env.first_rows(instances)[:, None] + episode.cells
-            prepared = self.sensor.prepare(env.stored_views(rows.reshape(-1)).view(batch, steps, -1), view_mask)
-        s = self.sensor(prepared, _motion_rows(table, trajectory.moves), merge_mask, update_statistics=not sensed)
+            seen = env.stored_views(rows.reshape(-1)).view(batch, steps, -1)
+            prepared, counted = self.sensor.prepare(seen, view_mask), 0
+        s = self.sensor(prepared, _motion_rows(table, trajectory.moves), merge_mask, counted)
         trajectory.aggregates = self.aggregator.sequence(s)
         if episode.policy == "learned" and trajectory.moves.shape[1]:  # only the training losses use them
             trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.allowed)

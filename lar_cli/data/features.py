@@ -269,7 +269,9 @@ def check_torchvision_hash(path: Path, sha256: str) -> None:
 
 
 def resolve_precision(precision: str, device: str) -> str:
-    """``auto`` means bf16 where the hardware runs it fast (AMX/AVX512-BF16 CPUs, bf16 GPUs)."""
+    """``auto`` means bf16 where the hardware runs it fast: bf16 GPUs, and CPUs on which torch
+    dispatches AVX-512 kernels or better (the rule by which oneDNN offers bf16 on a CPU; AMX and
+    AVX512-BF16 units run it natively)."""
     import torch
 
     if precision not in PRECISIONS:
@@ -278,7 +280,7 @@ def resolve_precision(precision: str, device: str) -> str:
         return precision
     if device.startswith("cuda"):
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+    return "bf16" if torch.backends.cpu.get_cpu_capability() == "AVX512" else "fp32"
 
 
 def _replace_classifier(model: Any) -> int:

@@ -17,22 +17,12 @@ import torch.nn.functional as F
 from lar_cli.models import ActiveRecognizer, Trajectory
 
 
-class _ScaleGrad(torch.autograd.Function):
-    """Identity forward; multiplies the gradient by ``scale`` on the way back."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, scale: float) -> torch.Tensor:  # noqa: D102
-        ctx.scale = scale
-        return x.view_as(x)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):  # noqa: D102
-        return grad * ctx.scale, None
-
-
 def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
-    """Let ``x`` pass unchanged but scale the gradient that flows back through it."""
-    return _ScaleGrad.apply(x, scale)
+    """Let ``x`` pass unchanged but scale the gradient that flows back through it by ``scale``.
+
+    ``x - x.detach()`` is exactly zero but carries the gradient, so the value is exactly ``x``.
+    """
+    return x.detach() + scale * (x - x.detach())
 
 
 BASELINES = ("majority", "batch")

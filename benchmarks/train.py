@@ -27,13 +27,14 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from lar_cli.data.statistics import view_statistics
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.configs import LookaheadConfig
 from lar_cli.training.loop import (
-    Recipe, build_spec, episode_accuracy, feature_statistics, fixed_episodes, loss_options, make_optimizer,
+    Recipe, build_spec, episode_accuracy, fixed_episodes, loss_options, make_optimizer,
     train_epoch,
 )  # fmt: skip
 
@@ -94,7 +95,7 @@ def main() -> None:
     file_bytes = 2 * math.prod(grid.meta.grid.shape) * grid.meta.feature_dim * sum(grid.sizes.values())  # float16
     env, val_env = ViewGridEnv(train, grid.meta), ViewGridEnv(val, grid.meta)
     majority = int(torch.bincount(env.labels).argmax())
-    view_statistics = feature_statistics(env)  # as a run does first, so the peak below is a run's
+    statistics_of_views = view_statistics(train)  # as a run does first, so the peak below is a run's
     val_instances, val_starts = fixed_episodes(val_env, 16, 0, "cpu")
     print(f"data: {args.data} train {len(train)} val {len(val)}; T=5; features held {feature_bytes / 2**30:.2f} GiB")
     print("| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes (median, fastest) | episodes/s |"
@@ -106,7 +107,7 @@ def main() -> None:
             torch.manual_seed(0)
             hp = LookaheadConfig.for_kind("sun360").with_values({"batch_size": batch}, "--batches")
             model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
-            model.sensor.set_standardisation(*view_statistics)
+            model.sensor.set_standardisation(*statistics_of_views)
             opt = make_optimizer(model, hp)
             flops = step_flops(model, env, hp, batch, majority)
             rate, (add_us, addmm_us) = matmul_rate(), small_op_latency()

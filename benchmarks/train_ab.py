@@ -30,6 +30,7 @@ from types import ModuleType
 
 import torch
 
+from lar_cli.data.statistics import view_statistics
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import SplitData, open_viewgrid
 from lar_cli.env import ViewGridEnv
@@ -146,7 +147,7 @@ def main() -> None:
     grid = open_viewgrid(args.data)
     train = grid.load_split("train")
     env = ViewGridEnv(train, grid.meta)
-    view_statistics = loop.feature_statistics(env)
+    statistics_of_views = view_statistics(train)
     majority = int(torch.bincount(env.labels).argmax())
     print(f"this: {loop.__file__}\nother: {other_code.__file__}")
     print("| threads | batch | recipe | other, s per 7200 episodes (median) | this |"
@@ -158,7 +159,7 @@ def main() -> None:
         torch.set_num_threads(int(threads))
         hp = dict(neural_defaults("sun360", True, recipe == "lookahead", recipe == "lookahead"))
         hp.update(batch_size=int(batch), min_epoch_episodes=args.episodes)
-        contenders = [Contender(code, RECIPES[recipe], hp, env, view_statistics) for code in (loop, other_code)]
+        contenders = [Contender(code, RECIPES[recipe], hp, env, statistics_of_views) for code in (loop, other_code)]
         if recipe == "lookahead" and evaluated is None:
             evaluated = contenders
         ratios = []

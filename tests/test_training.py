@@ -135,22 +135,21 @@ def test_a_small_dataset_gets_several_shuffled_passes_per_epoch():
 
 
 def test_views_are_standardised_with_the_training_statistics_of_existing_views():
-    from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-    from lar_cli.env import ViewGridEnv, block_motions
-    from lar_cli.training.loop import feature_statistics
+    from lar_cli.data.statistics import view_statistics
+    from lar_cli.data.viewgrid import SplitData
 
     rng = np.random.default_rng(0)
     feats = (rng.normal(3.0, 0.5, size=(20, 2, 3, 4))).astype(np.float16)
     valid = np.ones((20, 2, 3), dtype=bool)
     valid[:, 0, 0] = False
     feats[:, 0, 0] = 1000.0  # a missing view's placeholder must not count
-    meta = ViewGridMeta("toy", GridSpec((0.0, 30.0), (0.0, 120.0, 240.0), False, True), ["a", "b"], 4,
-                        block_motions(1, 1), 2)  # fmt: skip
-    env = ViewGridEnv(SplitData(feats, np.zeros(20, dtype=np.int64), [""] * 20, valid=valid), meta)
-    mean, std = feature_statistics(env)
+    split = SplitData(feats, np.zeros(20, dtype=np.int64), [""] * 20, valid=valid)
+    mean, std = view_statistics(split)
     kept = feats.astype(np.float64)[valid]
     np.testing.assert_allclose(mean.numpy(), kept.mean(0), rtol=1e-5)
     np.testing.assert_allclose(std.numpy(), kept.std(0), rtol=1e-4)
+    for rows in (1, 7):  # the blocks bound memory and do not change the answer
+        torch.testing.assert_close(view_statistics(split, rows=rows), (mean, std))
 
 
 def test_training_does_not_depend_on_the_scale_of_the_features(data, tmp_path):

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from lar_cli.data.statistics import view_statistics
 from lar_cli.data.viewgrid import SplitData
 from lar_cli.progress import progress
 from lar_cli.runs import RunDir
@@ -44,28 +45,6 @@ def _views(split: SplitData, rows: np.ndarray, device: torch.device) -> torch.Te
     """The float32 features of some instances at every pose, (B, P, F)."""
     chunk = split.feats[rows]
     return torch.from_numpy(chunk.reshape(len(rows), -1, chunk.shape[-1])).to(device).float()
-
-
-def feature_stats(split: SplitData, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std of every feature dimension over the existing training views.
-
-    Standardising once makes one learning rate and one L2 strength fit every feature scale
-    (CNN activations are non-negative and heavy-tailed). Accumulated in float64 over chunks so a
-    SUN360-scale split is never converted to float32 as a whole.
-    """
-    valid = _valid_views(split)
-    total = np.zeros(split.feats.shape[-1])
-    total_sq = np.zeros_like(total)
-    count = 0
-    for lo in range(0, len(split), chunk):
-        views = split.feats[lo : lo + chunk].reshape(-1, split.feats.shape[-1])
-        views = views[valid[lo : lo + chunk].reshape(-1)].astype(np.float64)
-        total += views.sum(0)
-        total_sq += (views**2).sum(0)
-        count += len(views)
-    mean = total / max(count, 1)
-    std = np.sqrt(np.maximum(total_sq / max(count, 1) - mean**2, 0.0))
-    return mean.astype(np.float32), np.maximum(std, 1e-6).astype(np.float32)
 
 
 @dataclass
@@ -175,15 +154,15 @@ def train_bank(
         state = run.load_checkpoint("last", device=device)
         run.truncate_metrics(int(state["epoch"]))
     else:
-        mean, std = feature_stats(train)
+        mean, std = view_statistics(train)  # standardised, one learning rate fits every feature scale
         n_poses, feat_dim = train_valid.shape[1], train.feats.shape[-1]
         state = {
             "epoch": 0,
             "stale": 0,
             "weight": torch.zeros((n_poses, feat_dim, n_classes)),
             "bias": _class_log_prior(train.labs, train_valid, n_classes),
-            "mean": torch.from_numpy(mean),
-            "std": torch.from_numpy(std),
+            "mean": mean,
+            "std": std.clamp_min(1e-6),
             "best_nll": torch.full((n_poses,), math.inf),
             "optimizer": None,
         }

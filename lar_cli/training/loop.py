@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import torch
 
+from lar_cli.data.statistics import view_statistics
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.progress import progress
@@ -83,11 +84,6 @@ def fixed_episodes(
     return instances, env.random_starts(instances, generator)
 
 
-def move_histogram(moves: torch.Tensor, n_moves: int) -> list[int]:
-    """How often each move was taken (a collapsed policy shows as one dominant bin)."""
-    return torch.bincount(moves.reshape(-1), minlength=n_moves).tolist()
-
-
 def episode_accuracy(
     model: ActiveRecognizer,
     env: ViewGridEnv,
@@ -107,30 +103,6 @@ def episode_accuracy(
         correct += (log_probs.argmax(dim=2) == env.labels[idx][:, None]).float().sum(dim=0)
         hist += torch.bincount(moves.reshape(-1).cpu(), minlength=env.n_moves)
     return (correct / max(len(instances), 1)).tolist(), hist.tolist()
-
-
-def feature_statistics(env: ViewGridEnv, rows: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-dimension mean and standard deviation over every existing training view.
-
-    Accumulated in float64 over blocks of ``rows`` views, so the transient copies stay a few
-    tens of MB (a block of 256 instances of a 12 x 12 x 1024 grid in float64 is 0.3 GB).
-    """
-    views = env.feats.reshape(-1, env.feature_dim)
-    valid = None if env.valid is None else env.valid.reshape(-1)
-    total = torch.zeros(env.feature_dim, dtype=torch.float64, device=env.device)
-    squares = torch.zeros_like(total)
-    count = 0
-    for lo in range(0, len(views), rows):
-        block = views[lo : lo + rows]
-        if valid is not None:
-            block = block[valid[lo : lo + rows]]
-        block = block.double()
-        total += block.sum(dim=0)
-        squares += (block * block).sum(dim=0)
-        count += len(block)
-    mean = total / max(count, 1)
-    std = (squares / max(count, 1) - mean * mean).clamp_min(0).sqrt()
-    return mean.float(), std.float()
 
 
 def epoch_order(n_instances: int, min_episodes: int, generator: torch.Generator, device: str) -> torch.Tensor:
@@ -259,7 +231,7 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
     model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
     optimizer = make_optimizer(model, hp)
     if hp.standardise and not run.has_checkpoint("last"):  # a resumed run restores them
-        model.sensor.set_standardisation(*feature_statistics(env))
+        model.sensor.set_standardisation(*view_statistics(context.train))
     state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())

@@ -210,8 +210,8 @@ def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRe
 def make_optimizer(model: ActiveRecognizer, hp: NeuralConfig) -> torch.optim.SGD:
     """SGD with momentum and weight decay, created once per run (its momentum is checkpointed).
 
-    ``fused``: one kernel over all parameters, about 2.5x faster than ``foreach`` on CPU,
-    where the latter falls back to one op per parameter tensor.
+    ``fused``: one kernel over all parameters, where ``foreach`` falls back to one op per
+    parameter tensor on CPU (the timings: benchmarks/README_train.md).
     """
     return torch.optim.SGD(
         model.parameters(), lr=hp.lr, momentum=hp.momentum, weight_decay=hp.weight_decay, fused=True,

@@ -27,14 +27,14 @@ class RandomWalkLinear:
         self.weights = weights
 
     def rollout(self, env, instances, starts, T, greedy=True, generator=None) -> Rollout:
-        pose, scores, log_probs, poses = starts, 0.0, [], []
+        cell, scores, log_probs, cells = env.cell(starts), 0.0, [], []
         for t in range(T):
             if t:
-                pose = env.move(pose, env.random_moves(instances, pose, generator))
-            scores = scores + env.observe(instances, pose) @ self.weights
+                cell = env.move_cells(cell, env.random_moves_cells(instances, cell, generator))
+            scores = scores + env.observe_cells(instances, cell) @ self.weights
             log_probs.append(torch.log_softmax(scores, dim=1))
-            poses.append(pose)
-        return Rollout(torch.stack(log_probs, 1), torch.stack(poses, 1))
+            cells.append(cell)
+        return Rollout(torch.stack(log_probs, 1), env.pose(torch.stack(cells, 1)))
 
 
 def main() -> None:

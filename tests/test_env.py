@@ -88,3 +88,14 @@ def test_proprioception_and_spread_starts():
     env = _env()
     assert env.proprio_cells(env.cell(torch.tensor([[0, 1], [3, 2]]))).squeeze(1).tolist() == [-1.0, 1.0]
     assert env.spread_starts(2).tolist() == [[0, 0], [0, 2], [0, 4], [2, 0], [2, 2], [2, 4]]
+
+
+def test_every_move_from_every_cell_lands_where_the_grid_says():
+    for wrap in ((False, True), (True, False)):
+        env = _env(wrap=wrap)
+        for cell in range(4 * 6):
+            elev, azim = divmod(cell, 6)
+            for m, (de, da) in enumerate(env.motions.tolist()):
+                e = (elev + de) % 4 if wrap[0] else min(max(elev + de, 0), 3)
+                a = (azim + da) % 6 if wrap[1] else min(max(azim + da, 0), 5)
+                assert env.move_cells(torch.tensor(cell), torch.tensor(m)).item() == e * 6 + a

@@ -183,7 +183,7 @@ def test_rollout_is_batched_deterministic_and_follows_its_moves():
     assert torch.equal(one.moves, two.moves) and torch.equal(one.poses, two.poses)
     assert torch.equal(one.poses[:, 0], starts)
     for t in range(2):
-        assert torch.equal(one.poses[:, t + 1], env.move(one.poses[:, t], one.moves[:, t]))
+        assert torch.equal(env.cell(one.poses[:, t + 1]), env.move_cells(env.cell(one.poses[:, t]), one.moves[:, t]))
         assert torch.equal(one.motions[:, t + 1], env.motions[one.moves[:, t]].float())
     assert (one.motions[:, 0] == 0).all()
     assert one.aggregates.shape == (6, 3, 8) and one.move_log_probs.shape == (6, 2)
@@ -350,24 +350,24 @@ def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
     view_mask, merge_mask = dropout
     table = model.sensor.motion_table(env.motions)
     state = model.aggregator.initial(len(inst), env.device)
-    poses, aggregates, log_probs, entropy = [starts], [], [], []
+    cells, aggregates, log_probs, entropy = [env.cell(starts)], [], [], []
     for t in range(moves.shape[1] + 1):
         rows = table[0].expand(len(inst), -1)
         if t:
             if model.actor is not None:
-                policy = model.actor(aggregates[-1], env.proprio(poses[-1])[:, : model.spec.proprio_dim], None)
+                policy = model.actor(aggregates[-1], env.proprio_cells(cells[-1])[:, : model.spec.proprio_dim], None)
                 log_probs.append(policy.log_prob(moves[:, t - 1]))
                 entropy.append(policy.entropy().detach())
-            poses.append(env.move(poses[-1], moves[:, t - 1]))
+            cells.append(env.move_cells(cells[-1], moves[:, t - 1]))
             rows = table[moves[:, t - 1] + 1]
-        views = model.sensor.prepare(env.observe(inst, poses[-1]), None if view_mask is None else view_mask[:, t])
+        views = model.sensor.prepare(env.observe_cells(inst, cells[-1]), None if view_mask is None else view_mask[:, t])
         s = model.sensor(views, rows, None if merge_mask is None else merge_mask[:, t])
         a, state = model.aggregator(s, state)
         aggregates.append(a)
     motions = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
-    proprio = [env.proprio(pose)[:, : model.spec.proprio_dim] for pose in poses]
+    proprio = [env.proprio_cells(cell)[:, : model.spec.proprio_dim] for cell in cells]
     return Trajectory(
-        torch.stack(aggregates, dim=1), torch.stack(poses, dim=1), moves, motions, torch.stack(proprio, dim=1),
+        torch.stack(aggregates, dim=1), env.pose(torch.stack(cells, dim=1)), moves, motions, torch.stack(proprio, dim=1),
         torch.stack(log_probs, dim=1) if log_probs else None, torch.stack(entropy, dim=1) if entropy else None,
     )  # fmt: skip
 
@@ -422,7 +422,7 @@ def test_random_moves_are_sensed_all_at_once_as_step_by_step(train):
         assert torch.equal(stepwise.moves, traj.moves)
         torch.testing.assert_close(stepwise.aggregates, traj.aggregates, atol=1e-5, rtol=1e-5)
         for t in range(2):
-            assert torch.equal(traj.poses[:, t + 1], env.move(traj.poses[:, t], traj.moves[:, t]))
+            assert torch.equal(env.cell(traj.poses[:, t + 1]), env.move_cells(env.cell(traj.poses[:, t]), traj.moves[:, t]))
 
 
 def test_a_loaded_sensor_standardises_with_the_loaded_statistics():

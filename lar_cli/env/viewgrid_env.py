@@ -7,8 +7,8 @@ gigabytes); only the gathered views of a batch are converted to float32.
 
 A pose can also be named by its *cell*, ``elevation * n_azim + azimuth``. Moves, proprioception
 and the allowed-move masks are tabulated per cell when the environment is made, so the per-step
-methods on cells (``*_cells``) are one or two table lookups: a rollout's step is bound by the
-number of small ops. The methods on (B, 2) poses give the same answers.
+methods, which all take cells (``*_cells``), are one or two table lookups: a rollout's step is
+bound by the number of small ops. ``cell`` and ``pose`` convert between the two names.
 """
 
 from __future__ import annotations
@@ -58,10 +58,25 @@ class ViewGridEnv:
         self.proprio_axis = meta.proprio_axis
         self.n_classes = len(meta.classes)
         every = self.pose(torch.arange(self.n_elev * self.n_azim, device=self.device))
-        each_move = torch.arange(self.n_moves, device=self.device).repeat(len(every))
-        landed = self.move(every.repeat_interleave(self.n_moves, dim=0), each_move)
-        self._next = self.cell(landed).reshape(len(every), self.n_moves)  # (cells, M): where each move leads
-        self._proprio = self.proprio(every)  # (cells, P)
+        self._next = self._landing_table(every)  # (cells, M): where each move leads
+        self._proprio = self._proprio_table(every)  # (cells, P)
+
+    def _landing_table(self, every: torch.Tensor) -> torch.Tensor:
+        """(cells, M): the cell each move leads to from each pose of ``every``; each axis
+        wraps or clamps at its edges as the grid says."""
+        target = every[:, None, :] + self.motions[None, :, :]  # (cells, M, 2)
+        elev, azim = target[..., 0], target[..., 1]
+        elev = elev % self.n_elev if self.wrap_elev else elev.clamp(0, self.n_elev - 1)
+        azim = azim % self.n_azim if self.wrap_azim else azim.clamp(0, self.n_azim - 1)
+        return self.cell(torch.stack([elev, azim], dim=-1))
+
+    def _proprio_table(self, every: torch.Tensor) -> torch.Tensor:
+        """(cells, P): the agent's knowledge of its own pose along the proprioceptive axis,
+        scaled to [-1, 1] (P = 0 when the grid has no such axis)."""
+        if self.proprio_axis == "none":
+            return every.new_zeros((len(every), 0), dtype=torch.float32)
+        axis, size = (0, self.n_elev) if self.proprio_axis == "elevation" else (1, self.n_azim)
+        return (every[:, axis : axis + 1].float() / max(size - 1, 1)) * 2.0 - 1.0
 
     # -- sizes ----------------------------------------------------------------------------------
     @property
@@ -106,50 +121,30 @@ class ViewGridEnv:
         """The (..., 2) pose of cell indices."""
         return torch.stack([cells // self.n_azim, cells % self.n_azim], dim=-1)
 
-    def move(self, poses: torch.Tensor, move_idx: torch.Tensor) -> torch.Tensor:
-        """Apply moves; each axis wraps or clamps at its edges as the grid says."""
-        target = poses + self.motions[move_idx]
-        elev, azim = target[:, 0], target[:, 1]
-        elev = elev % self.n_elev if self.wrap_elev else elev.clamp(0, self.n_elev - 1)
-        azim = azim % self.n_azim if self.wrap_azim else azim.clamp(0, self.n_azim - 1)
-        return torch.stack([elev, azim], dim=1)
-
     def move_cells(self, cells: torch.Tensor, move_idx: torch.Tensor) -> torch.Tensor:
-        """:meth:`move` on cells: one table lookup."""
+        """Where moves lead (each axis wraps or clamps at its edges as the grid says): one
+        table lookup; ``cells`` and ``move_idx`` broadcast."""
         return self._next[cells, move_idx]
 
-    def move_mask(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        """(B, M) bool: which moves land on a view that exists (all of them without a mask)."""
-        return self.move_mask_cells(instances, self.cell(poses))
-
     def move_mask_cells(self, instances: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """:meth:`move_mask` on cells."""
+        """(B, M) bool: which moves land on a view that exists (all of them without a mask)."""
         if self.valid is None:
             return torch.ones((len(instances), self.n_moves), dtype=torch.bool, device=self.device)
         return self.valid.view(self.n_instances, -1)[instances[:, None], self._next[cells]]
 
-    def random_moves(
-        self, instances: torch.Tensor, poses: torch.Tensor, generator: torch.Generator
-    ) -> torch.Tensor:
-        """A uniformly random allowed move for each episode, (B,) long."""
-        return self.random_moves_cells(instances, self.cell(poses), generator)
-
     def random_moves_cells(
         self, instances: torch.Tensor, cells: torch.Tensor, generator: torch.Generator
     ) -> torch.Tensor:
-        """:meth:`random_moves` on cells."""
+        """A uniformly random allowed move for each episode, (B,) long."""
         scores = torch.rand((len(instances), self.n_moves), generator=generator, device=self.device)
         if self.valid is not None:
             scores = scores.masked_fill(~self.move_mask_cells(instances, cells), -1.0)
         return scores.argmax(dim=1)
 
     # -- what the agent senses ------------------------------------------------------------------
-    def observe(self, instances: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-        """The feature vectors seen at ``poses``, (B, F) float32."""
-        return self.observe_cells(instances, self.cell(poses))
-
     def observe_cells(self, instances: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-        """:meth:`observe` on cells: a row gather, faster than indexing the 4-D grid."""
+        """The feature vectors seen at ``cells``, (B, F) float32: a row gather, faster than
+        indexing the 4-D grid."""
         return self.stored_views(self.first_rows(instances) + cells).float()
 
     def first_rows(self, instances: torch.Tensor) -> torch.Tensor:
@@ -164,15 +159,9 @@ class ViewGridEnv:
         return self._views.index_select(0, rows)
 
     def proprio_cells(self, cells: torch.Tensor) -> torch.Tensor:
-        """:meth:`proprio` on cells: one table lookup."""
+        """The agent's knowledge of its own pose along the proprioceptive axis, scaled to
+        [-1, 1], (B, P): one table lookup."""
         return self._proprio[cells]
-
-    def proprio(self, poses: torch.Tensor) -> torch.Tensor:
-        """The agent's knowledge of its own pose along the proprioceptive axis, scaled to [-1, 1]."""
-        if self.proprio_axis == "none":
-            return poses.new_zeros((len(poses), 0), dtype=torch.float32)
-        axis, size = (0, self.n_elev) if self.proprio_axis == "elevation" else (1, self.n_azim)
-        return (poses[:, axis : axis + 1].float() / max(size - 1, 1)) * 2.0 - 1.0
 
     def motion_vectors(self, move_idx: torch.Tensor | None, batch: int) -> torch.Tensor:
         """The (d_elev, d_azim) of the chosen moves as floats; zeros for the first view."""

@@ -65,7 +65,7 @@ def small_op_latency() -> tuple[float, float]:
     return timings[0], timings[1]
 
 
-def step_flops(model, env, hp, batch: int, majority: int) -> int:
+def step_flops(model, env, config, batch: int, majority: int) -> int:
     """FLOPs of one training step (rollout, losses, backward), counted by torch."""
     from lar_cli.training.objective import hybrid_loss
 
@@ -73,7 +73,7 @@ def step_flops(model, env, hp, batch: int, majority: int) -> int:
     inst = torch.arange(batch) % env.n_instances
     with FlopCounterMode(display=False) as counter:
         traj = model.rollout(env, inst, env.random_starts(inst, gen), 5, False, gen)
-        hybrid_loss(model, traj, env.labels[inst], majority, **loss_options(hp)).total.backward()
+        hybrid_loss(model, traj, env.labels[inst], majority, **loss_options(config)).total.backward()
     model.zero_grad(set_to_none=True)
     return counter.get_total_flops()
 
@@ -105,17 +105,17 @@ def main() -> None:
         torch.set_num_threads(threads)
         for batch in (int(x) for x in args.batches.split(",")):
             torch.manual_seed(0)
-            hp = LookaheadConfig.for_kind("sun360").with_values({"batch_size": batch}, "--batches")
-            model = ActiveRecognizer(build_spec(RECIPE, hp, env, 5))
+            config = LookaheadConfig.for_kind("sun360").with_values({"batch_size": batch}, "--batches")
+            model = ActiveRecognizer(build_spec(RECIPE, config, env, 5))
             model.sensor.set_standardisation(*statistics_of_views)
-            opt = make_optimizer(model, hp)
-            flops = step_flops(model, env, hp, batch, majority)
+            opt = make_optimizer(model, config)
+            flops = step_flops(model, env, config, batch, majority)
             rate, (add_us, addmm_us) = matmul_rate(), small_op_latency()
             gen = torch.Generator().manual_seed(0)
             walls, cpu_began = [], time.process_time()
             for _ in range(args.epochs):
                 began = time.perf_counter()
-                train_epoch(model, opt, env, hp, 5, majority, gen)
+                train_epoch(model, opt, env, config, 5, majority, gen)
                 walls.append(time.perf_counter() - began)
             per_epoch, fastest = statistics.median(walls), min(walls)
             cpu_per_epoch = (time.process_time() - cpu_began) / args.epochs

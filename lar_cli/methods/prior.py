@@ -211,9 +211,9 @@ class PriorActiveMethod(Method):
         )
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> InformationGainAgent:
-        config = run.read_config()
-        hparams = PriorConfig.for_kind(str(config.get("kind", ""))).with_values(
-            config.get("hparams", {}), str(run.config_path)
+        run_config = run.read_config()
+        config = PriorConfig.for_kind(str(run_config.get("kind", ""))).with_values(
+            run_config.get("hparams", {}), str(run.config_path)
         )
         state = run.load_checkpoint("best", device=device)
         log_prior = state["log_prior"].float()
@@ -223,9 +223,9 @@ class PriorActiveMethod(Method):
             log_prior=log_prior,
             fuse_views=self.fuse_views,
             early_stop=self.early_stop,
-            mc_samples=hparams.mc_samples,
-            chunk=hparams.mc_chunk,
-            seed=int(config.get("seed", 0)),
+            mc_samples=config.mc_samples,
+            chunk=config.mc_chunk,
+            seed=int(run_config.get("seed", 0)),
         )
 
 

@@ -73,37 +73,38 @@ def user_key(f: Field) -> str:
     return f.metadata.get("key") or f.name
 
 
-def parse_value(value: Any, kind: type) -> Any:
-    """``value`` (a --set text or a JSON value) as a ``kind``; ValueError says what was expected.
+def parse_value(value: Any, wanted: type) -> Any:
+    """``value`` (a --set text or a JSON value) as the type ``wanted`` (bool, int, float or
+    str); ValueError says what was expected.
 
     Bools accept true/false, 1/0, yes/no, on/off; an int refuses a fraction; numbers must be finite.
     """
-    if kind is bool:
+    if wanted is bool:
         if isinstance(value, bool):
             return value
         word = value.strip().lower() if isinstance(value, str) else None
         if word in TRUE_WORDS or word in FALSE_WORDS:
             return word in TRUE_WORDS
         raise ValueError("expected true or false")
-    if kind in (int, float):
+    if wanted in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-            raise ValueError(f"expected {'an integer' if kind is int else 'a number'}")
+            raise ValueError(f"expected {'an integer' if wanted is int else 'a number'}")
         try:
             number = float(value)
         except ValueError:
-            raise ValueError(f"expected {'an integer' if kind is int else 'a number'}") from None
+            raise ValueError(f"expected {'an integer' if wanted is int else 'a number'}") from None
         if not math.isfinite(number):
             raise ValueError("expected a finite number")
-        if kind is int:
+        if wanted is int:
             if not number.is_integer():
                 raise ValueError("expected an integer")
             return int(value) if isinstance(value, int) else int(number)
         return number
-    if kind is str:
+    if wanted is str:
         if not isinstance(value, str):
             raise ValueError("expected a string")
         return value.strip()
-    raise TypeError(f"options of type {kind} are not supported")
+    raise TypeError(f"options of type {wanted} are not supported")
 
 
 def _problem(f: Field, value: Any) -> str | None:
@@ -259,11 +260,11 @@ FAMILIES: dict[str, type[Config]] = {
 # --------------------------------------------------------------------------------- describing them
 
 
-def _type_text(f: Field, kind: type) -> str:
+def _type_text(f: Field, wanted: type) -> str:
     if f.metadata.get("choices"):
         return " or ".join(f.metadata["choices"])
     bound = f.metadata.get("bound")
-    return f"{kind.__name__} {bound.text}" if bound else kind.__name__
+    return f"{wanted.__name__} {bound.text}" if bound else wanted.__name__
 
 
 def _value_text(value: Any) -> str:

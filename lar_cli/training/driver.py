@@ -78,7 +78,7 @@ def default_out(data_path: Path, method: str, T: int, seed: int) -> Path:
     return Path("runs") / data_path.stem / f"{method}-T{T}-seed{seed}"
 
 
-def _prepare_run_dir(run: RunDir, config: dict[str, Any], resume: bool, overwrite: bool) -> bool:
+def _prepare_run_dir(run: RunDir, run_config: dict[str, Any], resume: bool, overwrite: bool) -> bool:
     """Decide start / resume / overwrite; return True when the run is already finished."""
     if overwrite and run.path.exists():
         if run.config_path.is_file() or not any(run.path.iterdir()):
@@ -88,7 +88,7 @@ def _prepare_run_dir(run: RunDir, config: dict[str, Any], resume: bool, overwrit
     if run.config_path.is_file():
         old = run.read_config()
         if resume:
-            changed = [k for k in _IDENTITY if old.get(k) != config.get(k)]
+            changed = [k for k in _IDENTITY if old.get(k) != run_config.get(k)]
             if changed:
                 raise file_error(
                     run.path,
@@ -102,7 +102,7 @@ def _prepare_run_dir(run: RunDir, config: dict[str, Any], resume: bool, overwrit
         )
     if run.path.exists() and any(run.path.iterdir()):
         raise file_error(run.path, "exists and is not empty; choose another --out")
-    run.write_config(config)
+    run.write_config(run_config)
     return False
 
 
@@ -147,8 +147,8 @@ def train_run(
         if grid.sizes[split] < 2:
             raise file_error(data_path, f"/{split}: {grid.sizes[split]} instances; training needs at least 2")
     kind = dataset_kind(meta)
-    hparams = resolve_config(impl.config_class.for_kind(kind), config_file, overrides)
-    config = {
+    config = resolve_config(impl.config_class.for_kind(kind), config_file, overrides)
+    run_config = {
         "method": method,
         "data": str(data_path.resolve()),
         "data_sha256": sha256_file(data_path),
@@ -156,16 +156,16 @@ def train_run(
         "kind": kind,
         "seed": int(seed),
         "T": T,
-        "hparams": hparams.to_dict(),
+        "hparams": config.to_dict(),  # the key predates the word config: kept for old runs
         "lar_version": __version__,
         "created": utc_now(),
     }
     run = RunDir(out if out is not None else default_out(data_path, method, T, seed))
-    if _prepare_run_dir(run, config, resume, overwrite):
+    if _prepare_run_dir(run, run_config, resume, overwrite):
         return run
     context = TrainContext(
         run=run, meta=meta, train=grid.load_split("train"), val=grid.load_split("val"),
-        config=hparams, seed=int(seed), T=T, device=device, quiet=quiet,
+        config=config, seed=int(seed), T=T, device=device, quiet=quiet,
     )
     impl.train(context)
     run.mark_finished(_summary(run))

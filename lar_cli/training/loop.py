@@ -38,25 +38,25 @@ class Recipe:
     readout: str = "step"  # how the agent reads per-step outputs (see lar_cli.models.answer)
 
 
-def build_spec(recipe: Recipe, hp: NeuralConfig, env: ViewGridEnv, T: int) -> ModelSpec:
-    """The architecture of ``recipe`` with hyper-parameters ``hp`` on ``env``'s data.
+def build_spec(recipe: Recipe, config: NeuralConfig, env: ViewGridEnv, T: int) -> ModelSpec:
+    """The architecture of ``recipe`` with hyper-parameters ``config`` on ``env``'s data.
 
     A config without a family's options has no such part: no memory (the single-view net), or
     no actor (random moves; the spec's own actor defaults are then never used).
     """
-    memory = hp if isinstance(hp, MemoryConfig) else None
-    actor = hp if isinstance(hp, PolicyConfig) else None
+    memory = config if isinstance(config, MemoryConfig) else None
+    actor = config if isinstance(config, PolicyConfig) else None
     return ModelSpec(
         feature_dim=env.feature_dim,
         n_moves=env.n_moves,
         n_classes=env.n_classes,
         proprio_dim=env.proprio_dim if actor and actor.proprio else 0,
         n_steps=T if recipe.memory else 1,
-        hidden=hp.hidden,
-        motion_dim=hp.motion_dim if recipe.memory else 0,
+        hidden=config.hidden,
+        motion_dim=config.motion_dim if recipe.memory else 0,
         cell=memory.cell if memory else "none",
-        dropout=hp.dropout,
-        view_dropout=hp.view_dropout,
+        dropout=config.dropout,
+        view_dropout=config.view_dropout,
         policy=recipe.policy,
         actor_head=actor.actor_head if actor else ModelSpec.actor_head,
         actor_norm=actor.actor_norm if actor else ModelSpec.actor_norm,
@@ -64,14 +64,14 @@ def build_spec(recipe: Recipe, hp: NeuralConfig, env: ViewGridEnv, T: int) -> Mo
     )
 
 
-def loss_options(hp: NeuralConfig) -> dict[str, Any]:
-    """The options of :func:`hybrid_loss` that ``hp`` has; a method without an actor or a
+def loss_options(config: NeuralConfig) -> dict[str, Any]:
+    """The options of :func:`hybrid_loss` that ``config`` has; a method without an actor or a
     LOOKAHEAD has no REINFORCE or look-ahead term, so the loss's own defaults are never used."""
     options: dict[str, Any] = {}
-    if isinstance(hp, PolicyConfig):
-        options.update(reward_scale=hp.reward_scale, baseline=hp.baseline)
-    if isinstance(hp, LookaheadConfig):
-        options.update(lam=hp.lam, detach_target=hp.detach_target)
+    if isinstance(config, PolicyConfig):
+        options.update(reward_scale=config.reward_scale, baseline=config.baseline)
+    if isinstance(config, LookaheadConfig):
+        options.update(lam=config.lam, detach_target=config.detach_target)
     return options
 
 
@@ -119,21 +119,21 @@ def train_epoch(
     model: ActiveRecognizer,
     optimizer: torch.optim.Optimizer,
     env: ViewGridEnv,
-    hp: NeuralConfig,
+    config: NeuralConfig,
     T: int,
     majority: int,
     generator: torch.Generator,
 ) -> dict[str, Any]:
     """One epoch over the training instances (see :func:`epoch_order`), fresh random starts."""
     model.train()
-    order = epoch_order(env.n_instances, hp.min_epoch_episodes, generator, str(env.device))
-    batch_size = hp.batch_size
+    order = epoch_order(env.n_instances, config.min_epoch_episodes, generator, str(env.device))
+    batch_size = config.batch_size
     sums = {"loss": 0.0, "softmax": 0.0, "reinforce": 0.0, "lookahead": 0.0, "reward": 0.0}
     correct = torch.zeros(T, device=env.device)
     entropy = torch.zeros(max(T - 1, 0), device=env.device)
     moves = torch.zeros(env.n_moves, dtype=torch.long, device=env.device)
     actor = list(model.actor.parameters()) if model.actor is not None else []
-    clip = hp.policy_clip if isinstance(hp, PolicyConfig) else None  # only a learned policy has an actor
+    clip = config.policy_clip if isinstance(config, PolicyConfig) else None  # only a learned policy has an actor
     n_batches = 0
     for lo in range(0, len(order), batch_size):
         instances = order[lo : lo + batch_size]
@@ -141,7 +141,7 @@ def train_epoch(
             continue
         starts = env.random_starts(instances, generator)
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
-        losses = hybrid_loss(model, traj, env.labels[instances], majority, **loss_options(hp))
+        losses = hybrid_loss(model, traj, env.labels[instances], majority, **loss_options(config))
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         if actor and clip is not None:
@@ -207,41 +207,41 @@ def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRe
     return model.eval()
 
 
-def make_optimizer(model: ActiveRecognizer, hp: NeuralConfig) -> torch.optim.SGD:
+def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim.SGD:
     """SGD with momentum and weight decay, created once per run (its momentum is checkpointed).
 
     ``fused``: one kernel over all parameters, where ``foreach`` falls back to one op per
     parameter tensor on CPU (the timings: benchmarks/README_train.md).
     """
     return torch.optim.SGD(
-        model.parameters(), lr=hp.lr, momentum=hp.momentum, weight_decay=hp.weight_decay, fused=True,
+        model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay, fused=True,
     )  # fmt: skip
 
 
 def fit(context: "TrainContext", recipe: Recipe) -> None:
     """Train a neural method into ``context.run``, continuing from its last checkpoint if any."""
-    hp = cast(NeuralConfig, context.config)  # the driver built it from the method's config_class
+    config = cast(NeuralConfig, context.config)  # the driver built it from the method's config_class
     run, device, T = context.run, context.device, context.T
-    if hp.threads > 0:
-        torch.set_num_threads(hp.threads)
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
     torch.manual_seed(context.seed)
     generator = torch.Generator(device).manual_seed(context.seed)
     env = ViewGridEnv(context.train, context.meta, device=device)
     val_env = ViewGridEnv(context.val, context.meta, device=device)
-    model = ActiveRecognizer(build_spec(recipe, hp, env, T)).to(device)
-    optimizer = make_optimizer(model, hp)
-    if hp.standardise and not run.has_checkpoint("last"):  # a resumed run restores them
+    model = ActiveRecognizer(build_spec(recipe, config, env, T)).to(device)
+    optimizer = make_optimizer(model, config)
+    if config.standardise and not run.has_checkpoint("last"):  # a resumed run restores them
         model.sensor.set_standardisation(*view_statistics(context.train))
     state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())
-    val_instances, val_starts = fixed_episodes(val_env, hp.val_starts, context.seed, device)
-    epochs = range(int(state["epoch"]), hp.max_epochs)
+    val_instances, val_starts = fixed_episodes(val_env, config.val_starts, context.seed, device)
+    epochs = range(int(state["epoch"]), config.max_epochs)
     for epoch in progress(epochs, total=len(epochs), desc="train", quiet=context.quiet):
-        if state["bad_epochs"] >= hp.patience:
+        if state["bad_epochs"] >= config.patience:
             break
         began = time.perf_counter()
-        record = train_epoch(model, optimizer, env, hp, T, majority, generator)
+        record = train_epoch(model, optimizer, env, config, T, majority, generator)
         record["val_acc"], record["val_move_hist"] = episode_accuracy(
             model, val_env, val_instances, val_starts, T, recipe.readout, context.seed
         )

@@ -29,14 +29,14 @@ def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
 BASELINES = ("majority", "batch")
 
 
-def reward_baseline(correct: torch.Tensor, labels: torch.Tensor, majority: int, kind: str) -> torch.Tensor:
+def reward_baseline(correct: torch.Tensor, labels: torch.Tensor, majority: int, baseline: str) -> torch.Tensor:
     """The per-episode baseline b subtracted from the 0/1 reward (never receives gradients)."""
-    if kind == "majority":
+    if baseline == "majority":
         return (labels == majority).float()
-    if kind == "batch":
+    if baseline == "batch":
         hits = correct.float()
         return (hits.sum() - hits) / max(len(hits) - 1, 1)
-    raise ValueError(f"baseline must be one of {BASELINES}, not {kind!r}")
+    raise ValueError(f"baseline must be one of {BASELINES}, not {baseline!r}")
 
 
 @dataclass

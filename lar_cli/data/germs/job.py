@@ -124,7 +124,7 @@ def prepare_germs(
         "degrees_per_unit": config.degrees_per_unit,
         "val_videos_per_object": val_per_object,
         "filled_fraction": round(filled, 4),
-        "sources": {str(f.path): f"{f.split} ({f.kind}, label base {f.label_base})" for f in files},
+        "sources": {str(f.path): f"{f.split} ({f.file_format}, label base {f.label_base})" for f in files},
     }
     write_viewgrid(out_path, _meta(files, classes, bins, config, sources, extra), splits)
     sizes = {split: len(data) for split, data in splits.items()}

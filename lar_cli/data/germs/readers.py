@@ -19,7 +19,7 @@ import numpy as np
 import scipy.io
 
 from lar_cli.data.germs.config import GermsConfig
-from lar_cli.data.germs.sources import SUFFIX_KIND
+from lar_cli.data.germs.sources import SUFFIX_FORMAT
 from lar_cli.data.germs.validation import check_labels, check_tracks, per_frame_vector, whole_numbers
 from lar_cli.errors import file_error
 
@@ -46,7 +46,7 @@ class FrameFile:
 
     path: Path
     split: str
-    kind: str
+    file_format: str  # "mat" or "pickle"
     joints_deg: np.ndarray  # (N,) float64
     labels: np.ndarray  # (N,) int64 as stored in the file
     track: np.ndarray  # (N,) int64
@@ -205,9 +205,9 @@ def _read_pickle(path: Path, allow: bool, base: int) -> _Raw:
 
 def read_frames(path: Path, split: str, config: GermsConfig) -> FrameFile:
     """First pass over one source: read and check everything but the feature matrix."""
-    kind = SUFFIX_KIND[path.suffix.lower()]
-    base = DEFAULT_LABEL_BASE[kind] if config.label_base == "auto" else int(config.label_base)
-    raw = _read_mat(path) if kind == "mat" else _read_pickle(path, config.allow_pickle, base)
+    file_format = SUFFIX_FORMAT[path.suffix.lower()]
+    base = DEFAULT_LABEL_BASE[file_format] if config.label_base == "auto" else int(config.label_base)
+    raw = _read_mat(path) if file_format == "mat" else _read_pickle(path, config.allow_pickle, base)
     small, names = raw.small, raw.names
     joints, labels, track = (per_frame_vector(path, key, small[key]) for key in MAT_KEYS[1:])
     lengths = {"joints": joints.size, "labels": labels.size, "track": track.size}
@@ -225,7 +225,7 @@ def read_frames(path: Path, split: str, config: GermsConfig) -> FrameFile:
     return FrameFile(
         path=path,
         split=split,
-        kind=kind,
+        file_format=file_format,
         joints_deg=joints.astype(np.float64) * config.degrees_per_unit,
         labels=labels,
         track=track,

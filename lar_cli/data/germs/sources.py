@@ -14,7 +14,7 @@ SPLIT_WORDS = {
     "val": ("val", "valid", "validation"),
     "test": ("test", "testing"),
 }
-SUFFIX_KIND = {".mat": "mat", ".pickle": "pickle", ".pkl": "pickle"}
+SUFFIX_FORMAT = {".mat": "mat", ".pickle": "pickle", ".pkl": "pickle"}
 
 
 @dataclass(frozen=True)
@@ -71,12 +71,12 @@ def _files_of(source: Source) -> list[tuple[Path, str]]:
     the user gave applies to every file in the folder; otherwise each file's name tells."""
     path = source.path
     if path.is_dir():
-        files = sorted(p for p in path.rglob("*") if p.suffix.lower() in SUFFIX_KIND)
+        files = sorted(p for p in path.rglob("*") if p.suffix.lower() in SUFFIX_FORMAT)
         if not files:
             raise file_error(path, "folder holds no .mat, .pickle or .pkl files")
         return [(p, source.split or split_of(p, path)) for p in files]
     if path.is_file():
-        if path.suffix.lower() not in SUFFIX_KIND:
+        if path.suffix.lower() not in SUFFIX_FORMAT:
             raise file_error(path, "not a .mat, .pickle or .pkl file")
         return [(path, source.split or split_of(path))]
     raise file_error(path, "no such file or folder")

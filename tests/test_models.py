@@ -184,8 +184,8 @@ def test_rollout_is_batched_deterministic_and_follows_its_moves():
     assert torch.equal(one.poses[:, 0], starts)
     for t in range(2):
         assert torch.equal(env.cell(one.poses[:, t + 1]), env.move_cells(env.cell(one.poses[:, t]), one.moves[:, t]))
-        assert torch.equal(one.motions[:, t + 1], env.motions[one.moves[:, t]].float())
-    assert (one.motions[:, 0] == 0).all()
+        assert torch.equal(one.move_vectors[:, t + 1], env.motions[one.moves[:, t]].float())
+    assert (one.move_vectors[:, 0] == 0).all()
     assert one.aggregates.shape == (6, 3, 8) and one.move_log_probs.shape == (6, 2)
     # greedy moves are the arg-max of the policy at the previous aggregate
     model.eval()
@@ -364,10 +364,10 @@ def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
         s = model.sensor(views, rows, None if merge_mask is None else merge_mask[:, t])
         a, state = model.aggregator(s, state)
         aggregates.append(a)
-    motions = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
+    move_vectors = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
     proprio = [env.proprio_cells(cell)[:, : model.spec.proprio_dim] for cell in cells]
     return Trajectory(
-        torch.stack(aggregates, dim=1), env.pose(torch.stack(cells, dim=1)), moves, motions, torch.stack(proprio, dim=1),
+        torch.stack(aggregates, dim=1), env.pose(torch.stack(cells, dim=1)), moves, move_vectors, torch.stack(proprio, dim=1),
         torch.stack(log_probs, dim=1) if log_probs else None, torch.stack(entropy, dim=1) if entropy else None,
     )  # fmt: skip
 

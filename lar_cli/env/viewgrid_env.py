@@ -163,8 +163,8 @@ class ViewGridEnv:
         [-1, 1], (B, P): one table lookup."""
         return self._proprio[cells]
 
-    def motion_vectors(self, move_idx: torch.Tensor | None, batch: int) -> torch.Tensor:
-        """The (d_elev, d_azim) of the chosen moves as floats; zeros for the first view."""
-        if move_idx is None:
-            return torch.zeros((batch, 2), dtype=torch.float32, device=self.device)
-        return self.motions[move_idx].float()
+    def move_vectors(self, taken: torch.Tensor) -> torch.Tensor:
+        """(B, T, 2) float: the (d_elev, d_azim) of the move that led to each view, from the
+        (B, T-1) indices of the moves taken; zeros for the first view, which no move led to."""
+        first = torch.zeros((len(taken), 1, 2), dtype=torch.float32, device=self.device)
+        return torch.cat([first, self.motions[taken].float()], dim=1)

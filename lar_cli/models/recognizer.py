@@ -86,7 +86,7 @@ class Trajectory:
     aggregates: torch.Tensor  # (B, T, H): a_t after each view
     poses: torch.Tensor  # (B, T, 2): the pose of each view
     moves: torch.Tensor  # (B, T-1): index of the move taken before views 2..T
-    motions: torch.Tensor  # (B, T, 2): the motion that led to each view (zeros for the first)
+    move_vectors: torch.Tensor  # (B, T, 2): the (d_elev, d_azim) that led to each view (zeros for the first)
     proprio: torch.Tensor  # (B, T, P): proprioception at each view's pose
     move_log_probs: torch.Tensor | None  # (B, T-1): log pi of the moves taken (learned policy, with grad)
     entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice, for monitoring (idem)
@@ -202,13 +202,12 @@ class ActiveRecognizer(nn.Module):
                     a, state = self.aggregator(self.sensor(views, motion, _at(dropout[1], t)), state)
                     aggregates.append(a)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
-        motions = torch.cat([env.motion_vectors(None, batch)[:, None], env.motions[taken].float()], dim=1)
         cells = _over_time(path)
         trajectory = Trajectory(
             aggregates=_over_time(aggregates),
             poses=env.pose(cells),
             moves=taken,
-            motions=motions,
+            move_vectors=env.move_vectors(taken),
             proprio=_over_time(proprios),
             move_log_probs=None,
             entropy=None,
@@ -259,7 +258,7 @@ class ActiveRecognizer(nn.Module):
         if self.lookahead is None:
             raise ValueError("this model has no lookahead module")
         a = trajectory.aggregates if aggregates is None else aggregates
-        return self.lookahead(a[:, :-1], trajectory.motions[:, 1:], trajectory.proprio[:, :-1])
+        return self.lookahead(a[:, :-1], trajectory.move_vectors[:, 1:], trajectory.proprio[:, :-1])
 
 
 @torch.no_grad()

@@ -103,8 +103,7 @@ class ViewGridEnv:
         )
         if self.valid is not None:
             scores = scores.masked_fill(~self.valid[instances].reshape(len(instances), -1), -1.0)
-        flat = scores.argmax(dim=1)
-        return torch.stack([flat // self.n_azim, flat % self.n_azim], dim=1)
+        return self.pose(scores.argmax(dim=1))
 
     def spread_starts(self, stride: int) -> torch.Tensor:
         """Every ``stride``-th elevation and azimuth, (S, 2): the fixed start set for evaluation."""

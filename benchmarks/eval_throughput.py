@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-from lar_cli.env import ViewGridEnv, block_motions
+from lar_cli.data.motions import block_motions
+from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
 from lar_cli.methods.base import Rollout
 

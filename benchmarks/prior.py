@@ -21,11 +21,12 @@ import numpy as np
 import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-from lar_cli.env import ViewGridEnv, block_motions
+from lar_cli.data.motions import block_motions
+from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, train_bank
 from lar_cli.methods.prior import InformationGainAgent
-from lar_cli.runs import RunDir
+from lar_cli.core.runs import RunDir
 
 SUN360_TEST, SUN360_TRAIN = 1800, 6474  # ~20% / ~72% of 8992 panoramas
 

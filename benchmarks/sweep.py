@@ -21,7 +21,7 @@ from pathlib import Path
 
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.evaluation import evaluate_run, readouts_of
-from lar_cli.reproduce import plan, run_jobs, write_results
+from lar_cli.app.reproduce import plan, run_jobs, write_results
 
 
 def make_data(path: Path, instances: int) -> float:

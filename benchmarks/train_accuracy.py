@@ -22,7 +22,7 @@ from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method
-from lar_cli.training import train_run
+from lar_cli.app import train_run
 
 TRAINED = ("chance", "single-view", "random-recurrent", "active-rnn", "lookahead-active-rnn")
 ROWS = ("chance", "single-view", "random-average", "random-recurrent", "active-rnn",

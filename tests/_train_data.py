@@ -8,7 +8,7 @@ import numpy as np
 
 from lar_cli.data.synthetic import split_sizes, write_synthetic_viewgrid
 from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
-from lar_cli.env import block_motions
+from lar_cli.data.motions import block_motions
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
 FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2", "min_epoch_episodes=1")

@@ -10,8 +10,8 @@ import time
 import pytest
 import torch
 
-from lar_cli.provenance import sha256_file
-from lar_cli.runs import RunDir
+from lar_cli.core.provenance import sha256_file
+from lar_cli.core.runs import RunDir
 from tests._train_data import FAST, tiny_benchmark
 from tests.conftest import lar_subprocess, run_cli
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.methods import get_method, method_names
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.training.configs import (
@@ -21,7 +21,7 @@ from lar_cli.training.configs import (
     PriorConfig,
     refresh_tables,
 )
-from lar_cli.training.driver import resolve_config
+from lar_cli.app.train import resolve_config
 from tests._train_data import FAST, tiny_benchmark
 from tests.conftest import REPO, run_cli
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from lar_cli.reproduce import prepare_builtin_benchmark
+from lar_cli.app.reproduce import prepare_builtin_benchmark
 from tests.conftest import run_cli
 
 pytestmark = pytest.mark.slow  # every test here prepares panoramas and trains for real (~1 min in all)

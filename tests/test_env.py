@@ -6,7 +6,8 @@ import numpy as np
 import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-from lar_cli.env import ViewGridEnv, axis_motions, block_motions
+from lar_cli.data.motions import axis_motions, block_motions
+from lar_cli.env import ViewGridEnv
 
 
 def _env(wrap=(False, True), valid=None, n_elev=4, n_azim=6) -> ViewGridEnv:

@@ -10,11 +10,11 @@ import torch
 
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.evaluation import Protocol, evaluate_run, evaluate_runs, find_runs, parse_starts
 from lar_cli.evaluation.protocol import accuracy_per_step, episodes
 from lar_cli.methods.base import Rollout
-from lar_cli.runs import RunDir
+from lar_cli.core.runs import RunDir
 from tests.conftest import run_cli
 from tests.evalkit import (
     N_AZIM, N_ELEV, expected_template_accuracy, make_run, toy_grid, toy_methods,  # noqa: F401

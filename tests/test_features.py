@@ -18,7 +18,7 @@ from lar_cli.data.features import (
     colour_histograms,
     resolve_precision,
 )
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-from lar_cli.env import ViewGridEnv, block_motions
+from lar_cli.data.motions import block_motions
+from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, Trajectory, answer
 from lar_cli.training.objective import hybrid_loss, scale_grad
 

@@ -25,8 +25,8 @@ from lar_cli.data.germs import (
     split_of,
 )
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.errors import LarError
-from lar_cli.provenance import sha256_file
+from lar_cli.core.errors import LarError
+from lar_cli.core.provenance import sha256_file
 from tests.conftest import run_cli
 
 NAMES = ["duck", "bear", "cup"]

@@ -28,8 +28,8 @@ from lar_cli.data.sun360 import (
     scan_panoramas,
 )
 from lar_cli.data.viewgrid import SPLITS, open_viewgrid
-from lar_cli.env import block_motions
-from lar_cli.errors import LarError
+from lar_cli.data.motions import block_motions
+from lar_cli.core.errors import LarError
 from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
 
 FAST = ("--backbone", "hog", "--view-size", "16", "--thumbnails", "8", "--quiet")

@@ -9,10 +9,11 @@ import pytest
 import torch
 
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-from lar_cli.env import ViewGridEnv, block_motions
-from lar_cli.errors import LarError
+from lar_cli.data.motions import block_motions
+from lar_cli.env import ViewGridEnv
+from lar_cli.core.errors import LarError
 from lar_cli.methods import get_method, method_names
-from lar_cli.methods.base import TrainContext
+from lar_cli.training.context import TrainContext
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, choose_pool, train_bank
 from lar_cli.methods.prior import (
     InformationGainAgent,
@@ -22,7 +23,7 @@ from lar_cli.methods.prior import (
     fused_entropies,
     likelihood_terms,
 )
-from lar_cli.runs import RunDir
+from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import PriorConfig
 
 N_ELEV, N_AZIM, FEAT, N_CLASSES = 2, 4, 8, 3

@@ -1,4 +1,4 @@
-"""lar_cli.processes: workers die with their parent however it dies, an interrupted pool ends its
+"""lar_cli.core.processes: workers die with their parent however it dies, an interrupted pool ends its
 workers at once, and SIGTERM takes Ctrl-C's clean path. The commands that use them are tested
 end to end in test_prepare_sun360.py and test_reproduce.py."""
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from lar_cli.processes import Terminated, worker_pool
+from lar_cli.core.processes import Terminated, worker_pool
 from tests.conftest import REPO, kill_group, needs_proc, process_tree, run_cli, still_running, wait_for
 
 GONE_WITHIN_S = 10
@@ -32,7 +32,7 @@ def test_a_child_dies_when_its_parent_is_killed(watchdog):
     # parent -> child; the child ties itself to the parent (via prctl, or the fallback thread).
     child = textwrap.dedent(f"""
         import time
-        from lar_cli import processes
+        from lar_cli.core import processes
         if {watchdog}:
             processes._kernel_kills_us_with_parent = lambda: False
         processes.die_with_parent({{parent}})
@@ -43,8 +43,9 @@ def test_a_child_dies_when_its_parent_is_killed(watchdog):
         import os, subprocess, sys, time
         child = subprocess.Popen([sys.executable, "-c", {child!r}.format(parent=os.getpid())],
                                  stdout=subprocess.PIPE, text=True)
-        print(child.stdout.readline(), end="", flush=True)  # nothing if the child failed
-        time.sleep(600 if child.poll() is None else 0)
+        line = child.stdout.readline()  # empty when the child failed before tying itself
+        print(line, end="", flush=True)
+        time.sleep(600 if line else 0)  # a failed child ends the parent: the test reads EOF
     """, start_new_session=True)
     try:
         assert parent.stdout.readline() == "tied\n"
@@ -61,7 +62,7 @@ def test_a_parent_already_gone_ends_the_child_at_once():
     # The parent may die between starting a worker and the worker's request to die with it.
     child = _python("""
         import os
-        from lar_cli.processes import die_with_parent
+        from lar_cli.core.processes import die_with_parent
         die_with_parent(os.getpid())  # never its own parent: as if the real one had gone
         print("still here")
     """)
@@ -97,7 +98,7 @@ def test_a_pool_left_normally_finishes_its_work():
 def test_sigterm_runs_finally_blocks_like_ctrl_c():
     child = _python("""
         import os, signal
-        from lar_cli.processes import terminate_like_ctrl_c
+        from lar_cli.core.processes import terminate_like_ctrl_c
         terminate_like_ctrl_c()
         try:
             os.kill(os.getpid(), signal.SIGTERM)

@@ -10,9 +10,9 @@ import signal
 import pytest
 
 from lar_cli import methods as registry
-from lar_cli import reproduce as rep
-from lar_cli.errors import LarError
-from lar_cli.runs import RunDir
+from lar_cli.app import reproduce as rep
+from lar_cli.core.errors import LarError
+from lar_cli.core.runs import RunDir
 from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
 from tests.evalkit import make_run, stand_in_trainer, toy_grid, toy_methods  # noqa: F401
 

@@ -14,7 +14,7 @@ from lar_cli.data.synthetic import (
 )
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from tests.conftest import run_cli
 
 N_CLASSES = 10

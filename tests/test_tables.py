@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.evaluation.tables import build_table, mean_se, to_latex, to_markdown
 from tests.conftest import run_cli
 from tests.evalkit import expected_template_accuracy, make_run, toy_grid, toy_methods  # noqa: F401

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.methods import get_method
-from lar_cli.runs import RunDir
-from lar_cli.training import train_run
+from lar_cli.core.runs import RunDir
+from lar_cli.app import train_run
 from lar_cli.training.configs import dataset_kind
-from lar_cli.training.driver import check_T
+from lar_cli.app.train import check_T
 from tests._train_data import FAST, tiny_benchmark
 
 

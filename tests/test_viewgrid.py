@@ -13,7 +13,7 @@ from lar_cli.data.viewgrid import (
     open_viewgrid,
     write_viewgrid,
 )
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from tests.conftest import run_cli
 
 

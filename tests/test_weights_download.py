@@ -19,8 +19,8 @@ import torchvision
 from lar_cli.data.features import build_extractor, offline_by_environment
 from lar_cli.data.sun360 import Sun360Config
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.errors import LarError
-from lar_cli.provenance import sha256_file
+from lar_cli.core.errors import LarError
+from lar_cli.core.provenance import sha256_file
 from tests.conftest import run_cli
 
 MODEL = "shufflenet_v2_x0_5"  # a torchvision classifier with a 5 MB weight file

@@ -6,8 +6,8 @@ import signal
 
 import click
 
-from lar_cli.errors import LarError
-from lar_cli.processes import Terminated
+from lar_cli.core.errors import LarError
+from lar_cli.core.processes import Terminated
 
 
 class LarGroup(click.Group):

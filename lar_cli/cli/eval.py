@@ -5,9 +5,9 @@ from __future__ import annotations
 import click
 
 from lar_cli.cli.common import quiet_option
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render
-from lar_cli.provenance import write_text_atomic
+from lar_cli.core.provenance import write_text_atomic
 
 
 def parse_steps(text: str) -> tuple[int, ...]:

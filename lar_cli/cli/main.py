@@ -7,7 +7,7 @@ import click
 from lar_cli import __version__
 from lar_cli.cli import eval as eval_cmd, info, prepare, reproduce, show, train
 from lar_cli.cli.common import LarGroup
-from lar_cli.processes import terminate_like_ctrl_c
+from lar_cli.core.processes import terminate_like_ctrl_c
 
 
 @click.group(cls=LarGroup, context_settings={"help_option_names": ["-h", "--help"]})

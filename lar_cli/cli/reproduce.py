@@ -7,7 +7,7 @@ import click
 from lar_cli.cli.common import quiet_option
 from lar_cli.cli.eval import parse_steps
 from lar_cli.evaluation import parse_starts
-from lar_cli.reproduce import SlurmOptions, reproduce
+from lar_cli.app.reproduce import SlurmOptions, reproduce
 
 
 @click.command("reproduce")

@@ -9,7 +9,7 @@ import click
 from lar_cli.cli.common import quiet_option
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.methods import get_method, method_names
-from lar_cli.training import train_run
+from lar_cli.app import train_run
 from lar_cli.training.configs import dataset_kind, options_text
 
 

@@ -21,13 +21,12 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 from urllib.parse import urlparse
 
-import click
 import cv2
 import numpy as np
 
-from lar_cli.errors import LarError, file_error
-from lar_cli.progress import progress_enabled
-from lar_cli.provenance import sha256_file
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.progress import note, progress_enabled
+from lar_cli.core.provenance import sha256_file
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -234,7 +233,7 @@ def download_weights(url: str, path: Path, quiet: bool = False) -> None:
     import torch
 
     prefix = torchvision_hash_prefix(path.name)
-    click.echo(f"downloading {url} to {path}", err=True)
+    note(f"downloading {url} to {path}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.hub.download_url_to_file(

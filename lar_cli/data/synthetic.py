@@ -30,10 +30,10 @@ import scipy.io
 
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, create_viewgrid
-from lar_cli.env import block_motions
-from lar_cli.errors import LarError, file_error
-from lar_cli.progress import progress
-from lar_cli.provenance import atomic_path, provenance
+from lar_cli.data.motions import block_motions
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import atomic_path, provenance
 
 CATEGORY_NAMES = (
     "alley", "beach", "cave", "desert", "forest", "garage", "harbor", "hotel_room", "kitchen",

@@ -17,9 +17,9 @@ from typing import Any, Callable, Iterable
 import h5py
 import numpy as np
 
-from lar_cli.errors import LarError, file_error
-from lar_cli.progress import progress
-from lar_cli.provenance import atomic_path
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import atomic_path
 
 FORMAT_NAME = "lar-viewgrid"
 FORMAT_VERSION = 1

@@ -17,20 +17,7 @@ import numpy as np
 import torch
 
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta
-from lar_cli.errors import LarError
-
-
-def block_motions(max_d_elev: int, max_d_azim: int) -> np.ndarray:
-    """All moves (d_elev, d_azim) in a centred block; SUN360's 5x7 block is ``(2, 3)``."""
-    elev, azim = np.meshgrid(
-        np.arange(-max_d_elev, max_d_elev + 1), np.arange(-max_d_azim, max_d_azim + 1), indexing="ij"
-    )
-    return np.stack([elev.ravel(), azim.ravel()], axis=1).astype(np.int64)
-
-
-def axis_motions(max_step: int) -> np.ndarray:
-    """Moves along the azimuth axis only (a one-axis turntable such as GERMS), stay included."""
-    return block_motions(0, max_step)
+from lar_cli.core.errors import LarError
 
 
 class ViewGridEnv:

@@ -17,12 +17,12 @@ from typing import Any, Iterable, Sequence
 from lar_cli import __version__
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
 from lar_cli.methods import get_method, method_names
-from lar_cli.progress import progress
-from lar_cli.provenance import sha256_file, utc_now, write_json_atomic
-from lar_cli.runs import RunDir
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import sha256_file, utc_now, write_json_atomic
+from lar_cli.core.runs import RunDir
 
 EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")

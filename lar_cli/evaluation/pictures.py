@@ -15,12 +15,12 @@ import torch
 from lar_cli import __version__
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error
 from lar_cli.evaluation.evaluate import load_test, run_config, run_data_path
 from lar_cli.evaluation.plots import pyplot
 from lar_cli.methods import get_method
-from lar_cli.provenance import atomic_path, utc_now
-from lar_cli.runs import RunDir
+from lar_cli.core.provenance import atomic_path, utc_now
+from lar_cli.core.runs import RunDir
 
 
 def pick_instances(n_total: int, n: int, seed: int) -> np.ndarray:

@@ -8,7 +8,7 @@ from typing import Any, Sequence
 
 from lar_cli import __version__
 from lar_cli.evaluation.tables import GROUPS, Curve, rank, curves
-from lar_cli.provenance import atomic_path, utc_now
+from lar_cli.core.provenance import atomic_path, utc_now
 
 def pyplot() -> Any:
     """matplotlib's pyplot on the file-only Agg backend, imported on first use.

@@ -14,9 +14,9 @@ from dataclasses import asdict, dataclass
 import torch
 
 from lar_cli.env import ViewGridEnv
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.methods.base import Agent
-from lar_cli.progress import progress
+from lar_cli.core.progress import progress
 
 START_SETS = ("all", "spread")
 SPREAD_STRIDE = 2  # later code by the paper's group: every second elevation and azimuth

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Sequence
 
 from lar_cli import __version__
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.methods import method_names
-from lar_cli.provenance import utc_now
+from lar_cli.core.provenance import utc_now
 
 GROUPS = {"passive": "Passive", "random": "Random views", "prior": "Prior active", "ours": "Ours"}
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.methods.base import Agent, Method, Rollout
 
 _REGISTRY: dict[str, type[Method]] = {}

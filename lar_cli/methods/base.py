@@ -1,7 +1,7 @@
 """What every method provides: training into a run directory, and an agent that acts.
 
 A *method* (a row of the paper's Table 1) is a small module registered by name. Training writes
-a run directory (see :mod:`lar_cli.runs`); evaluation loads the run's :class:`Agent` and asks it
+a run directory (see :mod:`lar_cli.core.runs`); evaluation loads the run's :class:`Agent` and asks it
 for rollouts. Every agent answers the same question — the class log-posterior after each of the
 T views and the poses it visited — so one evaluation serves learned policies, random baselines
 and the prior information-theoretic methods alike.
@@ -10,16 +10,15 @@ and the prior information-theoretic methods alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Protocol
+from typing import ClassVar, Protocol
 
 import torch
 
-from lar_cli.data.viewgrid import SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
-from lar_cli.runs import RunDir
+from lar_cli.core.runs import RunDir
 
-if TYPE_CHECKING:  # lar_cli.training imports this package; avoid the cycle at run time
-    from lar_cli.training.configs import Config
+from lar_cli.training.configs import Config
+from lar_cli.training.context import TrainContext
 
 
 @dataclass
@@ -44,21 +43,6 @@ class Agent(Protocol):
     ) -> Rollout:
         """Run one episode per (instance, start pose) for T steps."""
         ...
-
-
-@dataclass
-class TrainContext:
-    """Everything a method's ``train`` needs, resolved by the training driver."""
-
-    run: RunDir
-    meta: ViewGridMeta
-    train: SplitData
-    val: SplitData
-    config: Config  # the method's resolved hyper-parameters (defaults <- --config <- --set)
-    seed: int
-    T: int
-    device: str = "cpu"
-    quiet: bool = False
 
 
 class Method:

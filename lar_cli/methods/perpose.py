@@ -26,8 +26,8 @@ import torch.nn.functional as F
 
 from lar_cli.data.statistics import view_statistics
 from lar_cli.data.viewgrid import SplitData
-from lar_cli.progress import progress
-from lar_cli.runs import RunDir
+from lar_cli.core.progress import progress
+from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import PriorConfig
 
 _INSTANCE_CHUNK = 64  # instances per batched forward pass when only inference is needed

@@ -1,5 +1,2 @@
-"""Training of every method into a run directory: the driver and the shared epoch loop."""
-
-from lar_cli.training.driver import train_run
-
-__all__ = ["train_run"]
+"""What the neural and prior methods train with: typed configs, the shared epoch loop, the
+hybrid loss, and the context a method's ``train`` receives."""

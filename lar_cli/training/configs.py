@@ -23,9 +23,9 @@ from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping, TypeVar, get_type_hints
 
 from lar_cli.data.viewgrid import ViewGridMeta
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 from lar_cli.models.parts import ACTOR_HEADS, CELLS
-from lar_cli.provenance import write_text_atomic
+from lar_cli.core.provenance import write_text_atomic
 from lar_cli.training.objective import BASELINES
 
 KINDS = ("sun360", "germs")

@@ -10,20 +10,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any, cast
 
 import torch
 
 from lar_cli.data.statistics import view_statistics
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
-from lar_cli.progress import progress
-from lar_cli.runs import RunDir
+from lar_cli.core.progress import progress
+from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import LookaheadConfig, MemoryConfig, NeuralConfig, PolicyConfig
+from lar_cli.training.context import TrainContext
 from lar_cli.training.objective import hybrid_loss
 
-if TYPE_CHECKING:  # the methods package imports this module; avoid the cycle at run time
-    from lar_cli.methods.base import TrainContext
 
 EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded memory)
 

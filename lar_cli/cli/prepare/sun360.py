@@ -14,7 +14,7 @@ from lar_cli.data.sun360 import (
     parse_shard,
     prepare_sun360,
 )
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 
 _DEFAULT = Sun360Config()
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from lar_cli.data.germs.config import GermsConfig
 from lar_cli.data.germs.readers import FrameFile
-from lar_cli.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error
 
 FLOAT16_MAX = float(np.finfo(np.float16).max)
 

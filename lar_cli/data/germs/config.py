@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lar_cli.errors import LarError
+from lar_cli.core.errors import LarError
 
 
 @dataclass(frozen=True)

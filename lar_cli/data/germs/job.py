@@ -13,10 +13,10 @@ from lar_cli.data.germs.config import GermsConfig, check_config
 from lar_cli.data.germs.readers import FrameFile, read_frames
 from lar_cli.data.germs.sources import Source, find_sources
 from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
-from lar_cli.env import axis_motions
-from lar_cli.errors import LarError, file_error
-from lar_cli.progress import progress
-from lar_cli.provenance import provenance, sha256_file
+from lar_cli.data.motions import axis_motions
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import provenance, sha256_file
 
 
 @dataclass

@@ -21,7 +21,7 @@ import scipy.io
 from lar_cli.data.germs.config import GermsConfig
 from lar_cli.data.germs.sources import SUFFIX_FORMAT
 from lar_cli.data.germs.validation import check_labels, check_tracks, per_frame_vector, whole_numbers
-from lar_cli.errors import file_error
+from lar_cli.core.errors import file_error
 
 MAT_KEYS = ("data", "joints", "labels", "track")
 DEFAULT_LABEL_BASE = {"mat": 1, "pickle": 0}

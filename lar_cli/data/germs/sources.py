@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from lar_cli.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error
 
 SPLIT_WORDS = {
     "train": ("train", "training"),

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lar_cli.errors import file_error
+from lar_cli.core.errors import file_error
 
 
 def per_frame_vector(path: Path, key: str, value: np.ndarray) -> np.ndarray:

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from lar_cli.data.viewgrid import SPLITS
-from lar_cli.errors import LarError, file_error
-from lar_cli.progress import progress
-from lar_cli.provenance import atomic_path, sha256_file
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import atomic_path, sha256_file
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MANIFEST_FIELDS = ("path", "category", "split", "sha256")

@@ -24,10 +24,10 @@ from lar_cli.data.sun360.parts import PartStore
 from lar_cli.data.sun360.rendering import RenderSpec, default_workers, extract, rendered_stream
 from lar_cli.data.sun360.shards import shard_rows
 from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, write_instances
-from lar_cli.env import block_motions
-from lar_cli.errors import LarError
-from lar_cli.progress import progress
-from lar_cli.provenance import provenance, sha256_file
+from lar_cli.data.motions import block_motions
+from lar_cli.core.errors import LarError
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import provenance, sha256_file
 
 
 @dataclass(frozen=True)

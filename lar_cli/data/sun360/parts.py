@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from lar_cli.errors import file_error
-from lar_cli.provenance import write_json_atomic
+from lar_cli.core.errors import file_error
+from lar_cli.core.provenance import write_json_atomic
 
 
 class PartStore:

@@ -20,8 +20,8 @@ import numpy as np
 from lar_cli.data.features import FeatureExtractor
 from lar_cli.data.projection import project_views
 from lar_cli.data.viewgrid import GridSpec
-from lar_cli.errors import LarError
-from lar_cli.processes import worker_pool
+from lar_cli.core.errors import LarError
+from lar_cli.core.processes import worker_pool
 
 ASPECT_TOLERANCE = 0.01  # width / height may be 2 +- 1 %: resized SUN360 files are exactly 2:1
 

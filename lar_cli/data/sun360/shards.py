@@ -11,8 +11,8 @@ import h5py
 import numpy as np
 
 from lar_cli.data.viewgrid import SPLITS, ViewGrid, ViewGridMeta, decode_bytes, open_viewgrid, write_instances
-from lar_cli.errors import LarError, file_error
-from lar_cli.provenance import provenance, sha256_file
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.provenance import provenance, sha256_file
 
 
 def parse_shard(text: str) -> tuple[int, int]:

@@ -17,18 +17,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import click
-
 from lar_cli import __version__
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error
 from lar_cli.evaluation import build_table, evaluate_runs, render
 from lar_cli.methods import get_method, method_names
-from lar_cli.processes import worker_pool
-from lar_cli.progress import progress
+from lar_cli.core.processes import worker_pool
+from lar_cli.core.progress import note, progress
 from lar_cli.evaluation.evaluate import data_sha256
-from lar_cli.provenance import utc_now, write_json_atomic, write_text_atomic
-from lar_cli.runs import RunDir
+from lar_cli.core.provenance import utc_now, write_json_atomic, write_text_atomic
+from lar_cli.core.runs import RunDir
+from lar_cli.app.train import train_run
 
 
 @dataclass(frozen=True)
@@ -60,11 +59,7 @@ Trainer = Callable[[Job], None]
 
 
 def train_job(job: Job) -> None:
-    """The real trainer: ``lar_cli.training.train_run``, resuming an interrupted run."""
-    try:
-        from lar_cli.training import train_run
-    except ImportError:
-        raise LarError("this build of lar has no training driver (lar_cli.training)") from None
+    """The real trainer: :func:`lar_cli.app.train.train_run`, resuming an interrupted run."""
     train_run(job.data, job.method, job.run_dir, seed=job.seed, resume=True, quiet=True)
 
 
@@ -175,8 +170,7 @@ def _record(job: Job, result: Callable[[], float], outcome: Outcome, quiet: bool
         message = str(exc).strip().splitlines()
         outcome.failed[job.name] = message[-1] if message else exc.__class__.__name__
         return
-    if not quiet:
-        click.echo(f"trained {job.name} in {outcome.done[job.name]:.0f}s", err=True)
+    note(f"trained {job.name} in {outcome.done[job.name]:.0f}s", quiet)
 
 
 def run_jobs(jobs: Sequence[Job], trainer: Trainer | None = None, n_jobs: int = 1, launcher: str = "local",

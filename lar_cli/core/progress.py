@@ -26,3 +26,9 @@ def progress(
     return iter(
         tqdm(iterable, total=total, desc=desc, disable=not progress_enabled(quiet), leave=False)
     )
+
+
+def note(message: str, quiet: bool = False) -> None:
+    """One line of news for the user on stderr (through tqdm, so a bar in progress is not torn)."""
+    if not quiet:
+        tqdm.write(message, file=sys.stderr)

@@ -17,11 +17,11 @@ import torch
 
 from lar_cli import __version__
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error
 from lar_cli.methods import get_method
-from lar_cli.methods.base import TrainContext
-from lar_cli.provenance import sha256_file, utc_now
-from lar_cli.runs import RunDir
+from lar_cli.training.context import TrainContext
+from lar_cli.core.provenance import sha256_file, utc_now
+from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import C, dataset_kind
 
 # Keys of config.json that must agree for --resume to continue a run (not "created").

@@ -18,8 +18,8 @@ from typing import Any
 
 import torch
 
-from lar_cli.errors import file_error
-from lar_cli.provenance import atomic_path, write_json_atomic
+from lar_cli.core.errors import file_error
+from lar_cli.core.provenance import atomic_path, write_json_atomic
 
 
 class RunDir:

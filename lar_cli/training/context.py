@@ -1,0 +1,24 @@
+"""What a method's ``train`` receives: the run directory, the data and the resolved config."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lar_cli.core.runs import RunDir
+from lar_cli.data.viewgrid import SplitData, ViewGridMeta
+from lar_cli.training.configs import Config
+
+
+@dataclass
+class TrainContext:
+    """Everything a method's ``train`` needs, resolved by ``lar_cli.app.train_run``."""
+
+    run: RunDir
+    meta: ViewGridMeta
+    train: SplitData
+    val: SplitData
+    config: Config  # the method's resolved hyper-parameters (defaults <- --config <- --set)
+    seed: int
+    T: int
+    device: str = "cpu"
+    quiet: bool = False

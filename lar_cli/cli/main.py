@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from lar_cli import __version__
-from lar_cli.cli import eval as eval_cmd, info, prepare, reproduce, show, train
+from lar_cli.cli import eval as eval_cmd, info, prepare, reproduce, show, train, tune
 from lar_cli.cli.common import LarGroup
 from lar_cli.processes import terminate_like_ctrl_c
 
@@ -22,6 +22,7 @@ cli.add_command(train.command)
 cli.add_command(eval_cmd.command)
 cli.add_command(show.command)
 cli.add_command(reproduce.command)
+cli.add_command(tune.command)
 
 
 def main() -> None:

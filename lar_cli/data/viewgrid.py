@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import h5py
 import numpy as np
@@ -168,18 +168,23 @@ def _decode(value: Any) -> Any:
 
 
 class ViewGrid:
-    """A validated view-grid file. Opening checks the structure; splits load on request."""
+    """A validated view-grid file. Opening checks the structure; splits load on request.
 
-    def __init__(self, path: str | Path):
+    ``splits`` are the only ones this object reads, checks or loads: training and tuning open
+    a file with train and val alone, so nothing they run can look at the test split.
+    """
+
+    def __init__(self, path: str | Path, splits: Sequence[str] = SPLITS):
         self.path = Path(path)
+        self.splits = tuple(splits)
         if not self.path.is_file():
             raise file_error(self.path, "no such file")
         try:
             with h5py.File(self.path, "r") as handle:
                 self.meta = self._read_meta(handle)
                 self.sizes = self._validate_splits(handle)
-                self.has_views = all("views" in handle[s] for s in SPLITS)
-                self.has_valid = all("valid" in handle[s] for s in SPLITS)
+                self.has_views = all("views" in handle[s] for s in self.splits)
+                self.has_valid = all("valid" in handle[s] for s in self.splits)
         except OSError as exc:
             raise file_error(self.path, f"not a readable HDF5 file ({exc.__class__.__name__})") from None
 
@@ -235,7 +240,7 @@ class ViewGrid:
         n_elev, n_azim = self.meta.grid.shape
         n_classes = len(self.meta.classes)
         sizes: dict[str, int] = {}
-        for split in SPLITS:
+        for split in self.splits:
             for key in ("feats", "labs", "ids"):
                 if f"{split}/{key}" not in handle:
                     raise self._fail(f"/{split}/{key}", "missing")
@@ -272,6 +277,8 @@ class ViewGrid:
         """Read one split into memory: features straight into a preallocated float16 array."""
         if split not in SPLITS:
             raise LarError(f"unknown split '{split}' (choose from {', '.join(SPLITS)})")
+        if split not in self.splits:
+            raise file_error(self.path, f"/{split}: withheld here (opened for {', '.join(self.splits)} only)")
         with h5py.File(self.path, "r") as handle:
             group = handle[split]
             dset = group["feats"]
@@ -295,9 +302,9 @@ class ViewGrid:
             return np.stack([dset[int(i)] for i in indices])
 
 
-def open_viewgrid(path: str | Path) -> ViewGrid:
-    """Open and validate a view-grid file; raise a one-line :class:`LarError` when it is bad."""
-    return ViewGrid(path)
+def open_viewgrid(path: str | Path, splits: Sequence[str] = SPLITS) -> ViewGrid:
+    """Open and validate a view-grid file (only ``splits`` of it); a one-line :class:`LarError` when bad."""
+    return ViewGrid(path, splits)
 
 
 def describe(grid: ViewGrid) -> str:

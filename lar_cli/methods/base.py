@@ -10,7 +10,7 @@ and the prior information-theoretic methods alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Protocol
 
 import torch
 
@@ -59,6 +59,9 @@ class TrainContext:
     T: int
     device: str = "cpu"
     quiet: bool = False
+    # called with each epoch's metrics record once it is saved (lar tune's pruning listens);
+    # an exception it raises stops training, the epoch's checkpoint kept
+    on_epoch: Callable[[dict[str, Any]], None] | None = None
 
 
 class Method:

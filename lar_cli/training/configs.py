@@ -27,6 +27,7 @@ from lar_cli.errors import LarError
 from lar_cli.models.parts import ACTOR_HEADS, CELLS
 from lar_cli.provenance import write_text_atomic
 from lar_cli.training.objective import BASELINES
+from lar_cli.training.space import Choice, LogUniform, Range, Uniform
 
 KINDS = ("sun360", "germs")
 TRUE_WORDS = ("true", "1", "yes", "on")
@@ -63,9 +64,11 @@ BATCH = Bound(">= 2", lambda v: v >= 2, "BatchNorm needs at least 2 episodes per
 
 
 def option(default: Any, help: str, *, bound: Bound | None = None, choices: tuple[str, ...] = (),
-           key: str | None = None) -> Any:  # fmt: skip
-    """A config field: ``key`` is the user-facing name when the field's own cannot be it."""
-    return field(default=default, metadata={"help": help, "bound": bound, "choices": choices, "key": key})
+           key: str | None = None, space: Range | None = None) -> Any:  # fmt: skip
+    """A config field: ``key`` is the user-facing name when the field's own cannot be it;
+    ``space`` is where ``lar tune`` searches for it (no space: it keeps its value)."""
+    return field(default=default, metadata={"help": help, "bound": bound, "choices": choices, "key": key,
+                                            "space": space})  # fmt: skip
 
 
 def user_key(f: Field) -> str:
@@ -182,12 +185,15 @@ class NeuralConfig(Config):
     hidden: int = option(256, "width of s_t and a_t", bound=POSITIVE)
     motion_dim: int = option(16, "width of the sensor's motion pipeline (the single-view net has none)",
                              bound=NON_NEGATIVE)  # fmt: skip
-    dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY)
-    view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY)
-    lr: float = option(7e-3, "SGD learning rate", bound=NON_NEGATIVE)
+    dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY,
+                           space=Uniform(0.0, 0.6))
+    view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY,
+                                space=Uniform(0.0, 0.5))
+    lr: float = option(7e-3, "SGD learning rate", bound=NON_NEGATIVE, space=LogUniform(1e-3, 5e-2))
     momentum: float = option(0.9, "SGD momentum (its buffers survive --resume)", bound=NON_NEGATIVE)
-    weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE)
-    batch_size: int = option(32, "episodes per SGD step", bound=BATCH)
+    weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE,
+                                 space=LogUniform(1e-5, 1e-2))
+    batch_size: int = option(32, "episodes per SGD step", bound=BATCH, space=Choice((16, 32, 64)))
     max_epochs: int = option(60, "at most this many epochs", bound=POSITIVE)
     min_epoch_episodes: int = option(2048, "an epoch repeats shuffled passes (fresh starts each) until it has"
                                      " this many episodes", bound=POSITIVE)  # fmt: skip
@@ -203,7 +209,8 @@ class MemoryConfig(NeuralConfig):
     """Neural methods with a recurrent memory (an AGGREGATOR over the views so far)."""
 
     cell: str = option("rnn", "recurrent cell: rnn (the paper's a_t = ReLU(s_t + W a_{t-1})) or lstm",
-                       choices=tuple(c for c in CELLS if c != "none"))  # fmt: skip
+                       choices=tuple(c for c in CELLS if c != "none"),
+                       space=Choice(("rnn", "lstm")))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -211,14 +218,16 @@ class PolicyConfig(MemoryConfig):
     """Neural methods with a learned policy (ACTOR trained by REINFORCE)."""
 
     actor_head: str = option("softmax", "the actor's output: softmax, or clamp (the paper figure's clamp + L1"
-                             " normalisation)", choices=ACTOR_HEADS)  # fmt: skip
+                             " normalisation)", choices=ACTOR_HEADS,
+                             space=Choice(ACTOR_HEADS))  # fmt: skip
     actor_norm: bool = option(True, "LayerNorm on the actor's input; false is the paper's plain linear actor")
     proprio: bool = option(True, "append proprioception (elevation / arm position) to ACTOR's and LOOKAHEAD's"
                            " input")  # fmt: skip
     policy_clip: float = option(10.0, "gradient-norm clip on the actor's weights", bound=POSITIVE)
     reward_scale: float = option(1.0, "multiplies the REINFORCE reward R = correct(y_T) - baseline")
     baseline: str = option("batch", "REINFORCE baseline: batch (leave-one-out batch mean) or majority (the"
-                           " paper's)", choices=BASELINES)  # fmt: skip
+                           " paper's)", choices=BASELINES,
+                           space=Choice(BASELINES))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -230,23 +239,27 @@ class LookaheadConfig(PolicyConfig):
     """
 
     lam: float = option(1.5, "weight of the look-ahead loss on SENSOR and AGGREGATOR", bound=NON_NEGATIVE,
-                        key="lambda")  # fmt: skip
-    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}")
+                        key="lambda", space=Uniform(0.0, 3.0))  # fmt: skip
+    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}",
+                                 space=Choice((True, False)))
 
 
 @dataclass(frozen=True)
 class PriorConfig(Config):
     """The prior per-pose methods (Transinformation, SeqDP): classifier bank and Monte Carlo."""
 
-    lr: float = option(1e-3, "Adam learning rate of the per-pose classifiers", bound=POSITIVE)
+    lr: float = option(1e-3, "Adam learning rate of the per-pose classifiers", bound=POSITIVE,
+                       space=LogUniform(1e-4, 1e-2))
     l2: float = option(1e-3, "L2 strength on each pose's weights (0.5 · l2 · ‖W_pose‖² in its loss)",
-                       bound=NON_NEGATIVE)  # fmt: skip
+                       bound=NON_NEGATIVE, space=LogUniform(1e-5, 1e-1))  # fmt: skip
     epochs: int = option(30, "at most this many epochs", bound=POSITIVE)
     patience: int = option(5, "stop when no pose's validation log-loss improved for this many epochs",
                            bound=NON_NEGATIVE)  # fmt: skip
     batch_size: int = option(128, "training instances (each with all its poses) per step", bound=POSITIVE)
-    mc_samples: int = option(32, "Monte Carlo draws per episode and step", bound=POSITIVE)
-    mc_pool_per_class: int = option(100, "training instances per class kept for the draws (<= 0: all)")
+    mc_samples: int = option(32, "Monte Carlo draws per episode and step", bound=POSITIVE,
+                            space=Choice((16, 32, 64)))
+    mc_pool_per_class: int = option(100, "training instances per class kept for the draws (<= 0: all)",
+                                   space=Choice((50, 100, 200)))
     mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)",
                            bound=POSITIVE)  # fmt: skip
 

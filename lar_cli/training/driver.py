@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 
@@ -23,6 +23,9 @@ from lar_cli.methods.base import TrainContext
 from lar_cli.provenance import sha256_file, utc_now
 from lar_cli.runs import RunDir
 from lar_cli.training.configs import C, dataset_kind
+
+# Training reads only these: the test split is for evaluation, never for fitting or selection.
+TRAINING_SPLITS = ("train", "val")
 
 # Keys of config.json that must agree for --resume to continue a run (not "created").
 _IDENTITY = ("method", "data_sha256", "seed", "T", "hparams")
@@ -128,8 +131,12 @@ def train_run(
     overwrite: bool = False,
     device: str = "cpu",
     quiet: bool = False,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
 ) -> RunDir:
-    """Train ``method`` on the view grid ``data_path`` into a run directory and return it."""
+    """Train ``method`` on the view grid ``data_path`` into a run directory and return it.
+
+    ``on_epoch`` hears every epoch's metrics record of a method trained by epochs.
+    """
     impl = get_method(method)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise LarError(f"--device {device}: no CUDA device is available here (use --device cpu)")
@@ -139,11 +146,11 @@ def train_run(
             f" with --method {method}"
         )
     data_path = Path(data_path)
-    grid = open_viewgrid(data_path)
+    grid = open_viewgrid(data_path, TRAINING_SPLITS)
     meta = grid.meta
     T = meta.default_T if T is None else int(T)
     check_T(T, meta.grid.shape)
-    for split in ("train", "val"):
+    for split in TRAINING_SPLITS:
         if grid.sizes[split] < 2:
             raise file_error(data_path, f"/{split}: {grid.sizes[split]} instances; training needs at least 2")
     kind = dataset_kind(meta)
@@ -165,7 +172,7 @@ def train_run(
         return run
     context = TrainContext(
         run=run, meta=meta, train=grid.load_split("train"), val=grid.load_split("val"),
-        config=hparams, seed=int(seed), T=T, device=device, quiet=quiet,
+        config=hparams, seed=int(seed), T=T, device=device, quiet=quiet, on_epoch=on_epoch,
     )
     impl.train(context)
     run.mark_finished(_summary(run))

@@ -283,3 +283,5 @@ def fit(context: "TrainContext", recipe: Recipe) -> None:
             state["bad_epochs"] += 1
         run.append_metrics(record)
         run.save_checkpoint("last", _checkpoint(model, optimizer, state, generator))
+        if context.on_epoch is not None:
+            context.on_epoch(record)

@@ -1,0 +1,267 @@
+"""lar tune: the declared search space and --space edits, seeded random search, resuming after
+a kill -9, the test split never read, workers sharing a study, the outputs and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import optuna
+import pytest
+
+from lar_cli import tune as tuning
+from lar_cli.data.synthetic import split_sizes
+from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, open_viewgrid, write_viewgrid
+from lar_cli.env import block_motions
+from lar_cli.errors import LarError
+from lar_cli.training.configs import LookaheadConfig, NeuralConfig, PriorConfig
+from lar_cli.training.space import Choice, IntUniform, LogUniform, Uniform
+from tests.conftest import kill_group, lar_subprocess, run_cli, wait_for
+
+# A few tenths of a second per trial on the planted file.
+SMALL = {"max_epochs": 3, "hidden": 16, "batch_size": 8, "val_starts": 4, "min_epoch_episodes": 64}
+
+
+def planted_grid(path: Path, dataset: str = "planted", seed: int = 0, instances: int = 120) -> Path:
+    """Every view shows its class's prototype plus noise: any working learning rate finds it,
+    one too small to move the weights in three epochs stays near chance."""
+    classes, dim = 4, 8
+    rng = np.random.default_rng(seed)
+    prototypes = rng.normal(size=(classes, dim))
+    labels = rng.permutation(np.arange(instances) % classes)
+    feats = prototypes[labels][:, None, None, :] + 0.8 * rng.normal(size=(instances, 2, 3, dim))
+    meta = ViewGridMeta(dataset, GridSpec((0, 180), (0, 120, 240), True, True), [f"c{c}" for c in range(classes)],
+                        dim, block_motions(1, 1), default_T=2, proprio_axis="elevation")  # fmt: skip
+    sizes, splits, start = split_sizes(instances), {}, 0
+    for name in SPLITS:
+        part = slice(start, start + sizes[name])
+        splits[name] = SplitData(feats[part].astype(np.float16), labels[part].astype(np.int64),
+                                 [f"{dataset}/{i}" for i in range(part.start, part.stop)])  # fmt: skip
+        start += sizes[name]
+    write_viewgrid(path, meta, splits)
+    return path
+
+
+@pytest.fixture(scope="module")
+def planted(tmp_path_factory) -> Path:
+    return planted_grid(tmp_path_factory.mktemp("data") / "planted.h5")
+
+
+def space_file(folder: Path, spec: dict, name: str = "space.json") -> Path:
+    path = folder / name
+    path.write_text(json.dumps(spec))
+    return path
+
+
+def lr_only(folder: Path, low: float = 1e-6, high: float = 1e-1) -> Path:
+    """Only the learning rate searched, every other option fixed small."""
+    return space_file(folder, {"declared": False, "search": {"lr": {"log": [low, high]}}, "fixed": SMALL})
+
+
+def trials_csv(result: tuning.TuneResult) -> list[dict[str, str]]:
+    with open(result.target.folder / "trials.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def files_under(folder: Path) -> set[Path]:
+    return {p for p in folder.rglob("*")} if folder.exists() else set()
+
+
+# ------------------------------------------------------------------------------------- the space
+
+
+def test_each_family_declares_its_search_space_beside_its_fields():
+    space = tuning.declared_space(LookaheadConfig)
+    assert isinstance(space["lr"], LogUniform) and isinstance(space["weight_decay"], LogUniform)
+    assert isinstance(space["dropout"], Uniform) and isinstance(space["lambda"], Uniform)
+    assert space["detach_target"] == Choice((True, False)) and isinstance(space["cell"], Choice)
+    assert {"actor_head", "baseline", "batch_size", "view_dropout"} <= set(space)
+    assert set(tuning.declared_space(PriorConfig)) == {"lr", "l2", "mc_samples", "mc_pool_per_class"}
+    assert "cell" not in tuning.declared_space(NeuralConfig)  # the single-view net has no memory
+    for config_class in (LookaheadConfig, PriorConfig):  # every declared range is valid for its field
+        tuning.build_space(config_class())
+
+
+def test_a_space_file_narrows_replaces_and_fixes():
+    space = tuning.build_space(LookaheadConfig(), {"search": {"lr": [1e-3, 1e-2], "hidden": [8, 32],
+                                                              "dropout": {"choice": [0.0, 0.5]}},
+                                                   "fixed": {"max_epochs": 2, "cell": "lstm"}})  # fmt: skip
+    assert space.ranges["lr"] == LogUniform(1e-3, 1e-2)  # keeps the declared log scale
+    assert space.ranges["hidden"] == IntUniform(8, 32)  # an int option gets an integer range
+    assert space.ranges["dropout"] == Choice((0.0, 0.5)) and "cell" not in space.ranges
+    assert space.fixed == {"max_epochs": 2, "cell": "lstm"}
+    only = tuning.build_space(LookaheadConfig(), {"declared": False, "search": {"lambda": [0, 1]}})
+    assert list(only.ranges) == ["lambda"]
+
+
+@pytest.mark.parametrize("spec, message", [
+    ({"search": {"nope": [1, 2]}}, r"unknown key 'nope' \(valid keys: .*actor_head.*weight_decay"),
+    ({"fixed": {"nope": 1}}, r"unknown key 'nope'"),
+    ({"search": {"lr": [0.1, 0.01]}}, r"lr: the range 0.1..0.01 is empty"),
+    ({"search": {"cell": {"choice": []}}}, r"cell: the range is empty"),
+    ({"search": {"lr": ["a", "b"]}}, r"lr: a log range is two numbers"),
+    ({"search": {"lr": {"log": [0, 1]}}}, r"log range must be above 0"),
+    ({"search": {"cell": ["rnn", "gru"]}}, r"cell range: bad option cell='gru'"),
+    ({"search": {"hidden": [1.5, 4]}}, r"integer range needs integer ends"),
+    ({"search": {"dropout": [0.0, 1.0]}}, r"dropout range: bad option dropout=1.0 \(must be in \[0, 1\)\)"),
+    ({"fixed": {"batch_size": 1}}, r"fixed: bad option batch_size=1"),
+    ({"search": {"lr": 3}}, r"lr: expected \[low, high\]"),
+    ({"grid": {}}, r"unknown section 'grid'"),
+    ({"declared": False}, r"nothing left to search"),
+])  # fmt: skip
+def test_a_bad_space_is_one_line_error(spec, message):
+    with pytest.raises(LarError, match=message):
+        tuning.build_space(LookaheadConfig(), spec, "space.json")
+
+
+# ------------------------------------------------------------------------------------- searching
+
+
+def test_a_small_study_finds_the_planted_region_and_keeps_it(tmp_path, planted):
+    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=6, space_file=lr_only(tmp_path),
+                         quiet=True)  # fmt: skip
+    rows = trials_csv(result)
+    assert [r["state"] for r in rows] == ["COMPLETE"] * 6 and result.done == 6
+    by_lr = sorted(rows, key=lambda r: float(r["lr"]))
+    assert float(by_lr[0]["lr"]) < 1e-5 < 1e-3 < float(by_lr[-1]["lr"])  # the draws span the range
+    best = json.loads((result.target.folder / "best.json").read_text())
+    assert best["chosen_on"] == "validation" and best["val_acc"] == max(float(r["val_acc"]) for r in rows)
+    assert best["hparams"]["lr"] > 1e-4  # a learning rate far too low does not win
+    assert best["val_acc"] > float(by_lr[0]["val_acc"]) + 0.2
+    assert {r["seed"] for r in rows} == {"0"} and all(float(r["seconds"]) > 0 for r in rows)
+    assert (result.target.folder / "trials.png").read_bytes()[:4] == b"\x89PNG"
+    # best.json is a config lar train accepts, and trains the chosen learning rate
+    run_cli("train", planted, "--method", "single-view", "--config", result.target.folder / "best.json",
+            "--out", tmp_path / "run", "--quiet")  # fmt: skip
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["hparams"] == best["hparams"]
+
+
+def test_the_same_seed_gives_the_same_trials_and_a_rerun_continues(tmp_path, planted):
+    space = space_file(tmp_path, {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL})
+    params = []
+    for out, n in (("a", 3), ("b", 3), ("b", 5)):  # b's rerun asks for 5: it adds two
+        result = tuning.tune(planted, "single-view", tmp_path / out, n_trials=n, seed=7, space_file=space, quiet=True)
+        params.append([{k: r[k] for k in ("trial", "lr", "dropout", "weight_decay")} for r in trials_csv(result)])
+    assert params[0] == params[1] and params[2][:3] == params[0] and len(params[2]) == 5
+    other = tuning.tune(planted, "single-view", tmp_path / "c", n_trials=3, seed=8, space_file=space, quiet=True)
+    assert [r["lr"] for r in trials_csv(other)] != [r["lr"] for r in params[0]]
+
+
+def test_a_prior_method_is_scored_on_validation_episodes(tmp_path, planted):
+    space = space_file(tmp_path, {"declared": False, "search": {"l2": [1e-4, 1e-2]},
+                                  "fixed": {"epochs": 3, "mc_samples": 4}})  # fmt: skip
+    result = tuning.tune(planted, "seqdp", tmp_path / "tune", n_trials=2, space_file=space, quiet=True)
+    assert result.done == 2 and 0.0 <= result.best <= 1.0
+
+
+def test_the_test_split_is_never_read(tmp_path, planted, monkeypatch):
+    """Every HDF5 access goes through h5py's Group; any of the test split's fails the trial."""
+    touched = []
+
+    def guard(original):
+        def guarded(self, name, *args):
+            key = name if isinstance(name, str) else ""
+            if (self.name.strip("/") + "/" + key.lstrip("/")).strip("/").split("/")[0] == "test":
+                touched.append(key)
+                raise AssertionError(f"lar tune read the test split ({key})")
+            return original(self, name, *args)
+        return guarded
+
+    for method in ("__getitem__", "__contains__"):
+        monkeypatch.setattr(h5py.Group, method, guard(getattr(h5py.Group, method)))
+    with pytest.raises(AssertionError):  # the instrument works: a full open checks the test split
+        open_viewgrid(planted)
+    touched.clear()
+    for method, spec in (("single-view", {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL}),
+                         ("seqdp", {"fixed": {"epochs": 2, "mc_samples": 4}})):  # fmt: skip
+        result = tuning.tune(planted, method, tmp_path / "tune", n_trials=2,
+                             space_file=space_file(tmp_path, spec, f"{method}.json"), quiet=True)  # fmt: skip
+        assert [r["state"] for r in trials_csv(result)] == ["COMPLETE", "COMPLETE"]  # a failed trial would hide it
+    assert touched == []
+
+
+# ------------------------------------------------------------------------------------- bad input
+
+
+def test_another_data_file_or_T_is_refused_and_nothing_written(tmp_path, planted):
+    space = lr_only(tmp_path)
+    tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=1, space_file=space, quiet=True)
+    before = {p: p.stat().st_mtime_ns for p in files_under(tmp_path / "tune")}
+    other = planted_grid(tmp_path / "other.h5", seed=3)  # the same dataset name, other contents
+    result = run_cli("tune", other, "--method", "single-view", "--out", tmp_path / "tune", "--space", space,
+                     "--trials", 2, expect=2)  # fmt: skip
+    assert "was started on another data file (sha256" in result.output and len(result.output.splitlines()) == 1
+    result = run_cli("tune", planted, "--method", "single-view", "--out", tmp_path / "tune", "--space", space,
+                     "--T", 3, expect=2)  # fmt: skip
+    assert "is for T=2, not T=3" in result.output
+    assert {p: p.stat().st_mtime_ns for p in files_under(tmp_path / "tune")} == before
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--method", "nope"), "unknown method 'nope'"),
+    (("--method", "chance"), "no hyper-parameters to search"),
+    (("--method", "lookahead-active-rnn-average"), "tune 'lookahead-active-rnn'"),
+    (("--method", "single-view", "--T", "99"), "T=99 is outside"),
+    (("--method", "single-view", "--trials", "0"), "--trials must be at least 1"),
+    (("--method", "single-view", "--space", "missing.json"), "missing.json: no such file"),
+    (("--method", "single-view", "--storage", "nodb://x"), "--storage nodb://x: cannot open it"),
+])  # fmt: skip
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, planted, args, message):
+    result = run_cli("tune", planted, *args, "--out", tmp_path / "tune", expect=2)
+    assert message in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "tune").exists()
+
+
+# ------------------------------------------------------------------------------------- faults
+
+
+@pytest.mark.slow
+def test_a_kill_9_mid_trial_fails_that_trial_and_the_rerun_finishes_the_study(tmp_path, planted):
+    space = space_file(tmp_path, {"declared": False, "search": {"lr": {"log": [1e-3, 1e-1]}},
+                                  "fixed": {**SMALL, "max_epochs": 40, "patience": 40}})  # fmt: skip
+    args = ("tune", planted, "--method", "single-view", "--trials", 3, "--out", tmp_path / "tune", "--space", space,
+            "--quiet")  # fmt: skip
+    folder = tmp_path / "tune" / "planted" / "single-view"
+    proc = lar_subprocess(*args, start_new_session=True)
+    try:  # trial 0 done and trial 1 a few epochs in
+        wait_for(lambda: len((folder / "trials" / "0001" / "metrics.jsonl").read_text().splitlines()) >= 2
+                 if (folder / "trials" / "0001" / "metrics.jsonl").is_file() else False, 120, "trial 1 to train")
+    finally:
+        kill_group(proc)
+    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=3, space_file=space, quiet=True)
+    rows = trials_csv(result)
+    assert result.stale == [1] and result.done == 3
+    assert [r["state"] for r in rows] == ["COMPLETE", "FAIL", "COMPLETE", "COMPLETE"]
+    assert rows[1]["error"] == "interrupted" and rows[2]["lr"] == rows[1]["lr"]  # its draw is tried again
+    assert not (folder / "trials" / "0001").exists()  # the half-trained run is gone
+
+
+@pytest.mark.slow
+def test_two_local_workers_share_one_study(tmp_path, planted):
+    space = space_file(tmp_path, {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL})
+    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=4, space_file=space, jobs=2, quiet=True)
+    assert result.done == 4 and [r["state"] for r in trials_csv(result)] == ["COMPLETE"] * 4
+    storage = optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(tuning.journal_path(result.target))))
+    study = optuna.load_study(study_name=result.target.study_name, storage=storage)
+    assert len({t.user_attrs["pid"] for t in study.trials}) == 2  # both workers ran trials
+
+
+# ------------------------------------------------------------------------------------- the CLI
+
+
+def test_lar_tune_end_to_end_and_summary(tmp_path, planted):
+    space = lr_only(tmp_path, 1e-3, 1e-1)
+    out = tmp_path / "tune"
+    result = run_cli("tune", planted, "--method", "single-view", "--trials", 2, "--out", out, "--space", space)
+    assert "planted/single-view: 2 trials done, best validation accuracy at T=2" in result.output
+    assert {p.name for p in (out / "planted" / "single-view").iterdir()} >= {"best.json", "trials.csv",
+                                                                            "trials.png", "trials"}
+    table = run_cli("tune", "--summary", out).output.splitlines()
+    assert table[0].startswith("| dataset | method | T | trials | val acc |")
+    assert table[2].startswith("| planted | single-view | 2 | 2 |") and "lr=" in table[2]
+    assert "needs DATA.h5 and --method" in run_cli("tune", expect=2).output
+    assert "holds no tuned study" in run_cli("tune", "--summary", tmp_path, expect=2).output

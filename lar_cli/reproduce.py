@@ -11,6 +11,7 @@ final tables cost nothing when rerun.
 from __future__ import annotations
 
 import concurrent.futures as futures
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ class Job:
     method: str
     seed: int
     run_dir: Path
+    config_file: Path | None = None  # the method's tuned best.json (lar reproduce --tuned); None: defaults
 
     @property
     def name(self) -> str:
@@ -65,7 +67,8 @@ def train_job(job: Job) -> None:
         from lar_cli.training import train_run
     except ImportError:
         raise LarError("this build of lar has no training driver (lar_cli.training)") from None
-    train_run(job.data, job.method, job.run_dir, seed=job.seed, resume=True, quiet=True)
+    train_run(job.data, job.method, job.run_dir, seed=job.seed, config_file=job.config_file, resume=True,
+              quiet=True)  # fmt: skip
 
 
 def training_methods(methods: str | Sequence[str]) -> list[str]:
@@ -83,33 +86,46 @@ def training_methods(methods: str | Sequence[str]) -> list[str]:
 
 
 def _check_resumable(job: Job, data_sha: str) -> None:
-    """A finished run in the way must be this very job's, never one from other data or seed."""
+    """A finished run in the way must be this very job's, never one from other data, seed or
+    (for a tuned job) other hyper-parameters."""
     run = RunDir(job.run_dir)
     if not run.config_path.is_file():
         return
     config = run.read_config()
     mine = {"method": job.method, "seed": job.seed, "data_sha256": data_sha}
+    if job.config_file is not None:
+        from lar_cli.training.driver import read_config_file
+
+        mine["hparams"] = read_config_file(job.config_file)
     other = {k: config.get(k) for k in mine}
     if other != mine:
         raise file_error(run.path, f"holds a different run ({other}); use another --out or remove it")
 
 
 def plan(data_files: Sequence[str | Path], methods: str | Sequence[str], seeds: int,
-         out_dir: str | Path) -> list[Job]:
-    """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN."""
+         out_dir: str | Path, tuned: str | Path | None = None) -> list[Job]:
+    """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN; with
+    ``tuned`` (a ``lar tune`` TUNE_DIR), each method's chosen config where it has one."""
     if seeds < 1:
         raise LarError(f"--seeds must be at least 1, not {seeds}")
     names = training_methods(methods)
     jobs, datasets = [], {}
     for data in map(Path, data_files):
-        dataset = open_viewgrid(data).meta.dataset
+        meta = open_viewgrid(data).meta
+        dataset = meta.dataset
         if dataset in datasets:
             raise file_error(data, f"is dataset '{dataset}' again (also {datasets[dataset]}); give each once")
         datasets[dataset] = data
         data_sha = data_sha256(data)
         for method in names:
+            config_file = None
+            if tuned is not None:
+                from lar_cli.tune import tuned_config
+
+                config_file = tuned_config(tuned, data, data_sha, dataset, method, meta.default_T)
             for seed in range(seeds):
-                job = Job(data.resolve(), dataset, method, seed, Path(out_dir) / "runs" / dataset / method / f"seed{seed}")
+                job = Job(data.resolve(), dataset, method, seed, Path(out_dir) / "runs" / dataset / method / f"seed{seed}",
+                          config_file)  # fmt: skip
                 _check_resumable(job, data_sha)
                 jobs.append(job)
     return jobs
@@ -205,8 +221,10 @@ def write_results(records: list[dict[str, Any]], out_dir: Path, steps: Sequence[
 
     table = build_table(records, steps)
     paths = [out_dir / "results.md", out_dir / "results.tex", out_dir / "accuracy.png", out_dir / "results.json"]
-    write_text_atomic(paths[0], render(table, "md"))
-    write_text_atomic(paths[1], render(table, "latex"))
+    configs = settings.get("configs")
+    note = f"configs: {json.dumps(configs)}" if configs else ""  # which config every row used
+    write_text_atomic(paths[0], (f"<!-- {note} -->\n" if note else "") + render(table, "md"))
+    write_text_atomic(paths[1], (f"% {note}\n" if note else "") + render(table, "latex"))
     plot_accuracy(records, paths[2])
     write_json_atomic(paths[3], {"lar_version": __version__, "created": utc_now(), "settings": settings,
                                  "records": records})
@@ -249,11 +267,15 @@ def prepare_builtin_benchmark(
 def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int = 5,
               methods: str | Sequence[str] = "all", n_jobs: int = 1, launcher: str = "local",
               slurm: SlurmOptions = SlurmOptions(), steps: Sequence[int] = (2, 3, 5), starts: str | int = "all",
-              trainer: Trainer | None = None, quiet: bool = False) -> tuple[Outcome, list[Path]]:
-    """Train what is missing, evaluate every run and write the results into ``out_dir``."""
+              trainer: Trainer | None = None, quiet: bool = False,
+              tuned: str | Path | None = None) -> tuple[Outcome, list[Path]]:
+    """Train what is missing, evaluate every run and write the results into ``out_dir``.
+
+    With ``tuned``, every method trains with its config chosen on validation by ``lar tune``
+    (defaults where it has no study: the table marks those rows)."""
     out = Path(out_dir)
     files = [Path(f) for f in data_files] or prepare_builtin_benchmark(out / "data", quiet=quiet)
-    jobs = plan(files, methods, seeds, out)
+    jobs = plan(files, methods, seeds, out, tuned)
     outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)
     if outcome.failed:
         name, message = next(iter(outcome.failed.items()))
@@ -266,4 +288,10 @@ def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int 
     records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet)
     settings = {"data": [str(f) for f in files], "seeds": seeds, "methods": training_methods(methods),
                 "launcher": launcher, "jobs": n_jobs, "steps": list(steps), "starts": starts}
+    if tuned is not None:
+        from lar_cli.tune import config_provenance, mark_untuned
+
+        settings["tuned"] = str(tuned)
+        settings["configs"] = config_provenance(jobs)
+        mark_untuned(records, settings["configs"])
     return outcome, write_results(records, out, steps, settings)

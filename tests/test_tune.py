@@ -265,3 +265,50 @@ def test_lar_tune_end_to_end_and_summary(tmp_path, planted):
     assert table[2].startswith("| planted | single-view | 2 | 2 |") and "lr=" in table[2]
     assert "needs DATA.h5 and --method" in run_cli("tune", expect=2).output
     assert "holds no tuned study" in run_cli("tune", "--summary", tmp_path, expect=2).output
+
+
+# ------------------------------------------------------------------------------------- lar reproduce --tuned
+
+
+def test_reproduce_tuned_trains_the_chosen_configs_and_marks_the_defaults(tmp_path, planted, monkeypatch):
+    from lar_cli import reproduce as rep
+    from lar_cli.runs import RunDir
+    from lar_cli.training import train_run
+
+    tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=2, space_file=lr_only(tmp_path, 1e-3, 1e-1),
+                quiet=True)  # fmt: skip
+    small = space_file(tmp_path, SMALL, "small.json")
+    real = rep.train_job
+
+    def trainer(job):  # the tuned job as lar reproduce trains it; the untuned one small, to stay fast
+        if job.config_file is not None or job.method == "chance":
+            return real(job)
+        train_run(job.data, job.method, job.run_dir, seed=job.seed, config_file=small, resume=True, quiet=True)
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(rep, "train_job", trainer)
+    result = run_cli("reproduce", planted, "--methods", "chance,single-view,random-recurrent", "--seeds", 1,
+                     "--out", out, "--tuned", tmp_path / "tune", "--steps", "1,2", "--quiet")  # fmt: skip
+    best = json.loads((tmp_path / "tune" / "planted" / "single-view" / "best.json").read_text())
+    trained = RunDir(out / "runs" / "planted" / "single-view" / "seed0").read_config()["hparams"]
+    assert trained == best["hparams"]
+    lines = result.output.splitlines()
+    assert lines[0].startswith("<!-- configs: ") and '"config": "tuned"' in lines[0] and '"chosen_on": "validation"' in lines[0]
+    rows = {line.split("|")[2].strip(): line for line in lines if line.startswith("|")}
+    assert {"Random views (recurrent) (defaults)", "Single view (neural net)", "Chance"} <= set(rows)  # chance: nothing to tune
+    settings = json.loads((out / "results.json").read_text())["settings"]
+    assert settings["configs"]["planted/single-view"]["config"] == "tuned"
+    assert settings["configs"]["planted/random-recurrent"] == {"config": "defaults"}
+    # a best.json chosen on another file is refused
+    other = planted_grid(tmp_path / "other.h5", seed=5)
+    assert "was chosen on another data file" in run_cli("reproduce", other, "--methods", "single-view", "--out",
+                                                        tmp_path / "o2", "--tuned", tmp_path / "tune", expect=2).output
+
+
+def test_prune_stops_trials_below_the_median(tmp_path, planted):
+    space = space_file(tmp_path, {"declared": False, "search": {"lr": {"log": [1e-7, 1e-1]}},
+                                  "fixed": {**SMALL, "max_epochs": 6, "patience": 6}})  # fmt: skip
+    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=8, space_file=space, prune=True,
+                         quiet=True)  # fmt: skip
+    states = [r["state"] for r in trials_csv(result)]
+    assert result.done == 8 and "PRUNED" in states and states[:3] == ["COMPLETE"] * 3  # 3 startup trials

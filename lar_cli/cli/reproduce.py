@@ -24,10 +24,12 @@ from lar_cli.reproduce import SlurmOptions, reproduce
 @click.option("--slurm-cpus", default=2, show_default=True, help="CPUs per SLURM job (= its torch threads).")
 @click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
 @click.option("--starts", default="all", show_default=True, help="Evaluation start poses: all, spread or K.")
+@click.option("--tuned", type=click.Path(file_okay=False), default=None,
+              help="A lar tune TUNE_DIR: train every method with its config chosen on validation.")  # fmt: skip
 @quiet_option
 def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: int, launcher: str,
             slurm_partition: str | None, slurm_time: int, slurm_cpus: int, steps: str, starts: str,
-            quiet: bool) -> None:
+            tuned: str | None, quiet: bool) -> None:
     """Reproduce Table 1 on the view-grid files DATA (the built-in benchmark without DATA).
 
     Finished runs are skipped, so an interrupted reproduction resumes when rerun.
@@ -37,10 +39,11 @@ def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: i
       lar reproduce --jobs 2                           # the built-in benchmark, into lar-out/
       lar reproduce sun360.h5 germs.h5 --out table1     # your prepared files
       lar reproduce sun360.h5 --launcher slurm --slurm-partition gpu
+      lar reproduce sun360.h5 --tuned tune             # configs chosen by lar tune
     """
     slurm = SlurmOptions(partition=slurm_partition, time_min=slurm_time, cpus=slurm_cpus)
     outcome, paths = reproduce(data, out, seeds, methods, n_jobs, launcher, slurm, parse_steps(steps),
-                               parse_starts(starts), quiet=quiet)
+                               parse_starts(starts), quiet=quiet, tuned=tuned)
     if not quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)
     click.echo(paths[0].read_text(encoding="utf-8"), nl=False)

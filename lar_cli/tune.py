@@ -32,7 +32,11 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import optuna
-from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
+from optuna.distributions import (
+    CategoricalDistribution,
+    FloatDistribution,
+    IntDistribution,
+)
 from optuna.trial import TrialState
 
 from lar_cli import __version__
@@ -40,7 +44,13 @@ from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.errors import LarError, file_error
 from lar_cli.methods import get_method
 from lar_cli.progress import progress_enabled
-from lar_cli.provenance import atomic_path, sha256_file, utc_now, write_json_atomic, write_text_atomic
+from lar_cli.provenance import (
+    atomic_path,
+    sha256_file,
+    utc_now,
+    write_json_atomic,
+    write_text_atomic,
+)
 from lar_cli.training.configs import Config, dataset_kind, parse_value, user_key
 from lar_cli.training.driver import TRAINING_SPLITS, check_T, read_config_file
 from lar_cli.training.space import Choice, IntUniform, LogUniform, Range, Uniform

@@ -14,7 +14,14 @@ import pytest
 
 from lar_cli import tune as tuning
 from lar_cli.data.synthetic import split_sizes
-from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, open_viewgrid, write_viewgrid
+from lar_cli.data.viewgrid import (
+    SPLITS,
+    GridSpec,
+    SplitData,
+    ViewGridMeta,
+    open_viewgrid,
+    write_viewgrid,
+)
 from lar_cli.env import block_motions
 from lar_cli.errors import LarError
 from lar_cli.training.configs import LookaheadConfig, NeuralConfig, PriorConfig
@@ -312,3 +319,12 @@ def test_prune_stops_trials_below_the_median(tmp_path, planted):
                          quiet=True)  # fmt: skip
     states = [r["state"] for r in trials_csv(result)]
     assert result.done == 8 and "PRUNED" in states and states[:3] == ["COMPLETE"] * 3  # 3 startup trials
+
+
+def test_a_database_storage_holds_the_study_and_a_rerun_continues_it(tmp_path, planted):
+    url = f"sqlite:///{tmp_path / 'studies.db'}"
+    space = lr_only(tmp_path, 1e-3, 1e-1)
+    first = tuning.tune(planted, "single-view", tmp_path / "a", n_trials=1, space_file=space, storage=url, quiet=True)
+    assert not tuning.journal_path(first.target).exists()  # the study is in the database
+    again = tuning.tune(planted, "single-view", tmp_path / "b", n_trials=2, space_file=space, storage=url, quiet=True)
+    assert again.done == 2 and [r["trial"] for r in trials_csv(again)] == ["0", "1"]

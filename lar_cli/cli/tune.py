@@ -47,7 +47,9 @@ def command(data: str | None, method: str | None, n_trials: int, T: int | None, 
       lar tune sun360.h5 --method active-rnn --space narrow.json --sampler tpe --prune
       lar tune --summary tune
     """
-    from lar_cli import tune as tuning  # Optuna is imported only by the command that needs it
+    from lar_cli import (
+        tune as tuning,  # Optuna is imported only by the command that needs it
+    )
 
     if summary_dir is not None:
         click.echo(tuning.summary_table(summary_dir), nl=False)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Callable
 
 from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta
@@ -22,3 +23,6 @@ class TrainContext:
     T: int
     device: str = "cpu"
     quiet: bool = False
+    # called with each epoch's metrics record once it is saved (lar tune's pruning listens);
+    # an exception it raises stops training, the epoch's checkpoint kept
+    on_epoch: Callable[[dict[str, Any]], None] | None = None

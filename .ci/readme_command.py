@@ -12,8 +12,12 @@ from pathlib import Path
 def first_screen_commands(readme: str) -> list[str]:
     """The command lines of the README's fenced ``bash`` blocks, in order (comments dropped)."""
     blocks = re.findall(r"```bash\n(.*?)```", readme, flags=re.S)
-    return [line.strip() for block in blocks for line in block.splitlines()
-            if line.strip() and not line.lstrip().startswith("#")]
+    return [
+        line.strip()
+        for block in blocks
+        for line in block.splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
 
 
 def main(path: str, which: str) -> None:

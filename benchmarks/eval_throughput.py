@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.data.motions import block_motions
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
 from lar_cli.methods.base import Rollout
@@ -46,10 +46,19 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
-    meta = ViewGridMeta("bench", GridSpec(tuple(range(12)), tuple(range(12)), False, True),
-                        [f"c{i}" for i in range(26)], 1024, block_motions(2, 3), 5)
-    split = SplitData(rng.normal(size=(args.instances, 12, 12, 1024)).astype(np.float16),
-                      rng.integers(0, 26, args.instances), [str(i) for i in range(args.instances)])
+    meta = ViewGridMeta(
+        "bench",
+        GridSpec(tuple(range(12)), tuple(range(12)), False, True),
+        [f"c{i}" for i in range(26)],
+        1024,
+        block_motions(2, 3),
+        5,
+    )
+    split = SplitData(
+        rng.normal(size=(args.instances, 12, 12, 1024)).astype(np.float16),
+        rng.integers(0, 26, args.instances),
+        [str(i) for i in range(args.instances)],
+    )
     env = ViewGridEnv(split, meta)
     agent = RandomWalkLinear(torch.from_numpy(rng.normal(size=(1024, 26)).astype(np.float32)))
     rows = []
@@ -57,8 +66,9 @@ def main() -> None:
         ("chunks of 4096 (lar eval)", Protocol("all", chunk=4096), None),
         ("one episode at a time", Protocol("all", chunk=1), args.baseline_episodes),
     ):
-        sub = env if limit is None else ViewGridEnv(
-            SplitData(split.feats[:1], split.labs[:1], split.ids[:1]), meta)  # 144 episodes per instance
+        sub = (
+            env if limit is None else ViewGridEnv(SplitData(split.feats[:1], split.labs[:1], split.ids[:1]), meta)
+        )  # 144 episodes per instance
         began = time.perf_counter()
         if limit is None:
             _, n = accuracy_per_step(agent, sub, 5, protocol, quiet=True)
@@ -71,8 +81,10 @@ def main() -> None:
     print(f"{'protocol':<28}{'episodes':>10}{'seconds':>10}{'episodes/s':>14}")
     for label, n, seconds, rate in rows:
         print(f"{label:<28}{n:>10}{seconds:>10.2f}{rate:>14.0f}")
-    print(f"speed-up of chunked evaluation over the per-episode loop: {rows[0][3] / rows[1][3]:.0f}x"
-          f" (T=5, 35 moves, {args.threads} thread(s))")
+    print(
+        f"speed-up of chunked evaluation over the per-episode loop: {rows[0][3] / rows[1][3]:.0f}x"
+        f" (T=5, 35 moves, {args.threads} thread(s))"
+    )
 
 
 if __name__ == "__main__":

@@ -70,7 +70,10 @@ def measure(code: str, folder: Path) -> tuple[float, float]:
     """(seconds, peak RSS MiB) of ``code`` run in a fresh interpreter."""
     out = subprocess.run(
         [sys.executable, "-c", MEASURE, code, str(folder)],
-        check=True, capture_output=True, text=True, env={"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"},
+        check=True,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"},
     ).stdout.split()
     return float(out[-2]), float(out[-1])
 
@@ -86,14 +89,18 @@ def main() -> None:
         start = time.perf_counter()
         write_release(folder, args.objects, args.frames, args.dim)
         size = sum(p.stat().st_size for p in folder.glob("*.mat")) / 2**20
-        print(f"release: {args.objects} objects x 6 videos x {args.frames} frames x {args.dim}-d,"
-              f" {size:.0f} MiB of v7.3 files (written in {time.perf_counter() - start:.1f} s)")
+        print(
+            f"release: {args.objects} objects x 6 videos x {args.frames} frames x {args.dim}-d,"
+            f" {size:.0f} MiB of v7.3 files (written in {time.perf_counter() - start:.1f} s)"
+        )
         base = measure(BASELINE, folder)
         ours = measure(OURS, folder)
         out = folder / "out.h5"
         print("| step | seconds | peak RSS MiB |\n| --- | --- | --- |")
         print(f"| baseline: load both feature matrices whole | {base[0]:.2f} | {base[1]:.0f} |")
-        print(f"| prepare_germs (read, bin, write {out.stat().st_size / 2**20:.0f} MiB) | {ours[0]:.2f} | {ours[1]:.0f} |")
+        print(
+            f"| prepare_germs (read, bin, write {out.stat().st_size / 2**20:.0f} MiB) | {ours[0]:.2f} | {ours[1]:.0f} |"
+        )
         print(f"| ratio ours / baseline | {ours[0] / base[0]:.2f} | {ours[1] / base[1]:.2f} |")
         print(json.dumps({"baseline": base, "prepare_germs": ours}))
 

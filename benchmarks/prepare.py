@@ -30,9 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO / "tests" / "fixtures" / "panoramas"
 
 
-def synthetic_root(
-    root: Path, n: int, size: tuple[int, int] = (256, 512), classes: int = 6
-) -> Path:
+def synthetic_root(root: Path, n: int, size: tuple[int, int] = (256, 512), classes: int = 6) -> Path:
     """``n`` smooth random-colour panoramas (H, W) in ``classes`` category folders."""
     rng = np.random.default_rng(0)
     for i in range(n):
@@ -73,8 +71,12 @@ def bench_projection(n_panos: int) -> dict:
                 diffs.append(np.abs(ref.astype(np.float32) - views[i, j]).mean())
     t_ref = time.perf_counter() - t
     n_views = len(panos) * 144
-    return {"ours": n_views / t_ours, "baseline": n_views / t_ref, "unit": "views/s",
-            "note": f"mean |diff| {np.mean(diffs):.3f} grey levels over {n_views} views"}
+    return {
+        "ours": n_views / t_ours,
+        "baseline": n_views / t_ref,
+        "unit": "views/s",
+        "note": f"mean |diff| {np.mean(diffs):.3f} grey levels over {n_views} views",
+    }
 
 
 def bench_googlenet(batch: int, reps: int) -> dict:
@@ -108,9 +110,12 @@ def bench_googlenet(batch: int, reps: int) -> dict:
     ips_ours, ips_ref = batch / best["ours"], batch / best["baseline"]
     f_ours, f_ref = outs["ours"], outs["baseline"]
     cos = (f_ours * f_ref).sum(1) / np.linalg.norm(f_ours, axis=1) / np.linalg.norm(f_ref, axis=1)
-    return {"ours": ips_ours, "baseline": ips_ref, "unit": "images/s",
-            "note": f"{ours.precision}, batch {batch}, best of {reps} interleaved; "
-                    f"min cosine vs fp32 {cos.min():.4f}"}
+    return {
+        "ours": ips_ours,
+        "baseline": ips_ref,
+        "unit": "images/s",
+        "note": f"{ours.precision}, batch {batch}, best of {reps} interleaved; min cosine vs fp32 {cos.min():.4f}",
+    }
 
 
 def run_child(root: Path, out: Path, workers: int | None) -> dict:
@@ -132,9 +137,7 @@ def run_child(root: Path, out: Path, workers: int | None) -> dict:
         "print(json.dumps({'seconds': dt, 'main_mib': me, 'worker_mib': kids}))\n"
     )
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    done = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
-    )
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -155,17 +158,22 @@ def main() -> None:
     rows.append(("projection 12x12 @224 (vs py360convert.e2p)", proj))
     goog = bench_googlenet(32, 2 if args.quick else 5)
     rows.append(("GoogLeNet features (vs plain fp32 eval)", goog))
-    rows.append((f"hog path, {n_hog} panos 512x256 (vs --workers 0)",
-                 {"ours": n_hog / e2e["seconds"], "baseline": n_hog / single["seconds"],
-                  "unit": "panoramas/s",
-                  "note": f"{e2e['seconds']:.1f} s end to end (target < 60 s); "
-                          f"{single['seconds']:.1f} s in one process"}))
+    rows.append(
+        (
+            f"hog path, {n_hog} panos 512x256 (vs --workers 0)",
+            {
+                "ours": n_hog / e2e["seconds"],
+                "baseline": n_hog / single["seconds"],
+                "unit": "panoramas/s",
+                "note": f"{e2e['seconds']:.1f} s end to end (target < 60 s); {single['seconds']:.1f} s in one process",
+            },
+        )
+    )
     print(f"\nmachine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end\n")
     print(f"{'benchmark':<48} {'ours':>10} {'baseline':>10} {'ratio':>7}  unit / note")
     for name, r in rows:
         ratio = r["ours"] / r["baseline"]
-        print(f"{name:<48} {r['ours']:>10.1f} {r['baseline']:>10.1f} {ratio:>6.1f}x"
-              f"  {r['unit']}; {r['note']}")
+        print(f"{name:<48} {r['ours']:>10.1f} {r['baseline']:>10.1f} {ratio:>6.1f}x  {r['unit']}; {r['note']}")
     print(f"\npeak memory (hog path, MiB)        {n_hog // 4:>5} panos {n_hog:>5} panos   ratio")
     for key, label in (("main_mib", "main process"), ("worker_mib", "largest worker")):
         print(f"  {label:<32} {small[key]:>10.0f} {e2e[key]:>11.0f}   {e2e[key] / small[key]:.2f}")

@@ -20,13 +20,13 @@ import time
 import numpy as np
 import torch
 
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
+from lar_cli.core.runs import RunDir
 from lar_cli.data.motions import block_motions
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, train_bank
 from lar_cli.methods.prior import InformationGainAgent
-from lar_cli.core.runs import RunDir
 
 SUN360_TEST, SUN360_TRAIN = 1800, 6474  # ~20% / ~72% of 8992 panoramas
 
@@ -55,8 +55,13 @@ def random_agent(args: argparse.Namespace, name: str, rng: np.random.Generator) 
         log_post, torch.ones((n_pool, n_poses), dtype=torch.bool), torch.arange(n_pool) % args.classes, args.classes
     )
     return InformationGainAgent(
-        bank, pool, torch.full((args.classes,), -float(np.log(args.classes))),
-        method.fuse_views, method.early_stop, defaults.mc_samples, defaults.mc_chunk,
+        bank,
+        pool,
+        torch.full((args.classes,), -float(np.log(args.classes))),
+        method.fuse_views,
+        method.early_stop,
+        defaults.mc_samples,
+        defaults.mc_chunk,
     )
 
 
@@ -108,15 +113,23 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     meta = ViewGridMeta(
-        "random", GridSpec(tuple(range(args.grid)), tuple(range(args.grid)), False, True),
-        [str(c) for c in range(args.classes)], args.feature_dim, block_motions(2, 3), args.T,
+        "random",
+        GridSpec(tuple(range(args.grid)), tuple(range(args.grid)), False, True),
+        [str(c) for c in range(args.classes)],
+        args.feature_dim,
+        block_motions(2, 3),
+        args.T,
     )
     env = ViewGridEnv(random_split(args.instances, args.grid, args.feature_dim, args.classes, rng), meta)
     starts = env.spread_starts(2)  # the 36 evaluation starts
     full = SUN360_TEST * len(starts)
-    print(f"{args.instances} instances x {len(starts)} starts, {args.grid}x{args.grid} grid, "
-          f"{args.feature_dim}-d, {env.n_moves} moves, T={args.T}, {args.threads} threads")
-    print(f"| method | batched episodes/s | naive episodes/s | speed-up | est. {SUN360_TEST}x{len(starts)} test episodes |")
+    print(
+        f"{args.instances} instances x {len(starts)} starts, {args.grid}x{args.grid} grid, "
+        f"{args.feature_dim}-d, {env.n_moves} moves, T={args.T}, {args.threads} threads"
+    )
+    print(
+        f"| method | batched episodes/s | naive episodes/s | speed-up | est. {SUN360_TEST}x{len(starts)} test episodes |"
+    )
     print("| --- | ---: | ---: | ---: | ---: |")
     for name in args.methods.split(","):
         agent = random_agent(args, name, rng)
@@ -124,8 +137,10 @@ def main() -> None:
         batched = time_batched(agent, env, starts, args)
         print(f"| {name} | {batched:,.0f} | {naive:,.1f} | {batched / naive:,.0f}x | {full / batched / 60:.1f} min |")
     epoch = time_training_epoch(args, rng)
-    print(f"classifier bank: one epoch on {args.train_instances} train instances {epoch:.1f} s; "
-          f"est. {epoch * SUN360_TRAIN / args.train_instances / 60:.1f} min per epoch on {SUN360_TRAIN}")
+    print(
+        f"classifier bank: one epoch on {args.train_instances} train instances {epoch:.1f} s; "
+        f"est. {epoch * SUN360_TRAIN / args.train_instances / 60:.1f} min per epoch on {SUN360_TRAIN}"
+    )
 
 
 if __name__ == "__main__":

@@ -19,9 +19,9 @@ import collections
 import time
 from pathlib import Path
 
+from lar_cli.app.reproduce import plan, run_jobs, write_results
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.evaluation import evaluate_run, readouts_of
-from lar_cli.app.reproduce import plan, run_jobs, write_results
 
 
 def make_data(path: Path, instances: int) -> float:
@@ -79,12 +79,16 @@ def main() -> None:
     print(f"| data | features-only file | 1 | {data_s:.0f} | {data_s:.0f} |")
     for method, seconds in per_method.items():
         print(f"| train | {method} | {len(seconds)} | {sum(seconds):.0f} | |")
-    print(f"| train | all (--jobs {args.jobs}) | {len(outcome.done)} | {sum(outcome.done.values()):.0f} | {train_wall:.0f} |")
+    print(
+        f"| train | all (--jobs {args.jobs}) | {len(outcome.done)} | {sum(outcome.done.values()):.0f} | {train_wall:.0f} |"
+    )
     for method, seconds in eval_s.items():
         print(f"| eval | {method} | | {seconds:.0f} | {seconds:.0f} |")
     print(f"| eval | all + tables | {len(records)} | | {eval_wall:.0f} |")
-    print(f"| total | | | | {total:.0f} ({total / 60:.1f} min, {total / 60 / args.target_min:.2f}x the "
-          f"{args.target_min:g}-minute target) |")
+    print(
+        f"| total | | | | {total:.0f} ({total / 60:.1f} min, {total / 60 / args.target_min:.2f}x the "
+        f"{args.target_min:g}-minute target) |"
+    )
     if outcome.skipped:
         print(f"\n{len(outcome.skipped)} runs were already finished in {args.out}: their training is not timed.")
 

@@ -34,9 +34,14 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.configs import LookaheadConfig
 from lar_cli.training.loop import (
-    Recipe, build_spec, episode_accuracy, fixed_episodes, loss_options, make_optimizer,
+    Recipe,
+    build_spec,
+    episode_accuracy,
+    fixed_episodes,
+    loss_options,
+    make_optimizer,
     train_epoch,
-)  # fmt: skip
+)
 
 RECIPE = Recipe(policy="learned", memory=True, lookahead=True)  # the look-ahead active RNN
 
@@ -98,8 +103,10 @@ def main() -> None:
     statistics_of_views = view_statistics(train)  # as a run does first, so the peak below is a run's
     val_instances, val_starts = fixed_episodes(val_env, 16, 0, "cpu")
     print(f"data: {args.data} train {len(train)} val {len(val)}; T=5; features held {feature_bytes / 2**30:.2f} GiB")
-    print("| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes (median, fastest) | episodes/s |"
-          " step GFLOP | achieved GFLOP/s | matmul GFLOP/s | fraction | add, addmm us |")  # fmt: skip
+    print(
+        "| threads | batch | s/epoch | CPU s/epoch | s per 7200 episodes (median, fastest) | episodes/s |"
+        " step GFLOP | achieved GFLOP/s | matmul GFLOP/s | fraction | add, addmm us |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for threads in (int(x) for x in args.threads.split(",")):
         torch.set_num_threads(threads)
@@ -122,15 +129,20 @@ def main() -> None:
             episode_accuracy(model, val_env, val_instances, val_starts, 5, "step", 0)  # memory only
             achieved = flops * math.ceil(env.n_instances / batch) / per_epoch
             per_7200 = 7200 / env.n_instances
-            print(f"| {threads} | {batch} | {per_epoch:.2f} | {cpu_per_epoch:.2f} |"
-                  f" {per_7200 * per_epoch:.2f}, {per_7200 * fastest:.2f} | {env.n_instances / per_epoch:.0f} |"
-                  f" {flops / 1e9:.3f} | {achieved / 1e9:.1f} | {rate / 1e9:.1f} | {achieved / rate:.2f} |"
-                  f" {add_us:.1f}, {addmm_us:.1f} |", flush=True)  # fmt: skip
+            print(
+                f"| {threads} | {batch} | {per_epoch:.2f} | {cpu_per_epoch:.2f} |"
+                f" {per_7200 * per_epoch:.2f}, {per_7200 * fastest:.2f} | {env.n_instances / per_epoch:.0f} |"
+                f" {flops / 1e9:.3f} | {achieved / 1e9:.1f} | {rate / 1e9:.1f} | {achieved / rate:.2f} |"
+                f" {add_us:.1f}, {addmm_us:.1f} |",
+                flush=True,
+            )
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    print(f"peak resident memory {peak / 2**30:.2f} GiB = {peak / file_bytes:.2f} x the file's float16 features"
-          f" ({file_bytes / 2**30:.2f} GiB; target <= 1.3), {peak / feature_bytes:.2f} x the train + val features"
-          f" held; python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest"
-          f" {(peak - baseline_rss) / feature_bytes:.2f} x the features held")  # fmt: skip
+    print(
+        f"peak resident memory {peak / 2**30:.2f} GiB = {peak / file_bytes:.2f} x the file's float16 features"
+        f" ({file_bytes / 2**30:.2f} GiB; target <= 1.3), {peak / feature_bytes:.2f} x the train + val features"
+        f" held; python + torch alone {baseline_rss / 2**30:.2f} GiB, the rest"
+        f" {(peak - baseline_rss) / feature_bytes:.2f} x the features held"
+    )
 
 
 if __name__ == "__main__":

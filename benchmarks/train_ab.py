@@ -114,8 +114,10 @@ def compare_evaluation(ours: Contender, other: Contender, val_env: ViewGridEnv, 
         generator = torch.Generator().manual_seed(0)
         outputs.append(code.answer(model, val_env, instances[:2048], starts[:2048], 5, True, generator))
     (mine, _, my_moves), (theirs, _, their_moves) = outputs
-    print(f"evaluation, same weights, 2048 episodes: max |log p difference| {(mine - theirs).abs().max():.2e},"
-          f" moves equal: {bool(torch.equal(my_moves, their_moves))}")  # fmt: skip
+    print(
+        f"evaluation, same weights, 2048 episodes: max |log p difference| {(mine - theirs).abs().max():.2e},"
+        f" moves equal: {bool(torch.equal(my_moves, their_moves))}"
+    )
     rates: dict[str, list[float]] = {"this": [], "other": []}
     for r in range(rounds):
         pair = [("this", loop, ours.model), ("other", other.code, other.model)]
@@ -125,17 +127,22 @@ def compare_evaluation(ours: Contender, other: Contender, val_env: ViewGridEnv, 
             rates[label].append(len(instances) / (time.perf_counter() - began))
     ratio = [a / b for a, b in zip(rates["this"], rates["other"])]
     q1, median, q3 = quartiles(ratio)
-    print(f"evaluation episodes/s ({len(instances)} episodes, {rounds} rounds): this"
-          f" {statistics.median(rates['this']):.0f}, other {statistics.median(rates['other']):.0f},"
-          f" ratio this/other {median:.2f} ({q1:.2f}-{q3:.2f})")  # fmt: skip
+    print(
+        f"evaluation episodes/s ({len(instances)} episodes, {rounds} rounds): this"
+        f" {statistics.median(rates['this']):.0f}, other {statistics.median(rates['other']):.0f},"
+        f" ratio this/other {median:.2f} ({q1:.2f}-{q3:.2f})"
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("/tmp/lar-sun360-scale.h5"))
     parser.add_argument("--other", type=Path, required=True, help="root of the other checkout")
-    parser.add_argument("--configs", default="1:32:lookahead,1:256:lookahead,1:32:random-recurrent",
-                        help="threads:batch:recipe, comma-separated")  # fmt: skip
+    parser.add_argument(
+        "--configs",
+        default="1:32:lookahead,1:256:lookahead,1:32:random-recurrent",
+        help="threads:batch:recipe, comma-separated",
+    )
     parser.add_argument("--episodes", type=int, default=1280, help="episodes per chunk")
     parser.add_argument("--pairs", type=int, default=16, help="chunks per code and configuration")
     parser.add_argument("--eval", type=int, default=0, metavar="ROUNDS", help="also compare evaluation")
@@ -150,8 +157,10 @@ def main() -> None:
     statistics_of_views = view_statistics(train)
     majority = int(torch.bincount(env.labels).argmax())
     print(f"this: {loop.__file__}\nother: {other_code.__file__}")
-    print("| threads | batch | recipe | other, s per 7200 episodes (median) | this |"
-          " ratio this/other (median, quartiles) |")  # fmt: skip
+    print(
+        "| threads | batch | recipe | other, s per 7200 episodes (median) | this |"
+        " ratio this/other (median, quartiles) |"
+    )
     print("|---|---|---|---|---|---|")
     evaluated = None  # the first look-ahead pair, trained a little, for --eval
     for config in args.configs.split(","):
@@ -171,8 +180,11 @@ def main() -> None:
             ratios.append(seconds[id(contenders[0])] / seconds[id(contenders[1])])
         per_7200 = [7200 / args.episodes * statistics.median(c.seconds) for c in contenders]
         q1, median, q3 = quartiles(ratios)
-        print(f"| {threads} | {batch} | {recipe} | {per_7200[1]:.2f} | {per_7200[0]:.2f} |"
-              f" {median:.2f} ({q1:.2f}-{q3:.2f}) |", flush=True)  # fmt: skip
+        print(
+            f"| {threads} | {batch} | {recipe} | {per_7200[1]:.2f} | {per_7200[0]:.2f} |"
+            f" {median:.2f} ({q1:.2f}-{q3:.2f}) |",
+            flush=True,
+        )
     if args.eval and evaluated is not None:
         torch.set_num_threads(1)
         val_env = ViewGridEnv(grid.load_split("val"), grid.meta)

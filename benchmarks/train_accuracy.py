@@ -18,15 +18,22 @@ from pathlib import Path
 
 import torch
 
+from lar_cli.app import train_run
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method
-from lar_cli.app import train_run
 
 TRAINED = ("chance", "single-view", "random-recurrent", "active-rnn", "lookahead-active-rnn")
-ROWS = ("chance", "single-view", "random-average", "random-recurrent", "active-rnn",
-        "lookahead-active-rnn", "lookahead-active-rnn-average")  # fmt: skip
+ROWS = (
+    "chance",
+    "single-view",
+    "random-average",
+    "random-recurrent",
+    "active-rnn",
+    "lookahead-active-rnn",
+    "lookahead-active-rnn-average",
+)
 
 
 def test_accuracy(agent, env: ViewGridEnv, T: int, starts_per_instance: int) -> list[float]:
@@ -44,8 +51,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--T", type=int, default=5)
     parser.add_argument("--starts", type=int, default=8, help="random starts per test instance")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        help="key=value for the methods that have the key")  # fmt: skip
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], help="key=value for the methods that have the key"
+    )
     args = parser.parse_args()
     if not args.data.is_file():
         write_synthetic_viewgrid(args.data, instances=400, classes=10, grid=(12, 12), dim=128, quiet=True)
@@ -59,8 +67,16 @@ def main() -> None:
             keys = impl.config_class.keys()
             sets = [s for s in args.overrides if s.split("=")[0] in keys]
             began = time.perf_counter()
-            run = train_run(args.data, method, args.out / f"{method}-{seed}", seed=seed, T=args.T,
-                            overrides=sets, overwrite=True, quiet=True)  # fmt: skip
+            run = train_run(
+                args.data,
+                method,
+                args.out / f"{method}-{seed}",
+                seed=seed,
+                T=args.T,
+                overrides=sets,
+                overwrite=True,
+                quiet=True,
+            )
             seconds[method].append(time.perf_counter() - began)
             for row in ROWS:
                 if row == method or get_method(row).readout_of == method:
@@ -77,8 +93,7 @@ def main() -> None:
             se = statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else 0.0
             cells.append(f"{statistics.mean(values):.1f} ± {se:.1f}")
         print(f"| {row} | " + " | ".join(cells) + " |")
-    print("\ntraining seconds per run: " + ", ".join(
-        f"{m} {statistics.mean(s):.1f}" for m, s in seconds.items()))  # fmt: skip
+    print("\ntraining seconds per run: " + ", ".join(f"{m} {statistics.mean(s):.1f}" for m, s in seconds.items()))
 
 
 if __name__ == "__main__":

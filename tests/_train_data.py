@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lar_cli.data.motions import block_motions
 from lar_cli.data.synthetic import split_sizes, write_synthetic_viewgrid
 from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
-from lar_cli.data.motions import block_motions
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
 FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2", "min_epoch_episodes=1")
@@ -40,14 +40,30 @@ def one_row_benchmark(folder: Path, instances: int = 240, classes: int = 4, dim:
     feats[:, 0] = prototypes[labels][:, None, :]
     feats += 0.5 * rng.normal(size=feats.shape)
     grid = GridSpec(tuple(range(0, 360, 360 // n_elev)), tuple(range(0, 360, 360 // n_azim)), True, True)
-    meta = ViewGridMeta("one-row", grid, [f"class_{c}" for c in range(classes)], dim, block_motions(2, 1),
-                        default_T=2, proprio_axis="elevation")  # fmt: skip
-    sizes, splits, start = split_sizes(instances), {}, 0
+    path = folder / "one-row.h5"
+    write_split_features(path, "one-row", feats, labels, grid, block_motions(2, 1))
+    return path
+
+
+def write_split_features(
+    path: Path, dataset: str, feats: np.ndarray, labels: np.ndarray, grid: GridSpec, motions: np.ndarray, T: int = 2
+) -> Path:
+    """Write (N, n_elev, n_azim, F) features as a view grid, split in order by ``split_sizes``."""
+    classes = int(labels.max()) + 1
+    meta = ViewGridMeta(
+        dataset,
+        grid,
+        [f"class_{c}" for c in range(classes)],
+        feats.shape[-1],
+        motions,
+        default_T=T,
+        proprio_axis="elevation",
+    )
+    sizes, splits, start = split_sizes(len(labels)), {}, 0
     for name in SPLITS:
         part = slice(start, start + sizes[name])
-        splits[name] = SplitData(feats[part].astype(np.float16), labels[part].astype(np.int64),
-                                 [f"one-row/{i:04d}" for i in range(part.start, part.stop)])  # fmt: skip
+        ids = [f"{dataset}/{i:04d}" for i in range(part.start, part.stop)]
+        splits[name] = SplitData(feats[part].astype(np.float16), labels[part].astype(np.int64), ids)
         start += sizes[name]
-    path = folder / "one-row.h5"
     write_viewgrid(path, meta, splits)
     return path

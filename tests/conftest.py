@@ -14,6 +14,8 @@ from click.testing import CliRunner, Result
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE_PANORAMAS = REPO / "tests" / "fixtures" / "panoramas"
+# The evaluation tests' stand-in methods and their registry fixture (toy_methods) live there.
+pytest_plugins = ["tests.evalkit"]
 
 
 def run_cli(*args: str, expect: int | None = 0) -> Result:
@@ -52,7 +54,7 @@ def _stat(pid: int) -> tuple[str, int, int] | None:
         text = Path(f"/proc/{pid}/stat").read_text()
     except (FileNotFoundError, ProcessLookupError):
         return None
-    fields = text[text.rindex(")") + 2:].split()  # the name in parentheses may hold spaces
+    fields = text[text.rindex(")") + 2 :].split()  # the name in parentheses may hold spaces
     return fields[0], int(fields[1]), int(fields[19])
 
 
@@ -73,8 +75,11 @@ def process_tree(pid: int) -> set[tuple[int, int]]:
 def still_running(processes: set[tuple[int, int]]) -> set[tuple[int, int]]:
     """Those of ``processes`` that are still running (a zombie has stopped: only its exit
     status waits for a parent that may never come)."""
-    return {(pid, start) for pid, start in processes
-            if (stat := _stat(pid)) is not None and stat[2] == start and stat[0] != "Z"}
+    return {
+        (pid, start)
+        for pid, start in processes
+        if (stat := _stat(pid)) is not None and stat[2] == start and stat[0] != "Z"
+    }
 
 
 def wait_for(condition, timeout: float, what: str) -> None:

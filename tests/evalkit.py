@@ -18,14 +18,14 @@ import pytest
 import torch
 
 from lar_cli import methods as registry
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta, write_viewgrid
-from lar_cli.data.motions import axis_motions
-from lar_cli.env import ViewGridEnv
-from lar_cli.methods.base import Method, Rollout
-from lar_cli.training.context import TrainContext
 from lar_cli.core.provenance import sha256_file
 from lar_cli.core.runs import RunDir
+from lar_cli.data.motions import axis_motions
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta, write_viewgrid
+from lar_cli.env import ViewGridEnv
+from lar_cli.methods.base import Method, Rollout
 from lar_cli.training.configs import Config
+from lar_cli.training.context import TrainContext
 
 N_ELEV, N_AZIM, CLASSES = 3, 4, ["apple", "bear", "cup"]
 
@@ -35,7 +35,9 @@ def toy_split(rng: np.random.Generator, n: int, with_valid: bool, with_views: bo
     rng.shuffle(labs)
     informative = rng.random((n, N_ELEV, N_AZIM)) < 0.3
     feats = np.zeros((n, N_ELEV, N_AZIM, len(CLASSES)), dtype=np.float16)
-    feats[informative] = np.eye(len(CLASSES), dtype=np.float16)[np.broadcast_to(labs[:, None, None], informative.shape)[informative]]
+    feats[informative] = np.eye(len(CLASSES), dtype=np.float16)[
+        np.broadcast_to(labs[:, None, None], informative.shape)[informative]
+    ]
     valid = None
     if with_valid:
         valid = rng.random((n, N_ELEV, N_AZIM)) < 0.75
@@ -47,8 +49,15 @@ def toy_split(rng: np.random.Generator, n: int, with_valid: bool, with_views: bo
     return SplitData(feats, labs.astype(np.int64), [f"obj{i}" for i in range(n)], valid, views)
 
 
-def toy_grid(path: Path, seed: int = 0, n_test: int = 9, with_valid: bool = False, with_views: bool = False,
-             dataset: str = "toy", T: int = 3) -> Path:
+def toy_grid(
+    path: Path,
+    seed: int = 0,
+    n_test: int = 9,
+    with_valid: bool = False,
+    with_views: bool = False,
+    dataset: str = "toy",
+    T: int = 3,
+) -> Path:
     """Write a toy view grid (train 12, val 3, test ``n_test``) and return its path."""
     rng = np.random.default_rng(seed)
     meta = ViewGridMeta(
@@ -60,7 +69,9 @@ def toy_grid(path: Path, seed: int = 0, n_test: int = 9, with_valid: bool = Fals
         default_T=T,
         proprio_axis="elevation",
     )
-    splits = {name: toy_split(rng, n, with_valid, with_views) for name, n in (("train", 12), ("val", 3), ("test", n_test))}
+    splits = {
+        name: toy_split(rng, n, with_valid, with_views) for name, n in (("train", 12), ("val", 3), ("test", n_test))
+    }
     write_viewgrid(path, meta, splits)
     return path
 
@@ -108,8 +119,10 @@ class Template(Method):
         feats = torch.from_numpy(context.train.feats.astype(np.float32)).sum(dim=(1, 2))
         labs = torch.from_numpy(context.train.labs)
         templates = torch.stack([feats[labs == c].mean(0) for c in range(len(context.meta.classes))])
-        state = {"templates": templates / templates.norm(dim=1, keepdim=True),
-                 "direction": torch.tensor(1 if context.seed % 2 == 0 else -1)}
+        state = {
+            "templates": templates / templates.norm(dim=1, keepdim=True),
+            "direction": torch.tensor(1 if context.seed % 2 == 0 else -1),
+        }
         context.run.save_checkpoint("best", state)
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> TemplateAgent:
@@ -157,11 +170,19 @@ def make_run(run_dir: Path, data: Path, method: str, seed: int = 0, T: int | Non
     run = RunDir(run_dir)
     impl = method_class(method)()
     config = impl.config_class.for_kind("sun360")
-    run.write_config({
-        "method": method, "data": str(Path(data).resolve()), "data_sha256": sha256_file(data),
-        "dataset": grid.meta.dataset, "kind": "sun360", "seed": seed, "T": T, "hparams": config.to_dict(),
-        "lar_version": "test",
-    })
+    run.write_config(
+        {
+            "method": method,
+            "data": str(Path(data).resolve()),
+            "data_sha256": sha256_file(data),
+            "dataset": grid.meta.dataset,
+            "kind": "sun360",
+            "seed": seed,
+            "T": T,
+            "hparams": config.to_dict(),
+            "lar_version": "test",
+        }
+    )
     context = TrainContext(run, grid.meta, grid.load_split("train"), grid.load_split("val"), config, seed, T)
     impl.train(context)
     run.mark_finished({"seconds": 0})

@@ -40,8 +40,18 @@ def test_train_writes_a_complete_run_directory(data, tmp_path):
     again = run_cli("train", data, "--method", "random-recurrent", "--T", "3", "--out", out, expect=2)
     assert "holds a finished run" in again.output and "Traceback" not in again.output
     # ... but is on request
-    run_cli("train", data, "--method", "random-recurrent", "--T", "2", "--out", out, "--overwrite",
-            *_sets(*FAST, "max_epochs=1"))  # fmt: skip
+    run_cli(
+        "train",
+        data,
+        "--method",
+        "random-recurrent",
+        "--T",
+        "2",
+        "--out",
+        out,
+        "--overwrite",
+        *_sets(*FAST, "max_epochs=1"),
+    )
     assert json.loads(run.config_path.read_text())["T"] == 2 and len(run.read_metrics()) == 1
 
 
@@ -54,8 +64,10 @@ def test_train_writes_a_complete_run_directory(data, tmp_path):
         (["--method", "active-rnn", "--T", "25"], "T=25 is outside 1..24"),
         (["--method", "lookahead-active-rnn-average"], "train 'lookahead-active-rnn'"),
         (["--method", "active-rnn", "--set", "cell=gru"], "bad option cell='gru' (choose from rnn, lstm)"),
-        (["--method", "random-recurrent", "--set", "hidden=0", "--set", "dropout=1"],
-         "bad option hidden=0 (must be > 0), dropout=1.0 (must be in [0, 1))"),
+        (
+            ["--method", "random-recurrent", "--set", "hidden=0", "--set", "dropout=1"],
+            "bad option hidden=0 (must be > 0), dropout=1.0 (must be in [0, 1))",
+        ),
     ],
 )
 def test_bad_options_give_one_line_errors(data, tmp_path, args, message):
@@ -98,16 +110,26 @@ def _kill_after_epochs(proc: subprocess.Popen, run: RunDir, epochs: int, timeout
             proc.kill()
         _, stderr = proc.communicate(timeout=30)  # reaps it and closes its pipes
     if proc.returncode != -signal.SIGKILL:
-        pytest.fail(f"the run ended with exit {proc.returncode} after {_logged(run)} epochs before it could be"
-                    f" killed (make it longer if it finished):\n{stderr}")  # fmt: skip
+        pytest.fail(
+            f"the run ended with exit {proc.returncode} after {_logged(run)} epochs before it could be"
+            f" killed (make it longer if it finished):\n{stderr}"
+        )
 
 
 @pytest.mark.slow
 def test_resume_after_sigkill_matches_an_uninterrupted_run(data, tmp_path):
     # 40 epochs of ~0.1-0.25 s: the kill after the 3rd leaves seconds of run to interrupt
     epochs = 40
-    args = ["--method", "lookahead-active-rnn", "--T", "3", "--seed", "5", "--quiet",
-            *_sets(*FAST, f"max_epochs={epochs}", "patience=100", "val_starts=8")]  # fmt: skip
+    args = [
+        "--method",
+        "lookahead-active-rnn",
+        "--T",
+        "3",
+        "--seed",
+        "5",
+        "--quiet",
+        *_sets(*FAST, f"max_epochs={epochs}", "patience=100", "val_starts=8"),
+    ]
     killed = RunDir(tmp_path / "killed")
     _kill_after_epochs(lar_subprocess("train", data, "--out", killed.path, *args), killed, 3, timeout=120)
     before = killed.read_metrics()
@@ -128,6 +150,17 @@ def test_resume_after_sigkill_matches_an_uninterrupted_run(data, tmp_path):
 def test_resume_refuses_a_changed_config(data, tmp_path):
     out = tmp_path / "r"
     run_cli("train", data, "--method", "single-view", "--out", out, *_sets(*FAST, "max_epochs=1"))
-    result = run_cli("train", data, "--method", "single-view", "--out", out, "--resume", "--seed", "9",
-                     *_sets(*FAST, "max_epochs=1"), expect=2)  # fmt: skip
+    result = run_cli(
+        "train",
+        data,
+        "--method",
+        "single-view",
+        "--out",
+        out,
+        "--resume",
+        "--seed",
+        "9",
+        *_sets(*FAST, "max_epochs=1"),
+        expect=2,
+    )
     assert "cannot resume: seed changed" in result.output

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from lar_cli.app.train import resolve_config
 from lar_cli.core.errors import LarError
 from lar_cli.methods import get_method, method_names
 from lar_cli.methods.neural import NeuralMethod
@@ -18,20 +19,35 @@ from lar_cli.training.configs import (
     MemoryConfig,
     NeuralConfig,
     PolicyConfig,
-    PriorConfig,
     refresh_tables,
 )
-from lar_cli.app.train import resolve_config
 from tests._train_data import FAST, tiny_benchmark
 from tests.conftest import REPO, run_cli
 
 BASE = {
-    "hidden": 256, "motion_dim": 16, "dropout": 0.0, "view_dropout": 0.0, "lr": 7e-3, "momentum": 0.9,
-    "weight_decay": 5e-3, "batch_size": 32, "max_epochs": 60, "min_epoch_episodes": 2048, "standardise": True,
-    "patience": 12, "val_starts": 16, "threads": 1,
-}  # fmt: skip
-POLICY = {"actor_head": "softmax", "actor_norm": True, "proprio": True, "policy_clip": 10.0, "reward_scale": 1.0,
-          "baseline": "batch"}  # fmt: skip
+    "hidden": 256,
+    "motion_dim": 16,
+    "dropout": 0.0,
+    "view_dropout": 0.0,
+    "lr": 7e-3,
+    "momentum": 0.9,
+    "weight_decay": 5e-3,
+    "batch_size": 32,
+    "max_epochs": 60,
+    "min_epoch_episodes": 2048,
+    "standardise": True,
+    "patience": 12,
+    "val_starts": 16,
+    "threads": 1,
+}
+POLICY = {
+    "actor_head": "softmax",
+    "actor_norm": True,
+    "proprio": True,
+    "policy_clip": 10.0,
+    "reward_scale": 1.0,
+    "baseline": "batch",
+}
 
 
 def _defaults(method: str, kind: str = "sun360") -> dict:
@@ -45,8 +61,16 @@ def test_every_method_keeps_its_documented_defaults():
     assert _defaults("active-rnn") == {**BASE, "cell": "rnn", **POLICY}
     assert _defaults("lookahead-active-rnn") == {**BASE, "cell": "rnn", **POLICY, "lambda": 1.5, "detach_target": True}
     assert _defaults("active-rnn", "germs") == {**_defaults("active-rnn"), "dropout": 0.5, "view_dropout": 0.2}
-    prior = {"lr": 1e-3, "l2": 1e-3, "epochs": 30, "patience": 5, "batch_size": 128, "mc_samples": 32,
-             "mc_pool_per_class": 100, "mc_chunk": 256}  # fmt: skip
+    prior = {
+        "lr": 1e-3,
+        "l2": 1e-3,
+        "epochs": 30,
+        "patience": 5,
+        "batch_size": 128,
+        "mc_samples": 32,
+        "mc_pool_per_class": 100,
+        "mc_chunk": 256,
+    }
     assert all(_defaults(m, kind) == prior for m in ("transinformation", "seqdp") for kind in ("sun360", "germs"))
 
 
@@ -62,9 +86,17 @@ def test_each_neural_method_has_the_config_family_of_its_recipe():
 
 def test_values_are_parsed_by_the_option_type():
     config = LookaheadConfig().with_values(
-        {"proprio": "no", "actor_norm": "0", "standardise": "YES", "batch_size": "4.0", "lr": "1e-2",
-         "cell": " lstm", "lambda": "2"}, "--set",
-    )  # fmt: skip
+        {
+            "proprio": "no",
+            "actor_norm": "0",
+            "standardise": "YES",
+            "batch_size": "4.0",
+            "lr": "1e-2",
+            "cell": " lstm",
+            "lambda": "2",
+        },
+        "--set",
+    )
     assert (config.proprio, config.actor_norm, config.standardise) == (False, False, True)
     assert config.batch_size == 4 and isinstance(config.batch_size, int) and config.lr == 0.01
     assert config.cell == "lstm" and config.lam == 2.0 and config.to_dict()["lambda"] == 2.0
@@ -188,8 +220,18 @@ def test_a_runs_config_json_trains_the_same_options_again(data, tmp_path):
     sets = [a for s in (*FAST, "max_epochs=1", "lambda=0.5") for a in ("--set", s)]
     run_cli("train", data, "--method", "lookahead-active-rnn", "--T", "2", "--out", tmp_path / "a", *sets)
     first = json.loads((tmp_path / "a" / "config.json").read_text())
-    run_cli("train", data, "--method", "lookahead-active-rnn", "--T", "2", "--out", tmp_path / "b",
-            "--config", tmp_path / "a" / "config.json")  # fmt: skip
+    run_cli(
+        "train",
+        data,
+        "--method",
+        "lookahead-active-rnn",
+        "--T",
+        "2",
+        "--out",
+        tmp_path / "b",
+        "--config",
+        tmp_path / "a" / "config.json",
+    )
     assert json.loads((tmp_path / "b" / "config.json").read_text())["hparams"] == first["hparams"]
     assert first["hparams"]["lambda"] == 0.5
 
@@ -211,6 +253,7 @@ def test_resume_compares_the_resolved_options_not_their_spelling(data, tmp_path)
     run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.007")
     # the same values written differently (the default lr, a bool as "yes") resume
     run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "standardise=yes", "--resume")
-    changed = run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.5", "--resume",
-                      expect=2)  # fmt: skip
+    changed = run_cli(
+        "train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.5", "--resume", expect=2
+    )
     assert "cannot resume: hparams changed" in changed.output

@@ -47,8 +47,18 @@ def test_train_eval_show_on_prepared_panoramas(builtin, tmp_path):
         run_cli("train", builtin, "--method", method, "--out", runs / method, "--T", 3, *QUICK, "--quiet")
         config = json.loads((runs / method / "config.json").read_text())
         assert config["method"] == method and (runs / method / "finished.json").is_file()
-    table = run_cli("eval", runs / "single-view", runs / "active-rnn", "--steps", "1,3", "--table", "md",
-                    "--plot", tmp_path / "acc.png", "--quiet").output  # fmt: skip
+    table = run_cli(
+        "eval",
+        runs / "single-view",
+        runs / "active-rnn",
+        "--steps",
+        "1,3",
+        "--table",
+        "md",
+        "--plot",
+        tmp_path / "acc.png",
+        "--quiet",
+    ).output
     rows = table_rows(table)
     assert {"Single view (neural net)", "Random views (average)", "Active RNN"} <= set(rows)
     single, _ = rows["Single view (neural net)"]
@@ -91,13 +101,25 @@ def test_train_a_prior_method_through_the_cli(builtin, tmp_path):
 
 def test_reproduce_trains_for_real_and_resumes(builtin, tmp_path):
     out = tmp_path / "out"
-    first = run_cli("reproduce", builtin, "--seeds", 2, "--methods", "chance,transinformation", "--out", out,
-                    "--steps", "2,5", "--quiet")  # fmt: skip
+    first = run_cli(
+        "reproduce",
+        builtin,
+        "--seeds",
+        2,
+        "--methods",
+        "chance,transinformation",
+        "--out",
+        out,
+        "--steps",
+        "2,5",
+        "--quiet",
+    )
     assert "Transinformation" in first.output and "Chance" in first.output
     assert "±" in first.output  # two seeds: mean ± standard error
     for name in ("results.md", "results.tex", "accuracy.png", "results.json"):
         assert (out / name).is_file()
-    again = run_cli("reproduce", builtin, "--seeds", 2, "--methods", "chance,transinformation", "--out", out,
-                    "--steps", "2,5")  # fmt: skip
+    again = run_cli(
+        "reproduce", builtin, "--seeds", 2, "--methods", "chance,transinformation", "--out", out, "--steps", "2,5"
+    )
     assert "0 runs trained, 4 already finished" in again.output
-    assert (out / "results.md").read_text() .split("\n", 1)[1] == first.output.split("\n", 1)[1]
+    assert (out / "results.md").read_text().split("\n", 1)[1] == first.output.split("\n", 1)[1]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.data.motions import axis_motions, block_motions
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 
 
@@ -45,8 +45,9 @@ def test_wrap_override_is_respected():
     env = _env(wrap=(False, True))
     env_wrapped = ViewGridEnv(
         SplitData(env.feats.numpy(), np.array([0, 1]), ["p", "q"]),
-        ViewGridMeta("toy", GridSpec((0, 1, 2, 3), tuple(range(6)), False, True), ["a", "b"], 3,
-                     block_motions(1, 1), 3),
+        ViewGridMeta(
+            "toy", GridSpec((0, 1, 2, 3), tuple(range(6)), False, True), ["a", "b"], 3, block_motions(1, 1), 3
+        ),
         wrap=(True, False),
     )
     move = {tuple(m): i for i, m in enumerate(env_wrapped.motions.tolist())}

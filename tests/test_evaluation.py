@@ -8,16 +8,20 @@ import numpy as np
 import pytest
 import torch
 
+from lar_cli.core.errors import LarError
+from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.core.errors import LarError
 from lar_cli.evaluation import Protocol, evaluate_run, evaluate_runs, find_runs, parse_starts
 from lar_cli.evaluation.protocol import accuracy_per_step, episodes
 from lar_cli.methods.base import Rollout
-from lar_cli.core.runs import RunDir
 from tests.conftest import run_cli
 from tests.evalkit import (
-    N_AZIM, N_ELEV, expected_template_accuracy, make_run, toy_grid, toy_methods,  # noqa: F401
+    N_AZIM,
+    N_ELEV,
+    expected_template_accuracy,
+    make_run,
+    toy_grid,
 )
 
 
@@ -107,7 +111,9 @@ def test_agents_that_break_the_contract_are_refused(tmp_path):
 
     class Wanderer:  # walks onto views that do not exist
         def rollout(self, env, instances, starts, T, greedy=True, generator=None):
-            poses = torch.cat([starts[:, None], torch.zeros(len(starts), T - 1, 2, dtype=torch.long) + torch.tensor([1, 3])], 1)
+            poses = torch.cat(
+                [starts[:, None], torch.zeros(len(starts), T - 1, 2, dtype=torch.long) + torch.tensor([1, 3])], 1
+            )
             missing = ~env.valid[instances, 1, 3]
             assert bool(missing.any())
             return Rollout(torch.zeros(len(starts), T, env.n_classes), poses)

@@ -10,6 +10,7 @@ import pytest
 import torch
 import torchvision
 
+from lar_cli.core.errors import LarError
 from lar_cli.data.features import (
     HogExtractor,
     PixelExtractor,
@@ -18,7 +19,6 @@ from lar_cli.data.features import (
     colour_histograms,
     resolve_precision,
 )
-from lar_cli.core.errors import LarError
 
 
 @pytest.fixture(scope="module")
@@ -32,9 +32,7 @@ def views() -> np.ndarray:
 def googlenet_state(tmp_path_factory):
     """A googlenet state dict in torchvision's file layout (auxiliary heads included)."""
     torch.manual_seed(1)
-    model = torchvision.models.googlenet(
-        weights=None, aux_logits=True, transform_input=True, init_weights=False
-    )
+    model = torchvision.models.googlenet(weights=None, aux_logits=True, transform_input=True, init_weights=False)
     path = tmp_path_factory.mktemp("w") / "my_googlenet.pth"
     torch.save(model.state_dict(), path)
     return path, model

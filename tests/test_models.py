@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.data.motions import block_motions
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, Trajectory, answer
 from lar_cli.training.objective import hybrid_loss, scale_grad
@@ -15,9 +15,13 @@ from lar_cli.training.objective import hybrid_loss, scale_grad
 
 def toy_env(n: int = 6, valid: np.ndarray | None = None, F: int = 5) -> ViewGridEnv:
     meta = ViewGridMeta(
-        dataset="toy", grid=GridSpec((0, 30, 60), (0, 90, 180, 270), False, True),
-        classes=["a", "b", "c"], feature_dim=F, motions=block_motions(1, 1), default_T=3,
-    )  # fmt: skip
+        dataset="toy",
+        grid=GridSpec((0, 30, 60), (0, 90, 180, 270), False, True),
+        classes=["a", "b", "c"],
+        feature_dim=F,
+        motions=block_motions(1, 1),
+        default_T=3,
+    )
     feats = np.random.default_rng(0).normal(size=(n, 3, 4, F)).astype(np.float16)
     labs = np.arange(n) % 3
     return ViewGridEnv(SplitData(feats, labs, [str(i) for i in range(n)], valid=valid), meta)
@@ -25,8 +29,15 @@ def toy_env(n: int = 6, valid: np.ndarray | None = None, F: int = 5) -> ViewGrid
 
 def toy_model(env: ViewGridEnv, **kw) -> ActiveRecognizer:
     torch.manual_seed(0)
-    spec = dict(feature_dim=env.feature_dim, n_moves=env.n_moves, n_classes=env.n_classes,
-                proprio_dim=env.proprio_dim, n_steps=3, hidden=8, motion_dim=4)  # fmt: skip
+    spec = dict(
+        feature_dim=env.feature_dim,
+        n_moves=env.n_moves,
+        n_classes=env.n_classes,
+        proprio_dim=env.proprio_dim,
+        n_steps=3,
+        hidden=8,
+        motion_dim=4,
+    )
     spec.update(kw)
     return ActiveRecognizer(ModelSpec(**spec))
 
@@ -368,16 +379,26 @@ def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
     move_vectors = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
     proprio = [env.proprio_cells(cell)[:, : model.spec.proprio_dim] for cell in cells]
     return Trajectory(
-        torch.stack(aggregates, dim=1), env.pose(torch.stack(cells, dim=1)), moves, move_vectors, torch.stack(proprio, dim=1),
-        torch.stack(log_probs, dim=1) if log_probs else None, torch.stack(entropy, dim=1) if entropy else None,
-    )  # fmt: skip
+        torch.stack(aggregates, dim=1),
+        env.pose(torch.stack(cells, dim=1)),
+        moves,
+        move_vectors,
+        torch.stack(proprio, dim=1),
+        torch.stack(log_probs, dim=1) if log_probs else None,
+        torch.stack(entropy, dim=1) if entropy else None,
+    )
 
 
 @pytest.mark.parametrize(
     "cell,dropout,policy",
-    [("rnn", 0.0, "learned"), ("lstm", 0.0, "learned"), ("rnn", 0.4, "learned"), ("lstm", 0.4, "random"),
-     ("rnn", 0.4, "random")],
-)  # fmt: skip
+    [
+        ("rnn", 0.0, "learned"),
+        ("lstm", 0.0, "learned"),
+        ("rnn", 0.4, "learned"),
+        ("lstm", 0.4, "random"),
+        ("rnn", 0.4, "random"),
+    ],
+)
 def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout, policy):
     """Exploring then replaying is an optimisation: every parameter gets the gradient, and the
     running statistics the values, that a step-by-step rollout with autograd gives."""
@@ -423,7 +444,9 @@ def test_random_moves_are_sensed_all_at_once_as_step_by_step(train):
         assert torch.equal(stepwise.moves, traj.moves)
         torch.testing.assert_close(stepwise.aggregates, traj.aggregates, atol=1e-5, rtol=1e-5)
         for t in range(2):
-            assert torch.equal(env.cell(traj.poses[:, t + 1]), env.move_cells(env.cell(traj.poses[:, t]), traj.moves[:, t]))
+            assert torch.equal(
+                env.cell(traj.poses[:, t + 1]), env.move_cells(env.cell(traj.poses[:, t]), traj.moves[:, t])
+            )
 
 
 def test_a_loaded_sensor_standardises_with_the_loaded_statistics():

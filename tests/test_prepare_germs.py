@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import scipy.io
 
+from lar_cli.core.errors import LarError
+from lar_cli.core.provenance import sha256_file
 from lar_cli.data.germs import (
     AngleBins,
     GermsConfig,
@@ -25,8 +27,6 @@ from lar_cli.data.germs import (
     split_of,
 )
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.core.errors import LarError
-from lar_cli.core.provenance import sha256_file
 from tests.conftest import run_cli
 
 NAMES = ["duck", "bear", "cup"]
@@ -51,8 +51,13 @@ def make_split(split: str, n_frames: int = 30, dim: int = 4, seed: int = 0, lo=0
     n = n_frames * 3 * len(NAMES)
     data = rng.normal(size=(n, dim)).astype(np.float32)
     data[:, 0] = np.arange(n)
-    return {"data": data, "joints": np.concatenate(joints), "labels": np.concatenate(labels),
-            "track": np.concatenate(track), "names": list(NAMES)}
+    return {
+        "data": data,
+        "joints": np.concatenate(joints),
+        "labels": np.concatenate(labels),
+        "track": np.concatenate(track),
+        "names": list(NAMES),
+    }
 
 
 def write_mat_v5(path: Path, d: dict, base: int = 1, names: bool = True) -> Path:
@@ -75,6 +80,7 @@ def write_mat_v73(path: Path, d: dict, base: int = 1) -> Path:
     transposed (column-major), a cellstr as references to uint16 char arrays."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(path, "w", userblock_size=512) as handle:
+
         def put(key, value, cls):
             handle.create_dataset(key, data=value).attrs["MATLAB_class"] = np.bytes_(cls)
 
@@ -367,8 +373,17 @@ def _break(kind: str, tmp_path: Path, splits: dict) -> tuple[Path, list[str]]:
 
 @pytest.mark.parametrize(
     "kind",
-    ["missing key", "lengths", "nan joint", "nan feature", "one-frame track", "label beyond names",
-     "pickle", "no split", "not a mat"],
+    [
+        "missing key",
+        "lengths",
+        "nan joint",
+        "nan feature",
+        "one-frame track",
+        "label beyond names",
+        "pickle",
+        "no split",
+        "not a mat",
+    ],
 )
 def test_bad_input_is_one_line_naming_the_file(tmp_path, splits, kind):
     bad, needles = _break(kind, tmp_path, splits)

@@ -15,21 +15,21 @@ import h5py
 import numpy as np
 import pytest
 
+from lar_cli.core.errors import LarError
 from lar_cli.data.features import HogExtractor
+from lar_cli.data.motions import block_motions
 from lar_cli.data.projection import project_views, sun360_grid
 from lar_cli.data.sun360 import (
     Entry,
+    PanoramaError,
     Sun360Config,
     assign_splits,
     load_panorama,
-    PanoramaError,
     parse_categories,
     prepare_sun360,
     scan_panoramas,
 )
 from lar_cli.data.viewgrid import SPLITS, open_viewgrid
-from lar_cli.data.motions import block_motions
-from lar_cli.core.errors import LarError
 from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
 
 FAST = ("--backbone", "hog", "--view-size", "16", "--thumbnails", "8", "--quiet")
@@ -76,12 +76,24 @@ def _contents(path: Path, scan_problems: bool = True) -> dict:
     grid = open_viewgrid(path)
     extra = {k: v for k, v in grid.meta.extra.items() if k != "shard"}
     if not scan_problems:  # a run from a manifest never sees files or folders the manifest left out
-        extra["skipped"] = {p: r for p, r in extra["skipped"].items()
-                            if not (r.startswith(("duplicate", "empty")) or p.endswith("/"))}
+        extra["skipped"] = {
+            p: r for p, r in extra["skipped"].items() if not (r.startswith(("duplicate", "empty")) or p.endswith("/"))
+        }
     out = {"classes": grid.meta.classes, "extra": extra, "sizes": grid.sizes}
     with h5py.File(path, "r") as handle:
-        for key in ("grid_shape", "elevations_deg", "azimuths_deg", "wrap", "motions", "backbone",
-                    "feature_dim", "fov_deg", "view_size", "default_T", "proprio_axis"):
+        for key in (
+            "grid_shape",
+            "elevations_deg",
+            "azimuths_deg",
+            "wrap",
+            "motions",
+            "backbone",
+            "feature_dim",
+            "fov_deg",
+            "view_size",
+            "default_T",
+            "proprio_axis",
+        ):
             out[key] = np.asarray(handle.attrs[key]).tolist()
         for split in SPLITS:
             for key in ("feats", "labs", "ids", "views"):
@@ -137,8 +149,9 @@ def test_bad_inputs_are_listed_and_the_job_goes_on(pano_root, reference):
     ids = {i: (s, k) for s in SPLITS for k, i in enumerate(grid.load_split(s).ids)}
     assert "forest/grey.png" in ids and sum(grid.sizes.values()) == 2 * N_PER_CLASS + 3
     # 16-bit input is scaled to the same 8-bit image, so it gives the same features.
-    feats = {name: grid.load_split(ids[name][0]).feats[ids[name][1]]
-             for name in ("forest/deep16.png", "forest/deep8.png")}
+    feats = {
+        name: grid.load_split(ids[name][0]).feats[ids[name][1]] for name in ("forest/deep16.png", "forest/deep8.png")
+    }
     np.testing.assert_array_equal(feats["forest/deep16.png"], feats["forest/deep8.png"])
 
 
@@ -165,8 +178,7 @@ def test_split_is_stratified_seeded_and_reproduced_by_the_manifest(pano_root, re
     test_ids = open_viewgrid(reference).load_split("test").ids
     assert open_viewgrid(other).load_split("test").ids != test_ids
     again = tmp_path / "again.h5"
-    run_cli("prepare", "sun360", pano_root, again, *FAST, "--workers", "0", "--seed", "1",
-            "--manifest", manifest)
+    run_cli("prepare", "sun360", pano_root, again, *FAST, "--workers", "0", "--seed", "1", "--manifest", manifest)
     _assert_same(again, reference, scan_problems=False)
 
 
@@ -174,14 +186,12 @@ def test_manifest_rows_are_checked(pano_root, reference, tmp_path):
     lines = reference.with_name("ref.manifest.csv").read_text().splitlines()
     twice = tmp_path / "twice.csv"
     twice.write_text("\n".join(lines + [lines[1]]) + "\n")
-    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST,
-                     "--manifest", twice, expect=2)
+    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST, "--manifest", twice, expect=2)
     first = lines[1].split(",")
     assert f"twice.csv: line {len(lines) + 1}: {first[0]} is listed twice" in result.output
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join([lines[0], ",".join(first[:2] + ["holdout"] + first[3:])]) + "\n")
-    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST,
-                     "--manifest", bad, expect=2)
+    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *FAST, "--manifest", bad, expect=2)
     assert "bad.csv: line 2: split 'holdout'" in result.output
 
 
@@ -190,8 +200,7 @@ def test_changed_file_breaks_a_manifest(pano_root, reference, tmp_path):
     shutil.copytree(pano_root, root)
     cv2.imwrite(str(root / "beach" / "p01.jpg"), _pano(999))
     manifest = reference.with_name("ref.manifest.csv")
-    result = run_cli("prepare", "sun360", root, tmp_path / "x.h5", *FAST, "--manifest", manifest,
-                     expect=2)
+    result = run_cli("prepare", "sun360", root, tmp_path / "x.h5", *FAST, "--manifest", manifest, expect=2)
     assert "p01.jpg: changed since" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "x.h5").exists()
 
@@ -230,8 +239,21 @@ def test_googlenet_with_random_weights_is_recorded(pano_root, tmp_path):
     for i in range(2):
         shutil.copy(pano_root / "beach" / f"p0{i}.jpg", root / "a")
     out = tmp_path / "g.h5"
-    run_cli("prepare", "sun360", root, out, "--weights", "random", "--view-size", "32",
-            "--grid", "2x3", "--quiet", "--workers", "0")
+    run_cli(
+        "prepare",
+        "sun360",
+        root,
+        out,
+        "--weights",
+        "random",
+        "--view-size",
+        "32",
+        "--grid",
+        "2x3",
+        "--quiet",
+        "--workers",
+        "0",
+    )
     meta = open_viewgrid(out).meta
     assert (meta.backbone, meta.feature_dim, meta.grid.shape) == ("googlenet", 1024, (2, 3))
     assert meta.extra["weights"] == "random (seed 0)" and meta.weights_sha256 == ""
@@ -241,8 +263,7 @@ def test_googlenet_with_random_weights_is_recorded(pano_root, tmp_path):
 
 def test_missing_googlenet_weights_offline_fail_before_any_work(pano_root, tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
-    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", "--offline", "--quiet",
-                     expect=2)
+    result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", "--offline", "--quiet", expect=2)
     assert "googlenet-1378be20.pth" in result.output and "offline" in result.output
     assert not (tmp_path / "o.h5.parts").exists() and not (tmp_path / "o.manifest.csv").exists()
 
@@ -311,8 +332,9 @@ def test_categories_choose_a_subset_by_list_or_file(nested_root, tmp_path):
 
 
 def test_a_category_that_is_not_there_is_a_one_line_error(nested_root, tmp_path):
-    result = run_cli("prepare", "sun360", nested_root, tmp_path / "o.h5", *SMALL,
-                     "--categories", "city,bedroom", expect=2)
+    result = run_cli(
+        "prepare", "sun360", nested_root, tmp_path / "o.h5", *SMALL, "--categories", "city,bedroom", expect=2
+    )
     message = result.output.strip()
     assert "\n" not in message and "Traceback" not in message
     assert "no folder named bedroom holds panoramas; found: city, forest, room, sky" in message
@@ -327,13 +349,23 @@ def test_min_per_category_leaves_small_categories_out(nested_root, tmp_path):
     reason = "fewer than 2 panoramas (has 1; --min-per-category)"
     assert grid.meta.extra["skipped"]["outdoor/nature/forest/"] == reason
     assert f"outdoor/nature/forest/: {reason}" in result.output
-    both = run_cli("prepare", "sun360", nested_root, tmp_path / "both.h5", *SMALL,
-                   "--categories", "forest,sky,room", "--min-per-category", "3").output
+    both = run_cli(
+        "prepare",
+        "sun360",
+        nested_root,
+        tmp_path / "both.h5",
+        *SMALL,
+        "--categories",
+        "forest,sky,room",
+        "--min-per-category",
+        "3",
+    ).output
     assert open_viewgrid(tmp_path / "both.h5").meta.classes == ["sky"]
     assert "outdoor/city/: category not selected" in both
     assert "indoor/room/: fewer than 3 panoramas (has 2" in both
-    result = run_cli("prepare", "sun360", nested_root, tmp_path / "none.h5", *SMALL,
-                     "--min-per-category", "4", expect=2)
+    result = run_cli(
+        "prepare", "sun360", nested_root, tmp_path / "none.h5", *SMALL, "--min-per-category", "4", expect=2
+    )
     assert "no category has 4 or more panoramas (the most is 3" in result.output
 
 
@@ -352,15 +384,24 @@ def test_a_manifest_refuses_category_options(nested_root, tmp_path):
     run_cli("prepare", "sun360", nested_root, out, *SMALL, "--quiet")
     manifest = out.with_name("o.manifest.csv")
     for option in (("--categories", "city"), ("--min-per-category", "2")):
-        result = run_cli("prepare", "sun360", nested_root, tmp_path / "m.h5", *SMALL,
-                         "--manifest", manifest, *option, expect=2)
+        result = run_cli(
+            "prepare", "sun360", nested_root, tmp_path / "m.h5", *SMALL, "--manifest", manifest, *option, expect=2
+        )
         assert "a --manifest has already chosen them" in result.output
     # The manifest of a subset run is the way to reproduce that subset.
     subset = tmp_path / "subset.h5"
     run_cli("prepare", "sun360", nested_root, subset, *SMALL, "--categories", "room", "--quiet")
     again = tmp_path / "again.h5"
-    run_cli("prepare", "sun360", nested_root, again, *SMALL, "--quiet",
-            "--manifest", subset.with_name("subset.manifest.csv"))
+    run_cli(
+        "prepare",
+        "sun360",
+        nested_root,
+        again,
+        *SMALL,
+        "--quiet",
+        "--manifest",
+        subset.with_name("subset.manifest.csv"),
+    )
     _assert_same(again, subset, scan_problems=False)
 
 
@@ -372,8 +413,7 @@ def _interrupt_mid_run(pano_root: Path, out: Path, sig: int):
     alone (as a job manager might) once a few panoramas are done; the workers and the rest of
     the process tree must end with it."""
     parts = out.with_name(out.name + ".parts")
-    proc = lar_subprocess("prepare", "sun360", pano_root, out, *FAST, "--workers", "2",
-                          start_new_session=True)
+    proc = lar_subprocess("prepare", "sun360", pano_root, out, *FAST, "--workers", "2", start_new_session=True)
     try:
         wait_for(lambda: len(list(parts.glob("*.npz"))) >= 5, 120, "five finished panoramas")
         tree = process_tree(proc.pid)
@@ -404,14 +444,17 @@ def test_killed_job_resumes_to_the_same_file(pano_root, reference, tmp_path):
 
 
 @needs_proc
-@pytest.mark.parametrize("sig, code, message", [(signal.SIGINT, 130, "interrupted"),
-                                                (signal.SIGTERM, 143, "terminated (SIGTERM)")],
-                         ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize(
+    "sig, code, message",
+    [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated (SIGTERM)")],
+    ids=["ctrl-c", "sigterm"],
+)
 def test_ctrl_c_or_sigterm_stops_cleanly_and_resumes(pano_root, reference, tmp_path, sig, code, message):
     out = tmp_path / "int.h5"
     returncode, stderr = _interrupt_mid_run(pano_root, out, sig)
     assert returncode == code and stderr.strip() == (
-        f"Error: {message}; finished work is kept, rerun the same command to resume")
+        f"Error: {message}; finished work is kept, rerun the same command to resume"
+    )
     run_cli("prepare", "sun360", pano_root, out, *FAST, "--workers", "0")
     _assert_same(out, reference)
 

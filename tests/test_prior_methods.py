@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
-from lar_cli.data.motions import block_motions
-from lar_cli.env import ViewGridEnv
 from lar_cli.core.errors import LarError
+from lar_cli.core.runs import RunDir
+from lar_cli.data.motions import block_motions
+from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
+from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method, method_names
-from lar_cli.training.context import TrainContext
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, choose_pool, train_bank
 from lar_cli.methods.prior import (
     InformationGainAgent,
@@ -23,8 +23,8 @@ from lar_cli.methods.prior import (
     fused_entropies,
     likelihood_terms,
 )
-from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import PriorConfig
+from lar_cli.training.context import TrainContext
 
 N_ELEV, N_AZIM, FEAT, N_CLASSES = 2, 4, 8, 3
 INFORMATIVE = (1, 2)  # the only pose whose view tells the classes apart
@@ -100,10 +100,7 @@ def test_fusion_equals_the_closed_form_product_of_posteriors_over_the_prior(trai
     rollout = agent.rollout(env, instances, starts, T=4, generator=torch.Generator().manual_seed(1))
     cells = env.cell(rollout.poses)  # (B, T)
     per_view = torch.stack(
-        [
-            agent.bank.log_posteriors(env.observe_cells(instances, cells[:, t]), cells[:, t])
-            for t in range(4)
-        ],
+        [agent.bank.log_posteriors(env.observe_cells(instances, cells[:, t]), cells[:, t]) for t in range(4)],
         dim=1,
     )  # (B, T, C)
     first_visit = torch.ones_like(cells, dtype=torch.bool)
@@ -111,9 +108,7 @@ def test_fusion_equals_the_closed_form_product_of_posteriors_over_the_prior(trai
         first_visit[:, t] = (cells[:, :t] != cells[:, t : t + 1]).all(1)
     for t in range(4):
         used = first_visit[:, : t + 1, None].float()
-        closed = torch.log_softmax(
-            (per_view[:, : t + 1] * used).sum(1) - (used.sum(1) - 1) * agent.log_prior, dim=1
-        )
+        closed = torch.log_softmax((per_view[:, : t + 1] * used).sum(1) - (used.sum(1) - 1) * agent.log_prior, dim=1)
         torch.testing.assert_close(rollout.log_probs[:, t], closed, atol=1e-4, rtol=1e-4)
 
 

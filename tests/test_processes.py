@@ -22,8 +22,14 @@ GONE_WITHIN_S = 10
 
 def _python(code: str, **kwargs) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        **kwargs,
+    )
 
 
 @needs_proc
@@ -39,14 +45,17 @@ def test_a_child_dies_when_its_parent_is_killed(watchdog):
         print("tied", flush=True)
         time.sleep(600)
     """)
-    parent = _python(f"""
+    parent = _python(
+        f"""
         import os, subprocess, sys, time
         child = subprocess.Popen([sys.executable, "-c", {child!r}.format(parent=os.getpid())],
                                  stdout=subprocess.PIPE, text=True)
         line = child.stdout.readline()  # empty when the child failed before tying itself
         print(line, end="", flush=True)
         time.sleep(600 if line else 0)  # a failed child ends the parent: the test reads EOF
-    """, start_new_session=True)
+    """,
+        start_new_session=True,
+    )
     try:
         assert parent.stdout.readline() == "tied\n"
         tree = process_tree(parent.pid)
@@ -72,8 +81,11 @@ def test_a_parent_already_gone_ends_the_child_at_once():
 
 def _pool_workers() -> set[tuple[int, int]]:
     """This process's pool workers (not multiprocessing's resource tracker, which stays)."""
-    return {(pid, start) for pid, start in process_tree(os.getpid())
-            if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()}
+    return {
+        (pid, start)
+        for pid, start in process_tree(os.getpid())
+        if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    }
 
 
 @needs_proc
@@ -112,10 +124,13 @@ def test_sigterm_runs_finally_blocks_like_ctrl_c():
     assert out.splitlines() == [f"caught Terminated {int(signal.SIGTERM)}", "cleaned up"]
 
 
-@pytest.mark.parametrize("interruption, code, message", [
-    (KeyboardInterrupt(), 130, "interrupted; finished work is kept, rerun the same command to resume"),
-    (Terminated(signal.SIGTERM), 143, "terminated (SIGTERM); finished work is kept, rerun the same command"),
-])
+@pytest.mark.parametrize(
+    "interruption, code, message",
+    [
+        (KeyboardInterrupt(), 130, "interrupted; finished work is kept, rerun the same command to resume"),
+        (Terminated(signal.SIGTERM), 143, "terminated (SIGTERM); finished work is kept, rerun the same command"),
+    ],
+)
 def test_the_cli_reports_an_interruption_in_one_line(monkeypatch, tmp_path, interruption, code, message):
     def interrupted(*args, **kwargs):
         raise interruption

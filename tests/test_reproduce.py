@@ -14,7 +14,7 @@ from lar_cli.app import reproduce as rep
 from lar_cli.core.errors import LarError
 from lar_cli.core.runs import RunDir
 from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
-from tests.evalkit import make_run, stand_in_trainer, toy_grid, toy_methods  # noqa: F401
+from tests.evalkit import make_run, stand_in_trainer, toy_grid
 
 
 @pytest.fixture
@@ -37,7 +37,9 @@ def test_plan_lays_out_runs_and_refuses_clashes(tmp_path, two_datasets, toy_meth
     jobs = rep.plan(two_datasets, "all", 3, tmp_path / "out")
     assert len(jobs) == 2 * 2 * 3
     assert {j.run_dir.relative_to(tmp_path / "out").as_posix() for j in jobs} >= {
-        "runs/toy-a/chance/seed0", "runs/toy-b/template/seed2"}
+        "runs/toy-a/chance/seed0",
+        "runs/toy-b/template/seed2",
+    }
     with pytest.raises(LarError, match="is dataset 'toy-a' again"):
         rep.plan([two_datasets[0], two_datasets[0]], "all", 1, tmp_path / "out")
     make_run(tmp_path / "out" / "runs" / "toy-a" / "chance" / "seed0", two_datasets[1], "chance")
@@ -67,11 +69,15 @@ def test_parallel_jobs_run_in_worker_processes_with_shared_threads(tmp_path, two
 
 
 def test_a_failed_job_is_reported_and_the_others_kept(tmp_path, two_datasets, toy_methods, monkeypatch):
-    monkeypatch.setitem(registry._REGISTRY, "broken", type("Broken", (registry.Method,), {
-        "name": "broken", "label": "Broken", "group": "ours"}))
+    monkeypatch.setitem(
+        registry._REGISTRY,
+        "broken",
+        type("Broken", (registry.Method,), {"name": "broken", "label": "Broken", "group": "ours"}),
+    )
     with pytest.raises(LarError, match=r"1 of 2 runs failed \(first: toy-a/broken/seed0: the last line"):
-        rep.reproduce(two_datasets[:1], tmp_path / "out", seeds=1, methods="chance,broken",
-                      trainer=stand_in_trainer, quiet=True)
+        rep.reproduce(
+            two_datasets[:1], tmp_path / "out", seeds=1, methods="chance,broken", trainer=stand_in_trainer, quiet=True
+        )
     assert RunDir(tmp_path / "out" / "runs" / "toy-a" / "chance" / "seed0").is_finished()
 
 
@@ -98,8 +104,17 @@ def test_lar_reproduce_end_to_end_and_resume(tmp_path, two_datasets, toy_methods
 def test_slurm_launcher_through_submitit_local_executor(tmp_path, two_datasets, toy_methods):
     pytest.importorskip("submitit", reason="submitit (lar[slurm]) is not installed")
     slurm = rep.SlurmOptions(partition="ignored-locally", time_min=5, cpus=1, cluster="local")
-    outcome, paths = rep.reproduce(two_datasets[:1], tmp_path / "out", seeds=1, methods="chance",
-                                   launcher="slurm", slurm=slurm, trainer=stand_in_trainer, steps=(2,), quiet=True)
+    outcome, paths = rep.reproduce(
+        two_datasets[:1],
+        tmp_path / "out",
+        seeds=1,
+        methods="chance",
+        launcher="slurm",
+        slurm=slurm,
+        trainer=stand_in_trainer,
+        steps=(2,),
+        quiet=True,
+    )
     assert list(outcome.done) == ["toy-a/chance/seed0"] and not outcome.failed
     job = rep.plan(two_datasets[:1], "chance", 1, tmp_path / "out")[0]
     assert _trained_by(job)["pid"] != os.getpid() and _trained_by(job)["threads"] == 1

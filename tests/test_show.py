@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.core.errors import LarError
+from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation.pictures import chosen_views, pick_instances
 from tests.conftest import run_cli
-from tests.evalkit import CLASSES, N_AZIM, make_run, toy_grid, toy_methods  # noqa: F401
+from tests.evalkit import CLASSES, N_AZIM, make_run, toy_grid
 
 
 def test_instances_are_seeded_distinct_and_bounded():

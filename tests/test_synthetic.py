@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import scipy.io
 
+from lar_cli.core.errors import LarError
+from lar_cli.data.projection import sun360_grid
 from lar_cli.data.synthetic import (
     class_signatures,
     write_synthetic_panoramas,
     write_synthetic_viewgrid,
 )
-from lar_cli.data.projection import sun360_grid
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.core.errors import LarError
 from tests.conftest import run_cli
 
 N_CLASSES = 10
@@ -68,7 +68,9 @@ def test_informative_content_sits_at_the_horizon(bench):
     per_row = {}
     for row in (horizon, pole):
         model = _ridge(_views(train.feats, np.full(n, row), rng.integers(0, 12, n)), train.labs)
-        per_row[row] = _accuracy(model, _views(test.feats, np.full(len(test), row), rng.integers(0, 12, len(test))), test.labs)
+        per_row[row] = _accuracy(
+            model, _views(test.feats, np.full(len(test), row), rng.integers(0, 12, len(test))), test.labs
+        )
     assert per_row[horizon] > 0.35
     assert per_row[pole] < 0.25
     assert per_row[horizon] > 2 * per_row[pole]
@@ -100,8 +102,23 @@ def test_grid_follows_the_paper():
 
 def test_cli_features_only_writes_a_valid_file_with_provenance(tmp_path):
     out = tmp_path / "f.h5"
-    run_cli("prepare", "synthetic", out, "--features-only", "--instances", 40, "--classes", 4,
-            "--grid", "4x6", "--dim", 8, "--seed", 3, "--quiet")  # fmt: skip
+    run_cli(
+        "prepare",
+        "synthetic",
+        out,
+        "--features-only",
+        "--instances",
+        40,
+        "--classes",
+        4,
+        "--grid",
+        "4x6",
+        "--dim",
+        8,
+        "--seed",
+        3,
+        "--quiet",
+    )
     grid = open_viewgrid(out)
     assert grid.meta.grid.shape == (4, 6) and grid.meta.feature_dim == 8
     assert sum(grid.sizes.values()) == 40
@@ -111,8 +128,20 @@ def test_cli_features_only_writes_a_valid_file_with_provenance(tmp_path):
 
 
 def test_cli_raw_mode_writes_panoramas_and_turntable(tmp_path):
-    run_cli("prepare", "synthetic", tmp_path, "--categories", 3, "--per-category", 2,
-            "--pano-size", "128x64", "--objects", 4, "--quiet")  # fmt: skip
+    run_cli(
+        "prepare",
+        "synthetic",
+        tmp_path,
+        "--categories",
+        3,
+        "--per-category",
+        2,
+        "--pano-size",
+        "128x64",
+        "--objects",
+        4,
+        "--quiet",
+    )
     jpgs = sorted((tmp_path / "panoramas").glob("*/*.jpg"))
     assert len(jpgs) == 6 and len({p.parent.name for p in jpgs}) == 3
     image = cv2.imread(str(jpgs[0]))
@@ -151,8 +180,20 @@ def test_bad_arguments_are_one_line_errors(tmp_path, args, message):
 
 def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
     """Synthetic turntable -> `lar prepare germs` end to end; its facets reward looking around."""
-    run_cli("prepare", "synthetic", tmp_path, "--categories", 2, "--per-category", 1,
-            "--pano-size", "64x32", "--objects", 12, "--quiet")  # fmt: skip
+    run_cli(
+        "prepare",
+        "synthetic",
+        tmp_path,
+        "--categories",
+        2,
+        "--per-category",
+        1,
+        "--pano-size",
+        "64x32",
+        "--objects",
+        12,
+        "--quiet",
+    )
     out = tmp_path / "germs.h5"
     run_cli("prepare", "germs", tmp_path / "germs", out, "--bins", 12, "--quiet")
     grid = open_viewgrid(out)

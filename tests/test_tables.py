@@ -10,12 +10,20 @@ import pytest
 from lar_cli.core.errors import LarError
 from lar_cli.evaluation.tables import build_table, mean_se, to_latex, to_markdown
 from tests.conftest import run_cli
-from tests.evalkit import expected_template_accuracy, make_run, toy_grid, toy_methods  # noqa: F401
+from tests.evalkit import expected_template_accuracy, make_run, toy_grid
 
 
 def _record(method, seed, per_step, dataset="sun", group="ours", label=None):
-    return {"dataset": dataset, "method": method, "label": label or method.title(), "group": group,
-            "seed": seed, "T": len(per_step), "per_step": per_step, "run": f"runs/{dataset}/{method}/{seed}"}
+    return {
+        "dataset": dataset,
+        "method": method,
+        "label": label or method.title(),
+        "group": group,
+        "seed": seed,
+        "T": len(per_step),
+        "per_step": per_step,
+        "run": f"runs/{dataset}/{method}/{seed}",
+    }
 
 
 def _rows(markdown: str) -> dict[str, list[str]]:

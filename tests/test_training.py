@@ -6,16 +6,15 @@ import json
 import math
 
 import numpy as np
-
 import pytest
 import torch
 
-from lar_cli.core.errors import LarError
-from lar_cli.methods import get_method
-from lar_cli.core.runs import RunDir
 from lar_cli.app import train_run
-from lar_cli.training.configs import dataset_kind
 from lar_cli.app.train import check_T
+from lar_cli.core.errors import LarError
+from lar_cli.core.runs import RunDir
+from lar_cli.methods import get_method
+from lar_cli.training.configs import dataset_kind
 from tests._train_data import FAST, tiny_benchmark
 
 
@@ -61,8 +60,9 @@ def test_metrics_show_losses_accuracies_and_the_policy(data, tmp_path):
     # 256 episodes an epoch (7 passes over the 42 training instances): enough SGD steps for the
     # trends below. Over 10 seeds the look-ahead loss fell by 17-36 % from the first epoch to
     # the last, the softmax loss by 0.7-0.9 and the training accuracy at T rose by 17-31 points.
-    run = train_run(data, "lookahead-active-rnn", tmp_path / "r", T=T, quiet=True,
-                    overrides=[*FAST, "min_epoch_episodes=256"])  # fmt: skip
+    run = train_run(
+        data, "lookahead-active-rnn", tmp_path / "r", T=T, quiet=True, overrides=[*FAST, "min_epoch_episodes=256"]
+    )
     records = run.read_metrics()
     first, last = records[0], records[-1]
     episodes = train_instances * math.ceil(256 / train_instances)
@@ -91,8 +91,14 @@ def test_metrics_show_losses_accuracies_and_the_policy(data, tmp_path):
 
 def test_early_stopping_stops_when_validation_stalls(data, tmp_path):
     # lr 0: the weights never change, so validation never improves after the first epoch
-    run = train_run(data, "random-recurrent", tmp_path / "r", T=2, quiet=True,
-                    overrides=[*FAST, "max_epochs=20", "patience=2", "lr=0"])  # fmt: skip
+    run = train_run(
+        data,
+        "random-recurrent",
+        tmp_path / "r",
+        T=2,
+        quiet=True,
+        overrides=[*FAST, "max_epochs=20", "patience=2", "lr=0"],
+    )
     assert len(run.read_metrics()) == 3
     assert run.load_checkpoint("best")["epoch"] == 1
 

@@ -13,19 +13,15 @@ import optuna
 import pytest
 
 from lar_cli.app import tune as tuning
-from lar_cli.data.synthetic import split_sizes
-from lar_cli.data.viewgrid import (
-    SPLITS,
-    GridSpec,
-    SplitData,
-    ViewGridMeta,
-    open_viewgrid,
-    write_viewgrid,
-)
-from lar_cli.data.motions import block_motions
 from lar_cli.core.errors import LarError
+from lar_cli.data.motions import block_motions
+from lar_cli.data.viewgrid import (
+    GridSpec,
+    open_viewgrid,
+)
 from lar_cli.training.configs import LookaheadConfig, NeuralConfig, PriorConfig
 from lar_cli.training.space import Choice, IntUniform, LogUniform, Uniform
+from tests._train_data import write_split_features
 from tests.conftest import kill_group, lar_subprocess, run_cli, wait_for
 
 # A few tenths of a second per trial on the planted file.
@@ -40,16 +36,8 @@ def planted_grid(path: Path, dataset: str = "planted", seed: int = 0, instances:
     prototypes = rng.normal(size=(classes, dim))
     labels = rng.permutation(np.arange(instances) % classes)
     feats = prototypes[labels][:, None, None, :] + 0.8 * rng.normal(size=(instances, 2, 3, dim))
-    meta = ViewGridMeta(dataset, GridSpec((0, 180), (0, 120, 240), True, True), [f"c{c}" for c in range(classes)],
-                        dim, block_motions(1, 1), default_T=2, proprio_axis="elevation")  # fmt: skip
-    sizes, splits, start = split_sizes(instances), {}, 0
-    for name in SPLITS:
-        part = slice(start, start + sizes[name])
-        splits[name] = SplitData(feats[part].astype(np.float16), labels[part].astype(np.int64),
-                                 [f"{dataset}/{i}" for i in range(part.start, part.stop)])  # fmt: skip
-        start += sizes[name]
-    write_viewgrid(path, meta, splits)
-    return path
+    grid = GridSpec((0, 180), (0, 120, 240), True, True)
+    return write_split_features(path, dataset, feats, labels, grid, block_motions(1, 1))
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +81,13 @@ def test_each_family_declares_its_search_space_beside_its_fields():
 
 
 def test_a_space_file_narrows_replaces_and_fixes():
-    space = tuning.build_space(LookaheadConfig(), {"search": {"lr": [1e-3, 1e-2], "hidden": [8, 32],
-                                                              "dropout": {"choice": [0.0, 0.5]}},
-                                                   "fixed": {"max_epochs": 2, "cell": "lstm"}})  # fmt: skip
+    space = tuning.build_space(
+        LookaheadConfig(),
+        {
+            "search": {"lr": [1e-3, 1e-2], "hidden": [8, 32], "dropout": {"choice": [0.0, 0.5]}},
+            "fixed": {"max_epochs": 2, "cell": "lstm"},
+        },
+    )
     assert space.ranges["lr"] == LogUniform(1e-3, 1e-2)  # keeps the declared log scale
     assert space.ranges["hidden"] == IntUniform(8, 32)  # an int option gets an integer range
     assert space.ranges["dropout"] == Choice((0.0, 0.5)) and "cell" not in space.ranges
@@ -104,21 +96,24 @@ def test_a_space_file_narrows_replaces_and_fixes():
     assert list(only.ranges) == ["lambda"]
 
 
-@pytest.mark.parametrize("spec, message", [
-    ({"search": {"nope": [1, 2]}}, r"unknown key 'nope' \(valid keys: .*actor_head.*weight_decay"),
-    ({"fixed": {"nope": 1}}, r"unknown key 'nope'"),
-    ({"search": {"lr": [0.1, 0.01]}}, r"lr: the range 0.1..0.01 is empty"),
-    ({"search": {"cell": {"choice": []}}}, r"cell: the range is empty"),
-    ({"search": {"lr": ["a", "b"]}}, r"lr: a log range is two numbers"),
-    ({"search": {"lr": {"log": [0, 1]}}}, r"log range must be above 0"),
-    ({"search": {"cell": ["rnn", "gru"]}}, r"cell range: bad option cell='gru'"),
-    ({"search": {"hidden": [1.5, 4]}}, r"integer range needs integer ends"),
-    ({"search": {"dropout": [0.0, 1.0]}}, r"dropout range: bad option dropout=1.0 \(must be in \[0, 1\)\)"),
-    ({"fixed": {"batch_size": 1}}, r"fixed: bad option batch_size=1"),
-    ({"search": {"lr": 3}}, r"lr: expected \[low, high\]"),
-    ({"grid": {}}, r"unknown section 'grid'"),
-    ({"declared": False}, r"nothing left to search"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ({"search": {"nope": [1, 2]}}, r"unknown key 'nope' \(valid keys: .*actor_head.*weight_decay"),
+        ({"fixed": {"nope": 1}}, r"unknown key 'nope'"),
+        ({"search": {"lr": [0.1, 0.01]}}, r"lr: the range 0.1..0.01 is empty"),
+        ({"search": {"cell": {"choice": []}}}, r"cell: the range is empty"),
+        ({"search": {"lr": ["a", "b"]}}, r"lr: a log range is two numbers"),
+        ({"search": {"lr": {"log": [0, 1]}}}, r"log range must be above 0"),
+        ({"search": {"cell": ["rnn", "gru"]}}, r"cell range: bad option cell='gru'"),
+        ({"search": {"hidden": [1.5, 4]}}, r"integer range needs integer ends"),
+        ({"search": {"dropout": [0.0, 1.0]}}, r"dropout range: bad option dropout=1.0 \(must be in \[0, 1\)\)"),
+        ({"fixed": {"batch_size": 1}}, r"fixed: bad option batch_size=1"),
+        ({"search": {"lr": 3}}, r"lr: expected \[low, high\]"),
+        ({"grid": {}}, r"unknown section 'grid'"),
+        ({"declared": False}, r"nothing left to search"),
+    ],
+)
 def test_a_bad_space_is_one_line_error(spec, message):
     with pytest.raises(LarError, match=message):
         tuning.build_space(LookaheadConfig(), spec, "space.json")
@@ -128,8 +123,9 @@ def test_a_bad_space_is_one_line_error(spec, message):
 
 
 def test_a_small_study_finds_the_planted_region_and_keeps_it(tmp_path, planted):
-    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=6, space_file=lr_only(tmp_path),
-                         quiet=True)  # fmt: skip
+    result = tuning.tune(
+        planted, "single-view", tmp_path / "tune", n_trials=6, space_file=lr_only(tmp_path), quiet=True
+    )
     rows = trials_csv(result)
     assert [r["state"] for r in rows] == ["COMPLETE"] * 6 and result.done == 6
     by_lr = sorted(rows, key=lambda r: float(r["lr"]))
@@ -141,8 +137,17 @@ def test_a_small_study_finds_the_planted_region_and_keeps_it(tmp_path, planted):
     assert {r["seed"] for r in rows} == {"0"} and all(float(r["seconds"]) > 0 for r in rows)
     assert (result.target.folder / "trials.png").read_bytes()[:4] == b"\x89PNG"
     # best.json is a config lar train accepts, and trains the chosen learning rate
-    run_cli("train", planted, "--method", "single-view", "--config", result.target.folder / "best.json",
-            "--out", tmp_path / "run", "--quiet")  # fmt: skip
+    run_cli(
+        "train",
+        planted,
+        "--method",
+        "single-view",
+        "--config",
+        result.target.folder / "best.json",
+        "--out",
+        tmp_path / "run",
+        "--quiet",
+    )
     assert json.loads((tmp_path / "run" / "config.json").read_text())["hparams"] == best["hparams"]
 
 
@@ -158,8 +163,9 @@ def test_the_same_seed_gives_the_same_trials_and_a_rerun_continues(tmp_path, pla
 
 
 def test_a_prior_method_is_scored_on_validation_episodes(tmp_path, planted):
-    space = space_file(tmp_path, {"declared": False, "search": {"l2": [1e-4, 1e-2]},
-                                  "fixed": {"epochs": 3, "mc_samples": 4}})  # fmt: skip
+    space = space_file(
+        tmp_path, {"declared": False, "search": {"l2": [1e-4, 1e-2]}, "fixed": {"epochs": 3, "mc_samples": 4}}
+    )
     result = tuning.tune(planted, "seqdp", tmp_path / "tune", n_trials=2, space_file=space, quiet=True)
     assert result.done == 2 and 0.0 <= result.best <= 1.0
 
@@ -175,6 +181,7 @@ def test_the_test_split_is_never_read(tmp_path, planted, monkeypatch):
                 touched.append(key)
                 raise AssertionError(f"lar tune read the test split ({key})")
             return original(self, name, *args)
+
         return guarded
 
     for method in ("__getitem__", "__contains__"):
@@ -182,10 +189,18 @@ def test_the_test_split_is_never_read(tmp_path, planted, monkeypatch):
     with pytest.raises(AssertionError):  # the instrument works: a full open checks the test split
         open_viewgrid(planted)
     touched.clear()
-    for method, spec in (("single-view", {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL}),
-                         ("seqdp", {"fixed": {"epochs": 2, "mc_samples": 4}})):  # fmt: skip
-        result = tuning.tune(planted, method, tmp_path / "tune", n_trials=2,
-                             space_file=space_file(tmp_path, spec, f"{method}.json"), quiet=True)  # fmt: skip
+    for method, spec in (
+        ("single-view", {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL}),
+        ("seqdp", {"fixed": {"epochs": 2, "mc_samples": 4}}),
+    ):
+        result = tuning.tune(
+            planted,
+            method,
+            tmp_path / "tune",
+            n_trials=2,
+            space_file=space_file(tmp_path, spec, f"{method}.json"),
+            quiet=True,
+        )
         assert [r["state"] for r in trials_csv(result)] == ["COMPLETE", "COMPLETE"]  # a failed trial would hide it
     assert touched == []
 
@@ -198,24 +213,29 @@ def test_another_data_file_or_T_is_refused_and_nothing_written(tmp_path, planted
     tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=1, space_file=space, quiet=True)
     before = {p: p.stat().st_mtime_ns for p in files_under(tmp_path / "tune")}
     other = planted_grid(tmp_path / "other.h5", seed=3)  # the same dataset name, other contents
-    result = run_cli("tune", other, "--method", "single-view", "--out", tmp_path / "tune", "--space", space,
-                     "--trials", 2, expect=2)  # fmt: skip
+    result = run_cli(
+        "tune", other, "--method", "single-view", "--out", tmp_path / "tune", "--space", space, "--trials", 2, expect=2
+    )
     assert "was started on another data file (sha256" in result.output and len(result.output.splitlines()) == 1
-    result = run_cli("tune", planted, "--method", "single-view", "--out", tmp_path / "tune", "--space", space,
-                     "--T", 3, expect=2)  # fmt: skip
+    result = run_cli(
+        "tune", planted, "--method", "single-view", "--out", tmp_path / "tune", "--space", space, "--T", 3, expect=2
+    )
     assert "is for T=2, not T=3" in result.output
     assert {p: p.stat().st_mtime_ns for p in files_under(tmp_path / "tune")} == before
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--method", "nope"), "unknown method 'nope'"),
-    (("--method", "chance"), "no hyper-parameters to search"),
-    (("--method", "lookahead-active-rnn-average"), "tune 'lookahead-active-rnn'"),
-    (("--method", "single-view", "--T", "99"), "T=99 is outside"),
-    (("--method", "single-view", "--trials", "0"), "--trials must be at least 1"),
-    (("--method", "single-view", "--space", "missing.json"), "missing.json: no such file"),
-    (("--method", "single-view", "--storage", "nodb://x"), "--storage nodb://x: cannot open it"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--method", "nope"), "unknown method 'nope'"),
+        (("--method", "chance"), "no hyper-parameters to search"),
+        (("--method", "lookahead-active-rnn-average"), "tune 'lookahead-active-rnn'"),
+        (("--method", "single-view", "--T", "99"), "T=99 is outside"),
+        (("--method", "single-view", "--trials", "0"), "--trials must be at least 1"),
+        (("--method", "single-view", "--space", "missing.json"), "missing.json: no such file"),
+        (("--method", "single-view", "--storage", "nodb://x"), "--storage nodb://x: cannot open it"),
+    ],
+)
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, planted, args, message):
     result = run_cli("tune", planted, *args, "--out", tmp_path / "tune", expect=2)
     assert message in result.output and len(result.output.strip().splitlines()) == 1
@@ -227,15 +247,39 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, planted, args
 
 @pytest.mark.slow
 def test_a_kill_9_mid_trial_fails_that_trial_and_the_rerun_finishes_the_study(tmp_path, planted):
-    space = space_file(tmp_path, {"declared": False, "search": {"lr": {"log": [1e-3, 1e-1]}},
-                                  "fixed": {**SMALL, "max_epochs": 40, "patience": 40}})  # fmt: skip
-    args = ("tune", planted, "--method", "single-view", "--trials", 3, "--out", tmp_path / "tune", "--space", space,
-            "--quiet")  # fmt: skip
+    space = space_file(
+        tmp_path,
+        {
+            "declared": False,
+            "search": {"lr": {"log": [1e-3, 1e-1]}},
+            "fixed": {**SMALL, "max_epochs": 40, "patience": 40},
+        },
+    )
+    args = (
+        "tune",
+        planted,
+        "--method",
+        "single-view",
+        "--trials",
+        3,
+        "--out",
+        tmp_path / "tune",
+        "--space",
+        space,
+        "--quiet",
+    )
     folder = tmp_path / "tune" / "planted" / "single-view"
     proc = lar_subprocess(*args, start_new_session=True)
     try:  # trial 0 done and trial 1 a few epochs in
-        wait_for(lambda: len((folder / "trials" / "0001" / "metrics.jsonl").read_text().splitlines()) >= 2
-                 if (folder / "trials" / "0001" / "metrics.jsonl").is_file() else False, 120, "trial 1 to train")
+        wait_for(
+            lambda: (
+                len((folder / "trials" / "0001" / "metrics.jsonl").read_text().splitlines()) >= 2
+                if (folder / "trials" / "0001" / "metrics.jsonl").is_file()
+                else False
+            ),
+            120,
+            "trial 1 to train",
+        )
     finally:
         kill_group(proc)
     result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=3, space_file=space, quiet=True)
@@ -252,7 +296,8 @@ def test_two_local_workers_share_one_study(tmp_path, planted):
     result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=4, space_file=space, jobs=2, quiet=True)
     assert result.done == 4 and [r["state"] for r in trials_csv(result)] == ["COMPLETE"] * 4
     storage = optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(str(tuning.journal_path(result.target))))
+        optuna.storages.journal.JournalFileBackend(str(tuning.journal_path(result.target)))
+    )
     study = optuna.load_study(study_name=result.target.study_name, storage=storage)
     assert len({t.user_attrs["pid"] for t in study.trials}) == 2  # both workers ran trials
 
@@ -265,8 +310,12 @@ def test_lar_tune_end_to_end_and_summary(tmp_path, planted):
     out = tmp_path / "tune"
     result = run_cli("tune", planted, "--method", "single-view", "--trials", 2, "--out", out, "--space", space)
     assert "planted/single-view: 2 trials done, best validation accuracy at T=2" in result.output
-    assert {p.name for p in (out / "planted" / "single-view").iterdir()} >= {"best.json", "trials.csv",
-                                                                            "trials.png", "trials"}
+    assert {p.name for p in (out / "planted" / "single-view").iterdir()} >= {
+        "best.json",
+        "trials.csv",
+        "trials.png",
+        "trials",
+    }
     table = run_cli("tune", "--summary", out).output.splitlines()
     assert table[0].startswith("| dataset | method | T | trials | val acc |")
     assert table[2].startswith("| planted | single-view | 2 | 2 |") and "lr=" in table[2]
@@ -279,11 +328,12 @@ def test_lar_tune_end_to_end_and_summary(tmp_path, planted):
 
 def test_reproduce_tuned_trains_the_chosen_configs_and_marks_the_defaults(tmp_path, planted, monkeypatch):
     from lar_cli.app import reproduce as rep
-    from lar_cli.core.runs import RunDir
     from lar_cli.app import train_run
+    from lar_cli.core.runs import RunDir
 
-    tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=2, space_file=lr_only(tmp_path, 1e-3, 1e-1),
-                quiet=True)  # fmt: skip
+    tuning.tune(
+        planted, "single-view", tmp_path / "tune", n_trials=2, space_file=lr_only(tmp_path, 1e-3, 1e-1), quiet=True
+    )
     small = space_file(tmp_path, SMALL, "small.json")
     real = rep.train_job
 
@@ -294,29 +344,67 @@ def test_reproduce_tuned_trains_the_chosen_configs_and_marks_the_defaults(tmp_pa
 
     out = tmp_path / "out"
     monkeypatch.setattr(rep, "train_job", trainer)
-    result = run_cli("reproduce", planted, "--methods", "chance,single-view,random-recurrent", "--seeds", 1,
-                     "--out", out, "--tuned", tmp_path / "tune", "--steps", "1,2", "--quiet")  # fmt: skip
+    result = run_cli(
+        "reproduce",
+        planted,
+        "--methods",
+        "chance,single-view,random-recurrent",
+        "--seeds",
+        1,
+        "--out",
+        out,
+        "--tuned",
+        tmp_path / "tune",
+        "--steps",
+        "1,2",
+        "--quiet",
+    )
     best = json.loads((tmp_path / "tune" / "planted" / "single-view" / "best.json").read_text())
     trained = RunDir(out / "runs" / "planted" / "single-view" / "seed0").read_config()["hparams"]
     assert trained == best["hparams"]
     lines = result.output.splitlines()
-    assert lines[0].startswith("<!-- configs: ") and '"config": "tuned"' in lines[0] and '"chosen_on": "validation"' in lines[0]
+    assert (
+        lines[0].startswith("<!-- configs: ")
+        and '"config": "tuned"' in lines[0]
+        and '"chosen_on": "validation"' in lines[0]
+    )
     rows = {line.split("|")[2].strip(): line for line in lines if line.startswith("|")}
-    assert {"Random views (recurrent) (defaults)", "Single view (neural net)", "Chance"} <= set(rows)  # chance: nothing to tune
+    assert {"Random views (recurrent) (defaults)", "Single view (neural net)", "Chance"} <= set(
+        rows
+    )  # chance: nothing to tune
     settings = json.loads((out / "results.json").read_text())["settings"]
     assert settings["configs"]["planted/single-view"]["config"] == "tuned"
     assert settings["configs"]["planted/random-recurrent"] == {"config": "defaults"}
     # a best.json chosen on another file is refused
     other = planted_grid(tmp_path / "other.h5", seed=5)
-    assert "was chosen on another data file" in run_cli("reproduce", other, "--methods", "single-view", "--out",
-                                                        tmp_path / "o2", "--tuned", tmp_path / "tune", expect=2).output
+    assert (
+        "was chosen on another data file"
+        in run_cli(
+            "reproduce",
+            other,
+            "--methods",
+            "single-view",
+            "--out",
+            tmp_path / "o2",
+            "--tuned",
+            tmp_path / "tune",
+            expect=2,
+        ).output
+    )
 
 
 def test_prune_stops_trials_below_the_median(tmp_path, planted):
-    space = space_file(tmp_path, {"declared": False, "search": {"lr": {"log": [1e-7, 1e-1]}},
-                                  "fixed": {**SMALL, "max_epochs": 6, "patience": 6}})  # fmt: skip
-    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=8, space_file=space, prune=True,
-                         quiet=True)  # fmt: skip
+    space = space_file(
+        tmp_path,
+        {
+            "declared": False,
+            "search": {"lr": {"log": [1e-7, 1e-1]}},
+            "fixed": {**SMALL, "max_epochs": 6, "patience": 6},
+        },
+    )
+    result = tuning.tune(
+        planted, "single-view", tmp_path / "tune", n_trials=8, space_file=space, prune=True, quiet=True
+    )
     states = [r["state"] for r in trials_csv(result)]
     assert result.done == 8 and "PRUNED" in states and states[:3] == ["COMPLETE"] * 3  # 3 startup trials
 

@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
+from lar_cli.core.errors import LarError
 from lar_cli.data.viewgrid import (
     GridSpec,
     SplitData,
@@ -13,7 +14,6 @@ from lar_cli.data.viewgrid import (
     open_viewgrid,
     write_viewgrid,
 )
-from lar_cli.core.errors import LarError
 from tests.conftest import run_cli
 
 

@@ -16,11 +16,11 @@ import pytest
 import torch
 import torchvision
 
+from lar_cli.core.errors import LarError
+from lar_cli.core.provenance import sha256_file
 from lar_cli.data.features import build_extractor, offline_by_environment
 from lar_cli.data.sun360 import Sun360Config
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.core.errors import LarError
-from lar_cli.core.provenance import sha256_file
 from tests.conftest import run_cli
 
 MODEL = "shufflenet_v2_x0_5"  # a torchvision classifier with a 5 MB weight file
@@ -101,8 +101,7 @@ def test_an_unreachable_url_is_one_line_naming_it(weight_file, hub, monkeypatch)
     assert url in str(caught.value) and list(hub.iterdir()) == []
 
 
-def test_prepare_downloads_and_records_the_weights(weight_file, hub, monkeypatch, pano_root,
-                                                    tmp_path):
+def test_prepare_downloads_and_records_the_weights(weight_file, hub, monkeypatch, pano_root, tmp_path):
     url = serve(monkeypatch, weight_file)
     out = tmp_path / "o.h5"
     result = run_cli("prepare", "sun360", pano_root, out, *SMALL)
@@ -113,8 +112,7 @@ def test_prepare_downloads_and_records_the_weights(weight_file, hub, monkeypatch
 
 
 @pytest.mark.parametrize("flag, environment", [(("--offline",), "0"), ((), "1"), ((), "yes")])
-def test_offline_refuses_to_download(weight_file, hub, monkeypatch, pano_root, tmp_path, flag,
-                                     environment):
+def test_offline_refuses_to_download(weight_file, hub, monkeypatch, pano_root, tmp_path, flag, environment):
     serve(monkeypatch, weight_file)  # a download would succeed
     monkeypatch.setenv("LAR_OFFLINE", environment)
     result = run_cli("prepare", "sun360", pano_root, tmp_path / "o.h5", *SMALL, *flag, expect=2)

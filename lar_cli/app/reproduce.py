@@ -14,21 +14,22 @@ import concurrent.futures as futures
 import json
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from lar_cli import __version__
-from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.app.train import train_run
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.evaluation import build_table, evaluate_runs, render
-from lar_cli.methods import get_method, method_names
 from lar_cli.core.processes import worker_pool
 from lar_cli.core.progress import note, progress
-from lar_cli.evaluation.evaluate import data_sha256
 from lar_cli.core.provenance import utc_now, write_json_atomic, write_text_atomic
 from lar_cli.core.runs import RunDir
-from lar_cli.app.train import train_run
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.evaluation import build_table, evaluate_runs, render
+from lar_cli.evaluation.evaluate import data_sha256
+from lar_cli.methods import get_method, method_names
 
 
 @dataclass(frozen=True)
@@ -62,8 +63,7 @@ Trainer = Callable[[Job], None]
 
 def train_job(job: Job) -> None:
     """The real trainer: :func:`lar_cli.app.train.train_run`, resuming an interrupted run."""
-    train_run(job.data, job.method, job.run_dir, seed=job.seed, config_file=job.config_file, resume=True,
-              quiet=True)  # fmt: skip
+    train_run(job.data, job.method, job.run_dir, seed=job.seed, config_file=job.config_file, resume=True, quiet=True)
 
 
 def training_methods(methods: str | Sequence[str]) -> list[str]:
@@ -97,8 +97,13 @@ def _check_resumable(job: Job, data_sha: str) -> None:
         raise file_error(run.path, f"holds a different run ({other}); use another --out or remove it")
 
 
-def plan(data_files: Sequence[str | Path], methods: str | Sequence[str], seeds: int,
-         out_dir: str | Path, tuned: str | Path | None = None) -> list[Job]:
+def plan(
+    data_files: Sequence[str | Path],
+    methods: str | Sequence[str],
+    seeds: int,
+    out_dir: str | Path,
+    tuned: str | Path | None = None,
+) -> list[Job]:
     """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN; with
     ``tuned`` (a ``lar tune`` TUNE_DIR), each method's chosen config where it has one."""
     if seeds < 1:
@@ -119,8 +124,14 @@ def plan(data_files: Sequence[str | Path], methods: str | Sequence[str], seeds: 
 
                 config_file = tuned_config(tuned, data, data_sha, dataset, method, meta.default_T)
             for seed in range(seeds):
-                job = Job(data.resolve(), dataset, method, seed, Path(out_dir) / "runs" / dataset / method / f"seed{seed}",
-                          config_file)  # fmt: skip
+                job = Job(
+                    data.resolve(),
+                    dataset,
+                    method,
+                    seed,
+                    Path(out_dir) / "runs" / dataset / method / f"seed{seed}",
+                    config_file,
+                )
                 _check_resumable(job, data_sha)
                 jobs.append(job)
     return jobs
@@ -161,8 +172,9 @@ def _local(todo: list[Job], trainer: Trainer, n_jobs: int, outcome: Outcome, qui
             _record(pending[future], future.result, outcome, quiet)
 
 
-def _slurm(todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOptions, outcome: Outcome,
-           quiet: bool) -> None:
+def _slurm(
+    todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOptions, outcome: Outcome, quiet: bool
+) -> None:
     try:
         import submitit
     except ImportError:
@@ -189,8 +201,15 @@ def _record(job: Job, result: Callable[[], float], outcome: Outcome, quiet: bool
     note(f"trained {job.name} in {outcome.done[job.name]:.0f}s", quiet)
 
 
-def run_jobs(jobs: Sequence[Job], trainer: Trainer | None = None, n_jobs: int = 1, launcher: str = "local",
-             slurm: SlurmOptions = SlurmOptions(), folder: Path | None = None, quiet: bool = False) -> Outcome:
+def run_jobs(
+    jobs: Sequence[Job],
+    trainer: Trainer | None = None,
+    n_jobs: int = 1,
+    launcher: str = "local",
+    slurm: SlurmOptions = SlurmOptions(),
+    folder: Path | None = None,
+    quiet: bool = False,
+) -> Outcome:
     """Train the jobs whose runs are not finished: inline (1 job), in processes, or via SLURM."""
     trainer = trainer or train_job
     outcome = Outcome(skipped=[j for j in jobs if RunDir(j.run_dir).is_finished()])
@@ -203,13 +222,15 @@ def run_jobs(jobs: Sequence[Job], trainer: Trainer | None = None, n_jobs: int = 
         raise LarError(f"unknown launcher '{launcher}' (choose local or slurm)")
     elif n_jobs <= 1:
         for job in progress(todo, total=len(todo), desc="runs", quiet=quiet):
-            _record(job, lambda: _run_one(job, trainer, job_threads(1)), outcome, quiet)
+            _record(job, lambda job=job: _run_one(job, trainer, job_threads(1)), outcome, quiet)
     else:
         _local(todo, trainer, n_jobs, outcome, quiet)
     return outcome
 
 
-def write_results(records: list[dict[str, Any]], out_dir: Path, steps: Sequence[int], settings: dict[str, Any]) -> list[Path]:
+def write_results(
+    records: list[dict[str, Any]], out_dir: Path, steps: Sequence[int], settings: dict[str, Any]
+) -> list[Path]:
     """results.md, results.tex, accuracy.png and results.json (every record and the settings)."""
     from lar_cli.evaluation.plots import plot_accuracy
 
@@ -220,8 +241,9 @@ def write_results(records: list[dict[str, Any]], out_dir: Path, steps: Sequence[
     write_text_atomic(paths[0], (f"<!-- {note} -->\n" if note else "") + render(table, "md"))
     write_text_atomic(paths[1], (f"% {note}\n" if note else "") + render(table, "latex"))
     plot_accuracy(records, paths[2])
-    write_json_atomic(paths[3], {"lar_version": __version__, "created": utc_now(), "settings": settings,
-                                 "records": records})
+    write_json_atomic(
+        paths[3], {"lar_version": __version__, "created": utc_now(), "settings": settings, "records": records}
+    )
     return paths
 
 
@@ -230,7 +252,11 @@ BUILTIN_GERMS = "synthetic-germs"
 
 
 def prepare_builtin_benchmark(
-    out_dir: Path, seed: int = 0, quiet: bool = False, categories: int = 10, per_category: int = 30,
+    out_dir: Path,
+    seed: int = 0,
+    quiet: bool = False,
+    categories: int = 10,
+    per_category: int = 30,
     objects: int = 24,
 ) -> list[Path]:
     """The built-in benchmark's two view-grid files, made under ``out_dir`` (reused when present).
@@ -258,11 +284,20 @@ def prepare_builtin_benchmark(
     return [sun360, germs]
 
 
-def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int = 5,
-              methods: str | Sequence[str] = "all", n_jobs: int = 1, launcher: str = "local",
-              slurm: SlurmOptions = SlurmOptions(), steps: Sequence[int] = (2, 3, 5), starts: str | int = "all",
-              trainer: Trainer | None = None, quiet: bool = False,
-              tuned: str | Path | None = None) -> tuple[Outcome, list[Path]]:
+def reproduce(
+    data_files: Sequence[str | Path],
+    out_dir: str | Path,
+    seeds: int = 5,
+    methods: str | Sequence[str] = "all",
+    n_jobs: int = 1,
+    launcher: str = "local",
+    slurm: SlurmOptions = SlurmOptions(),
+    steps: Sequence[int] = (2, 3, 5),
+    starts: str | int = "all",
+    trainer: Trainer | None = None,
+    quiet: bool = False,
+    tuned: str | Path | None = None,
+) -> tuple[Outcome, list[Path]]:
     """Train what is missing, evaluate every run and write the results into ``out_dir``.
 
     With ``tuned``, every method trains with its config chosen on validation by ``lar tune``
@@ -280,8 +315,15 @@ def reproduce(data_files: Sequence[str | Path], out_dir: str | Path, seeds: int 
             f" --seed {job.seed} --out {job.run_dir} --resume"
         )
     records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet)
-    settings = {"data": [str(f) for f in files], "seeds": seeds, "methods": training_methods(methods),
-                "launcher": launcher, "jobs": n_jobs, "steps": list(steps), "starts": starts}
+    settings = {
+        "data": [str(f) for f in files],
+        "seeds": seeds,
+        "methods": training_methods(methods),
+        "launcher": launcher,
+        "jobs": n_jobs,
+        "steps": list(steps),
+        "starts": starts,
+    }
     if tuned is not None:
         from lar_cli.app.tune import config_provenance, mark_untuned
 

@@ -10,19 +10,20 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 
 from lar_cli import __version__
-from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.methods import get_method
-from lar_cli.training.context import TrainContext
 from lar_cli.core.provenance import sha256_file, utc_now
 from lar_cli.core.runs import RunDir
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.methods import get_method
 from lar_cli.training.configs import C, dataset_kind
+from lar_cli.training.context import TrainContext
 
 # Training reads only these: the test split is for evaluation, never for fitting or selection.
 TRAINING_SPLITS = ("train", "val")
@@ -71,8 +72,7 @@ def check_T(T: int, grid_shape: tuple[int, int]) -> None:
     positions = grid_shape[0] * grid_shape[1]
     if not 1 <= T <= positions:
         raise LarError(
-            f"T={T} is outside 1..{positions} (the {grid_shape[0]}x{grid_shape[1]} grid has"
-            f" {positions} poses)"
+            f"T={T} is outside 1..{positions} (the {grid_shape[0]}x{grid_shape[1]} grid has {positions} poses)"
         )
 
 
@@ -100,9 +100,7 @@ def _prepare_run_dir(run: RunDir, run_config: dict[str, Any], resume: bool, over
                 )
             return run.is_finished()
         state = "a finished" if run.is_finished() else "an unfinished"
-        raise file_error(
-            run.path, f"holds {state} run; pass --resume to continue it or --overwrite to start again"
-        )
+        raise file_error(run.path, f"holds {state} run; pass --resume to continue it or --overwrite to start again")
     if run.path.exists() and any(run.path.iterdir()):
         raise file_error(run.path, "exists and is not empty; choose another --out")
     run.write_config(run_config)
@@ -114,8 +112,9 @@ def _summary(run: RunDir) -> dict[str, Any]:
     summary: dict[str, Any] = {"finished": utc_now(), "epochs": len(metrics)}
     if metrics and "val_acc" in metrics[0]:
         best = max(metrics, key=lambda r: r["val_acc"][-1])
-        summary.update(best_epoch=best["epoch"], best_val_acc=best["val_acc"],
-                       train_seconds=sum(r["seconds"] for r in metrics))
+        summary.update(
+            best_epoch=best["epoch"], best_val_acc=best["val_acc"], train_seconds=sum(r["seconds"] for r in metrics)
+        )
     return summary
 
 
@@ -171,8 +170,16 @@ def train_run(
     if _prepare_run_dir(run, run_config, resume, overwrite):
         return run
     context = TrainContext(
-        run=run, meta=meta, train=grid.load_split("train"), val=grid.load_split("val"),
-        config=config, seed=int(seed), T=T, device=device, quiet=quiet, on_epoch=on_epoch,
+        run=run,
+        meta=meta,
+        train=grid.load_split("train"),
+        val=grid.load_split("val"),
+        config=config,
+        seed=int(seed),
+        T=T,
+        device=device,
+        quiet=quiet,
+        on_epoch=on_epoch,
     )
     impl.train(context)
     run.mark_finished(_summary(run))

@@ -25,10 +25,11 @@ import shutil
 import socket
 import time
 import zlib
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import optuna
@@ -40,9 +41,8 @@ from optuna.distributions import (
 from optuna.trial import TrialState
 
 from lar_cli import __version__
-from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.app.train import TRAINING_SPLITS, check_T, read_config_file
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.methods import get_method
 from lar_cli.core.progress import progress_enabled
 from lar_cli.core.provenance import (
     atomic_path,
@@ -51,8 +51,9 @@ from lar_cli.core.provenance import (
     write_json_atomic,
     write_text_atomic,
 )
+from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.methods import get_method
 from lar_cli.training.configs import Config, dataset_kind, parse_value, user_key
-from lar_cli.app.train import TRAINING_SPLITS, check_T, read_config_file
 from lar_cli.training.space import Choice, IntUniform, LogUniform, Range, Uniform
 
 TUNING_SPLITS = TRAINING_SPLITS  # what anything lar tune runs may read of the data file
@@ -94,12 +95,16 @@ def _parse_range(key: str, spec: Any, declared: Range | None, kind: type, where:
     if isinstance(spec, dict) and len(spec) == 1 and next(iter(spec)) in RANGE_KINDS:
         name, ends = next(iter(spec.items()))
     elif isinstance(spec, list):
-        name = next((n for n, cls in RANGE_KINDS.items() if isinstance(declared, cls) and n != "choice"),
-                    "int" if kind is int else "uniform" if kind is float else "choice")  # fmt: skip
+        name = next(
+            (n for n, cls in RANGE_KINDS.items() if isinstance(declared, cls) and n != "choice"),
+            "int" if kind is int else "uniform" if kind is float else "choice",
+        )
         ends = spec
     else:
-        raise LarError(f"{where}: {key}: expected [low, high], {{\"log\": [low, high]}}, {{\"uniform\": ...}},"
-                       f" {{\"int\": ...}} or {{\"choice\": [values]}}, not {json.dumps(spec)}")  # fmt: skip
+        raise LarError(
+            f'{where}: {key}: expected [low, high], {{"log": [low, high]}}, {{"uniform": ...}},'
+            f' {{"int": ...}} or {{"choice": [values]}}, not {json.dumps(spec)}'
+        )
     if not isinstance(ends, list) or not ends:
         raise LarError(f"{where}: {key}: the range is empty")
     if name == "choice":
@@ -113,7 +118,9 @@ def _parse_range(key: str, spec: Any, declared: Range | None, kind: type, where:
         raise LarError(f"{where}: {key}: a log range must be above 0, not from {low:g}")
     if name == "int" or kind is int:
         if kind is not int or not (float(low).is_integer() and float(high).is_integer()):
-            raise LarError(f"{where}: {key}: {'an integer range needs integer ends' if kind is int else f'is a {kind.__name__} option, not an integer'}")
+            raise LarError(
+                f"{where}: {key}: {'an integer range needs integer ends' if kind is int else f'is a {kind.__name__} option, not an integer'}"
+            )
         return IntUniform(int(low), int(high))
     return RANGE_KINDS[name](float(low), float(high))
 
@@ -143,8 +150,9 @@ def build_space(defaults: Config, spec: Mapping[str, Any] | None = None, where: 
     bad = [k for k in [*search, *fixed] if k not in valid]
     if bad:
         listing = ", ".join(sorted(valid)) if valid else "none: this method has no options"
-        raise LarError(f"{where}: unknown key{'s' if len(bad) > 1 else ''} {', '.join(map(repr, bad))}"
-                       f" (valid keys: {listing})")  # fmt: skip
+        raise LarError(
+            f"{where}: unknown key{'s' if len(bad) > 1 else ''} {', '.join(map(repr, bad))} (valid keys: {listing})"
+        )
     both = sorted(set(search) & set(fixed))
     if both:
         raise LarError(f"{where}: {', '.join(both)} both searched and fixed")
@@ -156,8 +164,11 @@ def build_space(defaults: Config, spec: Mapping[str, Any] | None = None, where: 
         check_range(defaults, key, rng, where)
     defaults.with_values(fixed, f"{where}: fixed")
     if not ranges:
-        raise LarError(f"{where}: nothing left to search" if declared else
-                       "this method has no hyper-parameters to search (declare a space or give --space)")
+        raise LarError(
+            f"{where}: nothing left to search"
+            if declared
+            else "this method has no hyper-parameters to search (declare a space or give --space)"
+        )
     return SearchSpace(ranges, {k: parse_value(v, types[k]) for k, v in fixed.items()})
 
 
@@ -208,8 +219,9 @@ class Target:
         return self.folder / "trials" / f"{number:04d}"
 
 
-def plan_study(data: str | Path, method: str, out: str | Path, T: int | None = None,
-               space_file: str | Path | None = None) -> Target:  # fmt: skip
+def plan_study(
+    data: str | Path, method: str, out: str | Path, T: int | None = None, space_file: str | Path | None = None
+) -> Target:
     """Validate the method, the data, T and the space; return the study's :class:`Target`."""
     impl = get_method(method)
     if impl.readout_of is not None:
@@ -221,8 +233,17 @@ def plan_study(data: str | Path, method: str, out: str | Path, T: int | None = N
     kind = dataset_kind(meta)
     defaults = impl.config_class.for_kind(kind)
     space = read_space_file(space_file, defaults) if space_file is not None else build_space(defaults)
-    return Target(data.resolve(), sha256_file(data), meta.dataset, kind, method, T,
-                  Path(out) / meta.dataset / method, defaults, space)  # fmt: skip
+    return Target(
+        data.resolve(),
+        sha256_file(data),
+        meta.dataset,
+        kind,
+        method,
+        T,
+        Path(out) / meta.dataset / method,
+        defaults,
+        space,
+    )
 
 
 def journal_path(target: Target) -> Path:
@@ -251,9 +272,12 @@ def check_identity(study: Any, target: Target) -> None:
     if old is None:
         return
     if old.get("data_sha256") != target.data_sha256:
-        raise file_error(target.data, f"the study in {target.folder} was started on another data file"
-                         f" (sha256 {str(old.get('data_sha256'))[:12]}, this one {target.data_sha256[:12]});"
-                         " use another --out")  # fmt: skip
+        raise file_error(
+            target.data,
+            f"the study in {target.folder} was started on another data file"
+            f" (sha256 {str(old.get('data_sha256'))[:12]}, this one {target.data_sha256[:12]});"
+            " use another --out",
+        )
     if old.get("T") != target.T:
         raise LarError(f"the study in {target.folder} is for T={old.get('T')}, not T={target.T}; use another --out")
 
@@ -309,9 +333,14 @@ def open_study(target: Target, url: str | None, sampler: str, seed: int, prune: 
     """The study, created on first use with its identity recorded."""
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # no INFO line per trial: there is a bar
     pruner = optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1) if prune else optuna.pruners.NopPruner()
-    study = optuna.create_study(storage=open_storage(target, url, create=True), study_name=target.study_name,
-                                direction="maximize", sampler=make_sampler(sampler, seed), pruner=pruner,
-                                load_if_exists=True)  # fmt: skip
+    study = optuna.create_study(
+        storage=open_storage(target, url, create=True),
+        study_name=target.study_name,
+        direction="maximize",
+        sampler=make_sampler(sampler, seed),
+        pruner=pruner,
+        load_if_exists=True,
+    )
     check_identity(study, target)
     if "lar" not in study.user_attrs:
         study.set_user_attr("lar", target.identity())
@@ -368,9 +397,9 @@ def validation_accuracy(run_dir: Path, target: Target, seed: int) -> float:
     summary = json.loads((run_dir / "finished.json").read_text(encoding="utf-8"))
     if "best_val_acc" in summary:
         return float(summary["best_val_acc"][-1])
+    from lar_cli.core.runs import RunDir
     from lar_cli.env import ViewGridEnv
     from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
-    from lar_cli.core.runs import RunDir
 
     grid = open_viewgrid(target.data, TUNING_SPLITS)
     env = ViewGridEnv(grid.load_split("val"), grid.meta)
@@ -382,15 +411,25 @@ def validation_accuracy(run_dir: Path, target: Target, seed: int) -> float:
 EpochHook = Callable[[dict[str, Any]], None]
 
 
-def train_trial(target: Target, params: Mapping[str, Any], run_dir: Path, seed: int,
-                on_epoch: EpochHook | None = None) -> float:  # fmt: skip
+def train_trial(
+    target: Target, params: Mapping[str, Any], run_dir: Path, seed: int, on_epoch: EpochHook | None = None
+) -> float:
     """Train one config through ``train_run`` (as ``lar train`` would) and score it on validation."""
     from lar_cli.app import train_run
 
     config = target.config_for(params)
     overrides = [f"{k}={_as_text(v)}" for k, v in config.to_dict().items()]
-    train_run(target.data, target.method, out=run_dir, seed=seed, T=target.T, overrides=overrides,
-              overwrite=True, quiet=True, on_epoch=on_epoch)  # fmt: skip
+    train_run(
+        target.data,
+        target.method,
+        out=run_dir,
+        seed=seed,
+        T=target.T,
+        overrides=overrides,
+        overwrite=True,
+        quiet=True,
+        on_epoch=on_epoch,
+    )
     return validation_accuracy(run_dir, target, seed)
 
 
@@ -455,8 +494,9 @@ def run_one_trial(target: Target, study: optuna.Study, trial: optuna.Trial, seed
     return ""
 
 
-def work(target: Target, study: Any, n_trials: int, seed: int, deadline: float | None, prune: bool,
-         bar: Any = None) -> None:  # fmt: skip
+def work(
+    target: Target, study: Any, n_trials: int, seed: int, deadline: float | None, prune: bool, bar: Any = None
+) -> None:
     """Run trials until the study has ``n_trials`` done (counting other workers') or the deadline.
 
     More failures in this call than trials asked for mean something is wrong with every
@@ -486,11 +526,18 @@ def work(target: Target, study: Any, n_trials: int, seed: int, deadline: float |
 def _trial_rows(study: Any) -> tuple[list[str], list[dict[str, Any]]]:
     trials = study.get_trials(deepcopy=False)
     keys = list(dict.fromkeys(k for t in trials for k in t.params))
-    rows = [{"trial": t.number, "state": t.state.name, "val_acc": "" if t.value is None else repr(t.value),
-             "seconds": f"{t.user_attrs.get('seconds', 0.0):.2f}", "seed": t.user_attrs.get("seed", ""),
-             **{k: _as_text(t.params[k]) if k in t.params else "" for k in keys},
-             "error": t.user_attrs.get("error", "interrupted" if t.state == TrialState.FAIL else "")}
-            for t in trials]  # fmt: skip
+    rows = [
+        {
+            "trial": t.number,
+            "state": t.state.name,
+            "val_acc": "" if t.value is None else repr(t.value),
+            "seconds": f"{t.user_attrs.get('seconds', 0.0):.2f}",
+            "seed": t.user_attrs.get("seed", ""),
+            **{k: _as_text(t.params[k]) if k in t.params else "" for k in keys},
+            "error": t.user_attrs.get("error", "interrupted" if t.state == TrialState.FAIL else ""),
+        }
+        for t in trials
+    ]
     return ["trial", "state", "val_acc", "seconds", "seed", *keys, "error"], rows
 
 
@@ -534,11 +581,20 @@ def best_config(target: Target, study: Any, sampler: str) -> dict[str, Any] | No
         "hparams": target.config_for(best.params).to_dict(),
         "chosen_on": "validation",
         "objective": "validation accuracy at T (best epoch)",
-        "method": target.method, "dataset": target.dataset, "data": str(target.data),
-        "data_sha256": target.data_sha256, "T": target.T, "trial": best.number, "val_acc": best.value,
-        "params": dict(best.params), "trials_complete": len(complete), "sampler": sampler,
-        "space": target.space.to_dict(), "lar_version": __version__, "created": utc_now(),
-    }  # fmt: skip
+        "method": target.method,
+        "dataset": target.dataset,
+        "data": str(target.data),
+        "data_sha256": target.data_sha256,
+        "T": target.T,
+        "trial": best.number,
+        "val_acc": best.value,
+        "params": dict(best.params),
+        "trials_complete": len(complete),
+        "sampler": sampler,
+        "space": target.space.to_dict(),
+        "lar_version": __version__,
+        "created": utc_now(),
+    }
 
 
 def write_outputs(target: Target, study: Any, sampler: str) -> list[Path]:
@@ -575,10 +631,21 @@ def _check_counts(n_trials: int, jobs: int, timeout_min: float | None) -> None:
         raise LarError(f"--timeout must be a positive number of minutes, not {timeout_min:g}")
 
 
-def tune(data: str | Path, method: str, out: str | Path = "tune", n_trials: int = 20, T: int | None = None,
-         seed: int = 0, space_file: str | Path | None = None, sampler: str = "random",
-         timeout_min: float | None = None, storage: str | None = None, prune: bool = False, jobs: int = 1,
-         quiet: bool = False) -> TuneResult:  # fmt: skip
+def tune(
+    data: str | Path,
+    method: str,
+    out: str | Path = "tune",
+    n_trials: int = 20,
+    T: int | None = None,
+    seed: int = 0,
+    space_file: str | Path | None = None,
+    sampler: str = "random",
+    timeout_min: float | None = None,
+    storage: str | None = None,
+    prune: bool = False,
+    jobs: int = 1,
+    quiet: bool = False,
+) -> TuneResult:
     """Run (or continue) the study of ``method`` on ``data`` until it has ``n_trials`` done."""
     _check_counts(n_trials, jobs, timeout_min)
     make_sampler(sampler, seed)  # refuse an unknown sampler before anything is written
@@ -589,8 +656,13 @@ def tune(data: str | Path, method: str, out: str | Path = "tune", n_trials: int 
     deadline = None if timeout_min is None else time.monotonic() + 60.0 * timeout_min
     from tqdm import tqdm
 
-    bar = tqdm(total=n_trials, initial=min(_counts(study)[0], n_trials), desc=f"tune {method}", leave=False,
-               disable=not progress_enabled(quiet))  # fmt: skip
+    bar = tqdm(
+        total=n_trials,
+        initial=min(_counts(study)[0], n_trials),
+        desc=f"tune {method}",
+        leave=False,
+        disable=not progress_enabled(quiet),
+    )
     try:
         if jobs == 1:
             work(target, study, n_trials, seed, deadline, prune, bar)
@@ -602,16 +674,27 @@ def tune(data: str | Path, method: str, out: str | Path = "tune", n_trials: int 
     return TuneResult(target, _counts(study)[0], stale, best_value(study), paths)
 
 
-def _worker(target: Target, storage: str | None, sampler: str, n_trials: int, seed: int,
-            deadline_s: float | None, prune: bool) -> None:  # fmt: skip
+def _worker(
+    target: Target, storage: str | None, sampler: str, n_trials: int, seed: int, deadline_s: float | None, prune: bool
+) -> None:
     """One of ``--jobs`` processes: its own connection to the shared study, the same loop."""
     study = open_study(target, storage, sampler, seed, prune)
     deadline = None if deadline_s is None else time.monotonic() + deadline_s
     work(target, study, n_trials, seed, deadline, prune)
 
 
-def run_workers(target: Target, study: Any, storage: str | None, sampler: str, n_trials: int, seed: int,
-                deadline: float | None, prune: bool, jobs: int, bar: Any) -> None:  # fmt: skip
+def run_workers(
+    target: Target,
+    study: Any,
+    storage: str | None,
+    sampler: str,
+    n_trials: int,
+    seed: int,
+    deadline: float | None,
+    prune: bool,
+    jobs: int,
+    bar: Any,
+) -> None:
     """``jobs`` worker processes on one study; they die with this process (a kill -9 included),
     and their unfinished trials are then failed and re-queued by the next run."""
     import concurrent.futures as futures
@@ -657,18 +740,20 @@ def summary_table(tune_dir: str | Path) -> str:
         raise file_error(Path(tune_dir), "holds no tuned study (no */*/best.json)")
     lines = ["| dataset | method | T | trials | val acc | chosen config |", "| --- | --- | --- | --- | --- | --- |"]
     for best in found:
-        chosen = ", ".join(f"{k}={_as_text(v) if not isinstance(v, float) else f'{v:.4g}'}"
-                           for k, v in best["params"].items())  # fmt: skip
-        lines.append(f"| {best['dataset']} | {best['method']} | {best['T']} | {best['trials_complete']} |"
-                     f" {100 * best['val_acc']:.2f} | {chosen} |")  # fmt: skip
+        chosen = ", ".join(
+            f"{k}={_as_text(v) if not isinstance(v, float) else f'{v:.4g}'}" for k, v in best["params"].items()
+        )
+        lines.append(
+            f"| {best['dataset']} | {best['method']} | {best['T']} | {best['trials_complete']} |"
+            f" {100 * best['val_acc']:.2f} | {chosen} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 # ------------------------------------------------------------------------------ lar reproduce --tuned
 
 
-def tuned_config(tune_dir: str | Path, data: Path, data_sha: str, dataset: str, method: str,
-                 T: int) -> Path | None:  # fmt: skip
+def tuned_config(tune_dir: str | Path, data: Path, data_sha: str, dataset: str, method: str, T: int) -> Path | None:
     """The best.json chosen for ``method`` on this very data file and T, or None without a study.
 
     A best.json chosen on another file or for another T is an error, not a silent default.
@@ -696,9 +781,16 @@ def config_provenance(jobs: Sequence[Any]) -> dict[str, dict[str, Any]]:
             rows[key] = {"config": "defaults"}
             continue
         best = read_best(Path(job.config_file))
-        rows[key] = {"config": "tuned", "best_json": str(job.config_file), "chosen_on": best["chosen_on"],
-                     "trial": best["trial"], "val_acc": best["val_acc"], "trials_complete": best["trials_complete"],
-                     "sampler": best.get("sampler"), "params": best["params"]}  # fmt: skip
+        rows[key] = {
+            "config": "tuned",
+            "best_json": str(job.config_file),
+            "chosen_on": best["chosen_on"],
+            "trial": best["trial"],
+            "val_acc": best["val_acc"],
+            "trials_complete": best["trials_complete"],
+            "sampler": best.get("sampler"),
+            "params": best["params"],
+        }
     return rows
 
 

@@ -6,8 +6,8 @@ import click
 
 from lar_cli.cli.common import quiet_option
 from lar_cli.core.errors import LarError
-from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render
 from lar_cli.core.provenance import write_text_atomic
+from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render
 
 
 def parse_steps(text: str) -> tuple[int, ...]:
@@ -24,8 +24,12 @@ def parse_steps(text: str) -> tuple[int, ...]:
 @click.command("eval")
 @click.argument("run_dirs", nargs=-1, required=True, type=click.Path())
 @click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
-@click.option("--starts", default="all", show_default=True,
-              help="Start poses per test instance: all, spread (every 2nd elevation and azimuth) or a number K of seeded random starts.")
+@click.option(
+    "--starts",
+    default="all",
+    show_default=True,
+    help="Start poses per test instance: all, spread (every 2nd elevation and azimuth) or a number K of seeded random starts.",
+)
 @click.option("--sample", is_flag=True, help="Sample moves from learned policies instead of taking the arg-max.")
 @click.option("--seed", default=0, show_default=True, help="Seed of random starts and of random or sampled moves.")
 @click.option("--table", "fmt", type=click.Choice(["md", "latex"]), default="md", show_default=True)
@@ -33,8 +37,18 @@ def parse_steps(text: str) -> tuple[int, ...]:
 @click.option("--out", type=click.Path(dir_okay=False), help="Write the table to this file instead of printing it.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the rollouts.")
 @quiet_option
-def command(run_dirs: tuple[str, ...], steps: str, starts: str, sample: bool, seed: int, fmt: str,
-            plot: str | None, out: str | None, device: str, quiet: bool) -> None:
+def command(
+    run_dirs: tuple[str, ...],
+    steps: str,
+    starts: str,
+    sample: bool,
+    seed: int,
+    fmt: str,
+    plot: str | None,
+    out: str | None,
+    device: str,
+    quiet: bool,
+) -> None:
     """Evaluate RUN_DIRS (run directories, or folders holding them) and print the results table.
 
     Results are cached in each run directory and reused until the protocol or checkpoint changes.

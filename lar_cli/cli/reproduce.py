@@ -4,19 +4,28 @@ from __future__ import annotations
 
 import click
 
+from lar_cli.app.reproduce import SlurmOptions, reproduce
 from lar_cli.cli.common import quiet_option
 from lar_cli.cli.eval import parse_steps
 from lar_cli.evaluation import parse_starts
-from lar_cli.app.reproduce import SlurmOptions, reproduce
 
 
 @click.command("reproduce")
 @click.argument("data", nargs=-1, type=click.Path(dir_okay=False))
 @click.option("--seeds", default=5, show_default=True, help="Training seeds per method (0..N-1).")
-@click.option("--methods", default="all", show_default=True,
-              help="'all' or a comma-separated list of methods (a readout trains the method it reads).")
-@click.option("--out", default="lar-out", show_default=True, type=click.Path(file_okay=False),
-              help="Runs go to OUT/runs, tables and plot to OUT.")
+@click.option(
+    "--methods",
+    default="all",
+    show_default=True,
+    help="'all' or a comma-separated list of methods (a readout trains the method it reads).",
+)
+@click.option(
+    "--out",
+    default="lar-out",
+    show_default=True,
+    type=click.Path(file_okay=False),
+    help="Runs go to OUT/runs, tables and plot to OUT.",
+)
 @click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs trained at once (local launcher).")
 @click.option("--launcher", type=click.Choice(["local", "slurm"]), default="local", show_default=True)
 @click.option("--slurm-partition", default=None, help="SLURM partition for --launcher slurm.")
@@ -24,12 +33,28 @@ from lar_cli.app.reproduce import SlurmOptions, reproduce
 @click.option("--slurm-cpus", default=2, show_default=True, help="CPUs per SLURM job (= its torch threads).")
 @click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
 @click.option("--starts", default="all", show_default=True, help="Evaluation start poses: all, spread or K.")
-@click.option("--tuned", type=click.Path(file_okay=False), default=None,
-              help="A lar tune TUNE_DIR: train every method with its config chosen on validation.")  # fmt: skip
+@click.option(
+    "--tuned",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="A lar tune TUNE_DIR: train every method with its config chosen on validation.",
+)
 @quiet_option
-def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: int, launcher: str,
-            slurm_partition: str | None, slurm_time: int, slurm_cpus: int, steps: str, starts: str,
-            tuned: str | None, quiet: bool) -> None:
+def command(
+    data: tuple[str, ...],
+    seeds: int,
+    methods: str,
+    out: str,
+    n_jobs: int,
+    launcher: str,
+    slurm_partition: str | None,
+    slurm_time: int,
+    slurm_cpus: int,
+    steps: str,
+    starts: str,
+    tuned: str | None,
+    quiet: bool,
+) -> None:
     """Reproduce Table 1 on the view-grid files DATA (the built-in benchmark without DATA).
 
     Finished runs are skipped, so an interrupted reproduction resumes when rerun.
@@ -42,8 +67,19 @@ def command(data: tuple[str, ...], seeds: int, methods: str, out: str, n_jobs: i
       lar reproduce sun360.h5 --tuned tune             # configs chosen by lar tune
     """
     slurm = SlurmOptions(partition=slurm_partition, time_min=slurm_time, cpus=slurm_cpus)
-    outcome, paths = reproduce(data, out, seeds, methods, n_jobs, launcher, slurm, parse_steps(steps),
-                               parse_starts(starts), quiet=quiet, tuned=tuned)
+    outcome, paths = reproduce(
+        data,
+        out,
+        seeds,
+        methods,
+        n_jobs,
+        launcher,
+        slurm,
+        parse_steps(steps),
+        parse_starts(starts),
+        quiet=quiet,
+        tuned=tuned,
+    )
     if not quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)
     click.echo(paths[0].read_text(encoding="utf-8"), nl=False)

@@ -11,8 +11,9 @@ from lar_cli.evaluation.pictures import show_run
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option("--instances", default=4, show_default=True, help="How many test instances to draw.")
 @click.option("--seed", default=0, show_default=True, help="Picks the instances and their start poses.")
-@click.option("--out", default="views.png", show_default=True, type=click.Path(dir_okay=False),
-              help="The PNG to write.")
+@click.option(
+    "--out", default="views.png", show_default=True, type=click.Path(dir_okay=False), help="The PNG to write."
+)
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 def command(run_dir: str, instances: int, seed: int, out: str, device: str) -> None:
     """Draw, for a few test instances, the view chosen at each step, its place on the pose grid

@@ -6,10 +6,10 @@ import json
 
 import click
 
+from lar_cli.app import train_run
 from lar_cli.cli.common import quiet_option
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.methods import get_method, method_names
-from lar_cli.app import train_run
 from lar_cli.training.configs import dataset_kind, options_text
 
 
@@ -29,20 +29,45 @@ def print_options(data: str, method: str) -> None:
 @click.option("--method", required=True, help=f"One of: {', '.join(method_names())}.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Fixes every random choice.")
 @click.option("--T", "T", type=int, default=None, help="Episode length [default: the file's default_T].")
-@click.option("--out", type=click.Path(file_okay=False), default=None,
-              help="Run directory [default: runs/<data stem>/<method>-T<T>-seed<seed>].")  # fmt: skip
-@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
-              help="JSON file of hyper-parameters (a run's config.json works too).")  # fmt: skip
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Override one hyper-parameter (repeatable); --list-options shows the keys.")  # fmt: skip
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Run directory [default: runs/<data stem>/<method>-T<T>-seed<seed>].",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="JSON file of hyper-parameters (a run's config.json works too).",
+)
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override one hyper-parameter (repeatable); --list-options shows the keys.",
+)
 @click.option("--list-options", is_flag=True, help="Print the method's options and defaults for DATA, then exit.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run from its last checkpoint.")
 @click.option("--overwrite", is_flag=True, help="Delete an existing run in --out and start again.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @quiet_option
-def command(data: str, method: str, seed: int, T: int | None, out: str | None, config_file: str | None,
-            overrides: tuple[str, ...], list_options: bool, resume: bool, overwrite: bool, device: str,
-            quiet: bool) -> None:  # fmt: skip
+def command(
+    data: str,
+    method: str,
+    seed: int,
+    T: int | None,
+    out: str | None,
+    config_file: str | None,
+    overrides: tuple[str, ...],
+    list_options: bool,
+    resume: bool,
+    overwrite: bool,
+    device: str,
+    quiet: bool,
+) -> None:
     """Train METHOD on the view grid DATA; early stopping on validation accuracy at step T.
 
     \b
@@ -55,9 +80,19 @@ def command(data: str, method: str, seed: int, T: int | None, out: str | None, c
     if list_options:
         print_options(data, method)
         return
-    run = train_run(data, method, out=out, seed=seed, T=T, config_file=config_file,
-                    overrides=overrides, resume=resume, overwrite=overwrite, device=device,
-                    quiet=quiet)  # fmt: skip
+    run = train_run(
+        data,
+        method,
+        out=out,
+        seed=seed,
+        T=T,
+        config_file=config_file,
+        overrides=overrides,
+        resume=resume,
+        overwrite=overwrite,
+        device=device,
+        quiet=quiet,
+    )
     if quiet:
         return
     click.echo(f"run: {run.path}")

@@ -11,30 +11,70 @@ from lar_cli.core.errors import LarError
 @click.command("tune")
 @click.argument("data", required=False, type=click.Path(dir_okay=False), metavar="DATA.h5")
 @click.option("--method", default=None, help="The method whose hyper-parameters are searched.")
-@click.option("--trials", "n_trials", type=int, default=20, show_default=True,
-              help="Trials the study should have done (a rerun continues towards this many).")  # fmt: skip
+@click.option(
+    "--trials",
+    "n_trials",
+    type=int,
+    default=20,
+    show_default=True,
+    help="Trials the study should have done (a rerun continues towards this many).",
+)
 @click.option("--T", "T", type=int, default=None, help="Episode length [default: the file's default_T].")
-@click.option("--seed", type=int, default=0, show_default=True,
-              help="Seeds the sampler and every trial's training.")  # fmt: skip
-@click.option("--out", type=click.Path(file_okay=False), default="tune", show_default=True,
-              help="TUNE_DIR: the study goes to TUNE_DIR/<dataset>/<method>/.")  # fmt: skip
-@click.option("--space", "space_file", type=click.Path(dir_okay=False), default=None,
-              help="JSON file narrowing or replacing the declared search space (docs/tune.md).")  # fmt: skip
-@click.option("--sampler", type=click.Choice(["random", "tpe"]), default="random", show_default=True,
-              help="random is the paper's protocol.")  # fmt: skip
-@click.option("--timeout", "timeout_min", type=float, default=None,
-              help="Start no trial after this many minutes.")  # fmt: skip
+@click.option("--seed", type=int, default=0, show_default=True, help="Seeds the sampler and every trial's training.")
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False),
+    default="tune",
+    show_default=True,
+    help="TUNE_DIR: the study goes to TUNE_DIR/<dataset>/<method>/.",
+)
+@click.option(
+    "--space",
+    "space_file",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="JSON file narrowing or replacing the declared search space (docs/tune.md).",
+)
+@click.option(
+    "--sampler",
+    type=click.Choice(["random", "tpe"]),
+    default="random",
+    show_default=True,
+    help="random is the paper's protocol.",
+)
+@click.option("--timeout", "timeout_min", type=float, default=None, help="Start no trial after this many minutes.")
 @click.option("--jobs", type=int, default=1, show_default=True, help="Local worker processes sharing the study.")
-@click.option("--storage", default=None,
-              help="Database URL (postgresql://, mysql://, sqlite:///) shared by workers on many machines"
-                   " [default: a journal file in the study's folder].")  # fmt: skip
+@click.option(
+    "--storage",
+    default=None,
+    help="Database URL (postgresql://, mysql://, sqlite:///) shared by workers on many machines"
+    " [default: a journal file in the study's folder].",
+)
 @click.option("--prune", is_flag=True, help="Stop trials below the median of earlier ones at the same epoch.")
-@click.option("--summary", "summary_dir", type=click.Path(file_okay=False), default=None,
-              help="Print the chosen configs under this TUNE_DIR as a Markdown table, then exit.")  # fmt: skip
+@click.option(
+    "--summary",
+    "summary_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Print the chosen configs under this TUNE_DIR as a Markdown table, then exit.",
+)
 @quiet_option
-def command(data: str | None, method: str | None, n_trials: int, T: int | None, seed: int, out: str,
-            space_file: str | None, sampler: str, timeout_min: float | None, jobs: int, storage: str | None,
-            prune: bool, summary_dir: str | None, quiet: bool) -> None:  # fmt: skip
+def command(
+    data: str | None,
+    method: str | None,
+    n_trials: int,
+    T: int | None,
+    seed: int,
+    out: str,
+    space_file: str | None,
+    sampler: str,
+    timeout_min: float | None,
+    jobs: int,
+    storage: str | None,
+    prune: bool,
+    summary_dir: str | None,
+    quiet: bool,
+) -> None:
     """Search METHOD's hyper-parameters on DATA's validation split; the test split is never read.
 
     Writes best.json (for lar train --config), trials.csv and trials.png into
@@ -54,13 +94,16 @@ def command(data: str | None, method: str | None, n_trials: int, T: int | None, 
         return
     if data is None or method is None:
         raise LarError("lar tune needs DATA.h5 and --method (or --summary TUNE_DIR)")
-    result = tuning.tune(data, method, out, n_trials, T, seed, space_file, sampler, timeout_min, storage, prune,
-                         jobs, quiet)  # fmt: skip
+    result = tuning.tune(
+        data, method, out, n_trials, T, seed, space_file, sampler, timeout_min, storage, prune, jobs, quiet
+    )
     if quiet:
         return
     if result.stale:
         click.echo(f"requeued {len(result.stale)} trials whose worker had died: {result.stale}", err=True)
     best = "none complete" if result.best is None else f"{result.best:.4f}"
-    click.echo(f"{result.target.study_name}: {result.done} trials done, best validation accuracy at"
-               f" T={result.target.T}: {best}")  # fmt: skip
+    click.echo(
+        f"{result.target.study_name}: {result.done} trials done, best validation accuracy at"
+        f" T={result.target.T}: {best}"
+    )
     click.echo("wrote " + ", ".join(str(p) for p in result.paths), err=True)

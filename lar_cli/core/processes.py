@@ -25,9 +25,10 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
-from typing import Any, Callable, Iterator
+from typing import Any
 
 PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 WATCHDOG_PERIOD_S = 0.5
@@ -82,8 +83,9 @@ def die_with_parent(parent_pid: int) -> None:
     parent may have died before the request was made; the check afterwards catches that.
     """
     if not _kernel_kills_us_with_parent():
-        watchdog = threading.Thread(target=_exit_when_orphaned, args=(parent_pid,), daemon=True,
-                                    name="lar-parent-watchdog")
+        watchdog = threading.Thread(
+            target=_exit_when_orphaned, args=(parent_pid,), daemon=True, name="lar-parent-watchdog"
+        )
         watchdog.start()
     if os.getppid() != parent_pid:
         os._exit(1)
@@ -121,8 +123,9 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
 
 
 @contextmanager
-def worker_pool(workers: int, initializer: Callable[..., None] | None = None,
-                initargs: tuple[Any, ...] = ()) -> Iterator[ProcessPoolExecutor]:
+def worker_pool(
+    workers: int, initializer: Callable[..., None] | None = None, initargs: tuple[Any, ...] = ()
+) -> Iterator[ProcessPoolExecutor]:
     """A pool of ``workers`` fresh interpreters (``spawn``) that die with this process.
 
     ``spawn``, because forking a process that already runs torch or OpenCV threads can hang.
@@ -132,8 +135,9 @@ def worker_pool(workers: int, initializer: Callable[..., None] | None = None,
     on Linux a worker dies with the *thread* that started it.
     """
     context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(workers, context, initializer=_start_worker,
-                               initargs=(os.getpid(), pickle.dumps((initializer, initargs))))
+    pool = ProcessPoolExecutor(
+        workers, context, initializer=_start_worker, initargs=(os.getpid(), pickle.dumps((initializer, initargs)))
+    )
     try:
         yield pool
     except BaseException:

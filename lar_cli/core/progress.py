@@ -7,7 +7,8 @@ Every long loop in lar goes through :func:`progress`, so ``--quiet`` and non-ter
 from __future__ import annotations
 
 import sys
-from typing import Iterable, Iterator, TypeVar
+from collections.abc import Iterable, Iterator
+from typing import TypeVar
 
 from tqdm import tqdm
 
@@ -19,13 +20,9 @@ def progress_enabled(quiet: bool) -> bool:
     return not quiet and sys.stderr.isatty()
 
 
-def progress(
-    iterable: Iterable[T], total: int | None = None, desc: str = "", quiet: bool = False
-) -> Iterator[T]:
+def progress(iterable: Iterable[T], total: int | None = None, desc: str = "", quiet: bool = False) -> Iterator[T]:
     """Wrap ``iterable`` in a tqdm bar (or not, see :func:`progress_enabled`)."""
-    return iter(
-        tqdm(iterable, total=total, desc=desc, disable=not progress_enabled(quiet), leave=False)
-    )
+    return iter(tqdm(iterable, total=total, desc=desc, disable=not progress_enabled(quiet), leave=False))
 
 
 def note(message: str, quiet: bool = False) -> None:

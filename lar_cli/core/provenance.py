@@ -13,8 +13,9 @@ import datetime as _dt
 import hashlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from lar_cli import __version__
 

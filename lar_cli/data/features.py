@@ -15,10 +15,11 @@ processes; torch models run in the main process on batches, overlapping the work
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 from urllib.parse import urlparse
 
 import cv2
@@ -105,9 +106,9 @@ def hog_features(grey: np.ndarray, cell: int = 16, bins: int = 9) -> np.ndarray:
     hist += np.bincount((base + fold[whole + 1]).ravel(), weights=upper.ravel(), minlength=size)
     cy, cx = h // cell, w // cell
     hist = hist.reshape(n, cy, cx, bins)
-    blocks = np.concatenate(
-        [hist[:, :-1, :-1], hist[:, :-1, 1:], hist[:, 1:, :-1], hist[:, 1:, 1:]], axis=-1
-    ).reshape(n, (cy - 1) * (cx - 1), 4 * bins)
+    blocks = np.concatenate([hist[:, :-1, :-1], hist[:, :-1, 1:], hist[:, 1:, :-1], hist[:, 1:, 1:]], axis=-1).reshape(
+        n, (cy - 1) * (cx - 1), 4 * bins
+    )
     blocks = np.minimum(blocks / (np.linalg.norm(blocks, axis=-1, keepdims=True) + 1e-6), 0.2)
     blocks = blocks / (np.linalg.norm(blocks, axis=-1, keepdims=True) + 1e-6)
     return blocks.reshape(n, -1).astype(np.float32)
@@ -194,9 +195,7 @@ def offline_by_environment() -> bool:
     raise LarError(f"{OFFLINE_VARIABLE} must be 1 (no downloads) or 0, got '{value}'")
 
 
-def find_weights(
-    model_name: str, weights: str | None, offline: bool = False, quiet: bool = False
-) -> Path | None:
+def find_weights(model_name: str, weights: str | None, offline: bool = False, quiet: bool = False) -> Path | None:
     """The weight file to load: ``--weights PATH``, else torchvision's file in torch.hub's cache,
     downloaded there first if missing (as torchvision does) unless ``offline`` or LAR_OFFLINE.
 
@@ -236,9 +235,7 @@ def download_weights(url: str, path: Path, quiet: bool = False) -> None:
     note(f"downloading {url} to {path}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.hub.download_url_to_file(
-            url, str(path), hash_prefix=prefix, progress=progress_enabled(quiet)
-        )
+        torch.hub.download_url_to_file(url, str(path), hash_prefix=prefix, progress=progress_enabled(quiet))
     except RuntimeError:  # torch.hub's only one: "invalid hash value"
         raise LarError(
             f"{url}: the downloaded file's sha256 does not start with {prefix}, the hash in its "
@@ -247,8 +244,7 @@ def download_weights(url: str, path: Path, quiet: bool = False) -> None:
     except OSError as exc:  # URLError and HTTPError included: no network, 404, full disk
         reason = getattr(exc, "reason", exc)
         raise LarError(
-            f"cannot download {url} ({reason}): put {path.name} in {path.parent}/ or pass "
-            "--weights PATH"
+            f"cannot download {url} ({reason}): put {path.name} in {path.parent}/ or pass --weights PATH"
         ) from None
 
 
@@ -393,9 +389,7 @@ class TorchExtractor:
             x = torch.from_numpy(np.ascontiguousarray(views)).to(self.device)
             x = x.permute(0, 3, 1, 2).float().sub_(self._mean).div_(self._std)
             x = x.contiguous(memory_format=torch.channels_last)
-            with torch.autocast(
-                self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
-            ):
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
                 out = self.model(x)
             return out.float().cpu().numpy()
 
@@ -426,5 +420,6 @@ def build_extractor(
         if weights not in (None, "", "random"):
             raise LarError(f"backbone '{name}' uses no weights; drop --weights")
         return WEIGHT_FREE[name]()
-    return TorchExtractor(name, weights=weights, device=device, precision=precision, seed=seed,
-                          offline=offline, quiet=quiet)
+    return TorchExtractor(
+        name, weights=weights, device=device, precision=precision, seed=seed, offline=offline, quiet=quiet
+    )

@@ -129,15 +129,11 @@ class ViewProjector:
 
 
 @lru_cache(maxsize=4)
-def projector_for(
-    grid: GridSpec, fov_deg: float, view_hw: tuple[int, int], pano_hw: tuple[int, int]
-) -> ViewProjector:
+def projector_for(grid: GridSpec, fov_deg: float, view_hw: tuple[int, int], pano_hw: tuple[int, int]) -> ViewProjector:
     """The cached projector for one configuration (a worker keeps its maps between panoramas)."""
     return ViewProjector(grid, float(fov_deg), tuple(view_hw), tuple(pano_hw))
 
 
-def project_views(
-    pano: np.ndarray, grid: GridSpec, fov_deg: float, view_hw: tuple[int, int]
-) -> np.ndarray:
+def project_views(pano: np.ndarray, grid: GridSpec, fov_deg: float, view_hw: tuple[int, int]) -> np.ndarray:
     """Render the whole grid of views of ``pano`` (H, W[, C]), reusing maps across calls."""
     return projector_for(grid, fov_deg, tuple(view_hw), pano.shape[:2]).project(pano)

@@ -28,18 +28,41 @@ import h5py
 import numpy as np
 import scipy.io
 
-from lar_cli.data.projection import sun360_grid
-from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, create_viewgrid
-from lar_cli.data.motions import block_motions
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import progress
 from lar_cli.core.provenance import atomic_path, provenance
+from lar_cli.data.motions import block_motions
+from lar_cli.data.projection import sun360_grid
+from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, create_viewgrid
 
 CATEGORY_NAMES = (
-    "alley", "beach", "cave", "desert", "forest", "garage", "harbor", "hotel_room", "kitchen",
-    "library", "meadow", "museum", "office", "park", "plaza", "restaurant", "river", "ruins",
-    "shop", "stadium", "station", "street", "subway", "temple", "theater", "workshop",
-)  # fmt: skip
+    "alley",
+    "beach",
+    "cave",
+    "desert",
+    "forest",
+    "garage",
+    "harbor",
+    "hotel_room",
+    "kitchen",
+    "library",
+    "meadow",
+    "museum",
+    "office",
+    "park",
+    "plaza",
+    "restaurant",
+    "river",
+    "ruins",
+    "shop",
+    "stadium",
+    "station",
+    "street",
+    "subway",
+    "temple",
+    "theater",
+    "workshop",
+)
 N_SHAPES = 10  # object kinds the panorama renderer can draw (shape x colour)
 OBJECTS_PER_SCENE = 3
 OBJECT_HALF_SIZE_DEG = 17.0
@@ -83,9 +106,7 @@ class SceneLayout:
     lat_deg: np.ndarray  # (N, k) elevation of each object (near the horizon)
 
 
-def scene_layouts(
-    labels: np.ndarray, signatures: np.ndarray, rng: np.random.Generator
-) -> SceneLayout:
+def scene_layouts(labels: np.ndarray, signatures: np.ndarray, rng: np.random.Generator) -> SceneLayout:
     """Place each category's signature objects around the horizon at a random rotation."""
     n, k = len(labels), signatures.shape[1]
     rotation = rng.uniform(0, 360, size=(n, 1))
@@ -139,7 +160,7 @@ class FeatureScenes:
     noise: float
 
     @classmethod
-    def draw(cls, classes: int, dim: int, grid: GridSpec, noise: float, rng: np.random.Generator) -> "FeatureScenes":
+    def draw(cls, classes: int, dim: int, grid: GridSpec, noise: float, rng: np.random.Generator) -> FeatureScenes:
         """Random looks for ``classes`` categories of ``dim``-d features on ``grid``."""
         n_kinds = object_kinds(classes)
         signatures = class_signatures(classes, n_kinds, rng)
@@ -199,8 +220,9 @@ def write_synthetic_viewgrid(
     scenes = FeatureScenes.draw(classes, dim, spec, noise, rng)
     labels = balanced_labels(classes, int(np.ceil(instances / classes)), rng)[:instances]
     sizes = split_sizes(instances)
-    config = dict(mode="features-only", instances=instances, classes=classes, grid=list(grid),
-                  dim=dim, seed=seed, noise=noise)  # fmt: skip
+    config = dict(
+        mode="features-only", instances=instances, classes=classes, grid=list(grid), dim=dim, seed=seed, noise=noise
+    )
     meta = ViewGridMeta(
         dataset="synthetic-sun360",
         grid=spec,
@@ -218,14 +240,20 @@ def write_synthetic_viewgrid(
         with create_viewgrid(tmp, meta, sizes) as handle:
             start = 0
             for split in SPLITS:
-                _fill_split(handle[split], labels[start : start + sizes[split]], scenes, rng, chunk,
-                            quiet, start)  # fmt: skip
+                _fill_split(handle[split], labels[start : start + sizes[split]], scenes, rng, chunk, quiet, start)
                 start += sizes[split]
     return path
 
 
-def _fill_split(group: h5py.Group, labels: np.ndarray, scenes: FeatureScenes, rng: np.random.Generator,
-                chunk: int, quiet: bool, offset: int) -> None:  # fmt: skip
+def _fill_split(
+    group: h5py.Group,
+    labels: np.ndarray,
+    scenes: FeatureScenes,
+    rng: np.random.Generator,
+    chunk: int,
+    quiet: bool,
+    offset: int,
+) -> None:
     """Generate and write one split's instances in chunks."""
     n = len(labels)
     group["labs"][...] = labels
@@ -266,9 +294,13 @@ def _shape_mask(kind: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def render_panorama(
-    kinds: np.ndarray, lon_deg: np.ndarray, lat_deg: np.ndarray, wall_bgr: np.ndarray,
-    size: tuple[int, int], rng: np.random.Generator,
-) -> np.ndarray:  # fmt: skip
+    kinds: np.ndarray,
+    lon_deg: np.ndarray,
+    lat_deg: np.ndarray,
+    wall_bgr: np.ndarray,
+    size: tuple[int, int],
+    rng: np.random.Generator,
+) -> np.ndarray:
     """An equirectangular BGR panorama (H, W, 3) uint8 of one scene layout.
 
     ``wall_bgr`` is the category's wall colour (jittered per scene): a hint, not an answer.
@@ -332,14 +364,18 @@ def write_synthetic_panoramas(
     for i in progress(range(len(labels)), total=len(labels), desc="panoramas", quiet=quiet):
         folder = root / names[labels[i]]
         folder.mkdir(parents=True, exist_ok=True)
-        image = render_panorama(
-            layout.kinds[i], layout.lon_deg[i], layout.lat_deg[i], walls[labels[i]], pano_size, rng
-        )
+        image = render_panorama(layout.kinds[i], layout.lon_deg[i], layout.lat_deg[i], walls[labels[i]], pano_size, rng)
         target = folder / f"{names[labels[i]]}_{i % per_category:04d}.jpg"
         with atomic_path(target) as tmp:
             tmp.write_bytes(_jpeg_bytes(image, target))
-    recipe = dict(categories=categories, per_category=per_category, pano_size=list(pano_size),
-                  seed=seed, signatures=signatures.tolist(), **provenance({"seed": seed}))  # fmt: skip
+    recipe = dict(
+        categories=categories,
+        per_category=per_category,
+        pano_size=list(pano_size),
+        seed=seed,
+        signatures=signatures.tolist(),
+        **provenance({"seed": seed}),
+    )
     (root / "recipe.json").write_text(json.dumps(recipe, indent=2) + "\n", encoding="utf-8")
     return root
 
@@ -361,7 +397,9 @@ def synthetic_turntable(
     family_look = rng.normal(size=(family.max() + 1, dim)) / np.sqrt(dim) * 3.0
     facet = rng.normal(size=(objects, dim)) / np.sqrt(dim) * 3.0
     facet_angle = rng.uniform(-150, 150, size=objects)
-    splits: dict[str, dict[str, list]] = {s: {"data": [], "joints": [], "labels": [], "track": []} for s in ("train", "test")}
+    splits: dict[str, dict[str, list]] = {
+        s: {"data": [], "joints": [], "labels": [], "track": []} for s in ("train", "test")
+    }
     track = 0
     for obj in range(objects):
         for video in range(videos):

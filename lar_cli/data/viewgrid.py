@@ -10,9 +10,10 @@ grid was made.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
@@ -131,9 +132,7 @@ def create_viewgrid(
         if thumbnail_size is not None:
             h, w = thumbnail_size
             vchunks = (1, n_elev, n_azim, h, w, 3) if n else None
-            group.create_dataset(
-                "views", shape=(n, n_elev, n_azim, h, w, 3), dtype=np.uint8, chunks=vchunks
-            )
+            group.create_dataset("views", shape=(n, n_elev, n_azim, h, w, 3), dtype=np.uint8, chunks=vchunks)
     return handle
 
 
@@ -282,9 +281,7 @@ class ViewGrid:
             if feats.shape != expected:
                 raise self._fail(f"/{split}/feats", f"shape {feats.shape}, expected {expected}")
             if labs.shape != (n,) or ids.shape != (n,):
-                raise self._fail(
-                    f"/{split}/labs", f"{labs.shape[0]} labels and {ids.shape[0]} ids for {n} instances"
-                )
+                raise self._fail(f"/{split}/labs", f"{labs.shape[0]} labels and {ids.shape[0]} ids for {n} instances")
             if n:
                 labels = labs[()]
                 if labels.min() < 0 or labels.max() >= n_classes:
@@ -354,8 +351,7 @@ def describe(grid: ViewGrid) -> str:
         + (f" (weights sha256 {meta.weights_sha256[:12]})" if meta.weights_sha256 else ""),
         f"views:       fov {meta.fov_deg:g} deg, size {meta.view_size[0]}x{meta.view_size[1]},"
         f" thumbnails {'yes' if grid.has_views else 'no'}",
-        f"episodes:    {len(meta.motions)} default moves, T={meta.default_T},"
-        f" proprioception: {meta.proprio_axis}",
+        f"episodes:    {len(meta.motions)} default moves, T={meta.default_T}, proprioception: {meta.proprio_axis}",
         f"classes:     {len(meta.classes)}: {', '.join(meta.classes[:12])}"
         + (" ..." if len(meta.classes) > 12 else ""),
         "splits:      " + ", ".join(f"{s} {grid.sizes[s]}" for s in SPLITS),

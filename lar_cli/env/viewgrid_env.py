@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lar_cli.data.viewgrid import SplitData, ViewGridMeta
 from lar_cli.core.errors import LarError
+from lar_cli.data.viewgrid import SplitData, ViewGridMeta
 
 
 class ViewGridEnv:
@@ -85,9 +85,7 @@ class ViewGridEnv:
     # -- poses ----------------------------------------------------------------------------------
     def random_starts(self, instances: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """A uniformly random valid pose for each episode, (B, 2) long."""
-        scores = torch.rand(
-            (len(instances), self.n_elev * self.n_azim), generator=generator, device=self.device
-        )
+        scores = torch.rand((len(instances), self.n_elev * self.n_azim), generator=generator, device=self.device)
         if self.valid is not None:
             scores = scores.masked_fill(~self.valid[instances].reshape(len(instances), -1), -1.0)
         return self.pose(scores.argmax(dim=1))

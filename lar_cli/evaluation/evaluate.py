@@ -11,18 +11,19 @@ from __future__ import annotations
 import functools
 import json
 import time
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 from lar_cli import __version__
-from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
-from lar_cli.env import ViewGridEnv
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
-from lar_cli.methods import get_method, method_names
 from lar_cli.core.progress import progress
 from lar_cli.core.provenance import sha256_file, utc_now, write_json_atomic
 from lar_cli.core.runs import RunDir
+from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
+from lar_cli.env import ViewGridEnv
+from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
+from lar_cli.methods import get_method, method_names
 
 EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
@@ -142,8 +143,9 @@ def evaluate_run(
     return record
 
 
-def _evaluate(run: RunDir, config: dict[str, Any], method: Any, protocol: Protocol, key: dict[str, Any],
-              device: str, quiet: bool) -> dict[str, Any]:
+def _evaluate(
+    run: RunDir, config: dict[str, Any], method: Any, protocol: Protocol, key: dict[str, Any], device: str, quiet: bool
+) -> dict[str, Any]:
     began = time.perf_counter()
     meta, test = load_test(run_data_path(run, config))
     env = ViewGridEnv(test, meta, device=device)
@@ -202,4 +204,3 @@ def evaluate_runs(
         for name in [own, *readouts_of(own)]:
             records.append(evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True))
     return records
-

@@ -13,14 +13,14 @@ import numpy as np
 import torch
 
 from lar_cli import __version__
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.provenance import atomic_path, utc_now
+from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.core.errors import LarError, file_error
 from lar_cli.evaluation.evaluate import load_test, run_config, run_data_path
 from lar_cli.evaluation.plots import pyplot
 from lar_cli.methods import get_method
-from lar_cli.core.provenance import atomic_path, utc_now
-from lar_cli.core.runs import RunDir
 
 
 def pick_instances(n_total: int, n: int, seed: int) -> np.ndarray:
@@ -77,8 +77,10 @@ def chosen_views(run_dir: str | Path, instances: int = 4, seed: int = 0, device:
     generator = torch.Generator(device=env.device).manual_seed(seed)
     inst = torch.as_tensor(chosen, dtype=torch.long, device=env.device)
     with torch.no_grad():
-        rollout = get_method(config["method"]).load_agent(run, device=device).rollout(
-            env, inst, env.random_starts(inst, generator), int(config["T"]), greedy=True, generator=generator
+        rollout = (
+            get_method(config["method"])
+            .load_agent(run, device=device)
+            .rollout(env, inst, env.random_starts(inst, generator), int(config["T"]), greedy=True, generator=generator)
         )
     poses = rollout.poses.cpu().numpy()
     thumbs = grid.load_views("test", chosen)
@@ -117,10 +119,15 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
                 ax.set_ylabel(f"{episodes.ids[r]}\n({episodes.truths[r]})", fontsize=9)
             valid = None if episodes.valid is None else episodes.valid[r]
             _grid_panel(fig.add_subplot(rows[r, 2 * t + 1]), episodes.grid_shape, episodes.poses[r], t, valid)
-    fig.suptitle(f"{episodes.title}: chosen views\n(grid: elevation up, azimuth right; red = current pose,"
-                 " blue = seen before, grey = missing view)", fontsize=10)
-    meta_png = {"Software": f"lar {__version__}",
-                "Description": json.dumps({"created": utc_now(), **provenance, "instances": episodes.instances.tolist()})}
+    fig.suptitle(
+        f"{episodes.title}: chosen views\n(grid: elevation up, azimuth right; red = current pose,"
+        " blue = seen before, grey = missing view)",
+        fontsize=10,
+    )
+    meta_png = {
+        "Software": f"lar {__version__}",
+        "Description": json.dumps({"created": utc_now(), **provenance, "instances": episodes.instances.tolist()}),
+    }
     out = Path(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=110, metadata=meta_png)
@@ -128,8 +135,7 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
     return out
 
 
-def show_run(run_dir: str | Path, out: str | Path, instances: int = 4, seed: int = 0,
-             device: str = "cpu") -> Path:
+def show_run(run_dir: str | Path, out: str | Path, instances: int = 4, seed: int = 0, device: str = "cpu") -> Path:
     """The picture of ``chosen_views`` as a PNG that records the run and seed it shows."""
     episodes = chosen_views(run_dir, instances, seed, device)
     return draw(episodes, out, {"run": str(Path(run_dir)), "seed": seed})

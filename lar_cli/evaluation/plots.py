@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from lar_cli import __version__
-from lar_cli.evaluation.tables import GROUPS, Curve, rank, curves
 from lar_cli.core.provenance import atomic_path, utc_now
+from lar_cli.evaluation.tables import GROUPS, Curve, curves, rank
+
 
 def pyplot() -> Any:
     """matplotlib's pyplot on the file-only Agg backend, imported on first use.
@@ -57,8 +59,9 @@ def plot_accuracy(records: Sequence[dict[str, Any]], out: str | Path) -> Path:
     per_dataset = curves(records)
     plt = pyplot()
     fig, axes = plt.subplots(1, len(per_dataset), figsize=(5.2 * len(per_dataset), 4.4), squeeze=False)
-    methods = sorted({c.method: c for cs in per_dataset.values() for c in cs}.values(),
-                     key=lambda c: rank(c.group, c.method))
+    methods = sorted(
+        {c.method: c for cs in per_dataset.values() for c in cs}.values(), key=lambda c: rank(c.group, c.method)
+    )
     palette = plt.get_cmap("tab10")
     colours = {c.method: palette(k % 10) for k, c in enumerate(methods)}  # the same colour in every panel
     for ax, (dataset, dataset_curves) in zip(axes[0], per_dataset.items()):
@@ -68,13 +71,16 @@ def plot_accuracy(records: Sequence[dict[str, Any]], out: str | Path) -> Path:
     for ax in axes[0]:
         for handle, label in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(label, handle)
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=min(len(handles), 4),
-               frameon=False, fontsize=9)
+    fig.legend(
+        handles.values(), handles.keys(), loc="lower center", ncol=min(len(handles), 4), frameon=False, fontsize=9
+    )
     rows = -(-len(handles) // 4)
     fig.tight_layout(rect=(0, 0.055 * rows, 1, 1))
     runs = sorted({r["run"] for r in records})
-    meta = {"Software": f"lar {__version__}",
-            "Description": json.dumps({"created": utc_now(), "groups": list(GROUPS), "runs": runs})}
+    meta = {
+        "Software": f"lar {__version__}",
+        "Description": json.dumps({"created": utc_now(), "groups": list(GROUPS), "runs": runs}),
+    }
     out = Path(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=120, metadata=meta)

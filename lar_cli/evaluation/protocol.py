@@ -13,10 +13,10 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from lar_cli.env import ViewGridEnv
 from lar_cli.core.errors import LarError
-from lar_cli.methods.base import Agent
 from lar_cli.core.progress import progress
+from lar_cli.env import ViewGridEnv
+from lar_cli.methods.base import Agent
 
 START_SETS = ("all", "spread")
 SPREAD_STRIDE = 2  # later code by the paper's group: every second elevation and azimuth
@@ -89,8 +89,16 @@ def episodes(env: ViewGridEnv, protocol: Protocol, generator: torch.Generator) -
     return instances, starts
 
 
-def _check_rollout(log_probs: torch.Tensor, poses: torch.Tensor, batch: int, T: int, env: ViewGridEnv,
-                   instances: torch.Tensor, starts: torch.Tensor, name: str) -> None:
+def _check_rollout(
+    log_probs: torch.Tensor,
+    poses: torch.Tensor,
+    batch: int,
+    T: int,
+    env: ViewGridEnv,
+    instances: torch.Tensor,
+    starts: torch.Tensor,
+    name: str,
+) -> None:
     """Hold an agent to the contract, so a buggy method fails loudly instead of scoring wrongly."""
     if tuple(log_probs.shape) != (batch, T, env.n_classes) or tuple(poses.shape) != (batch, T, 2):
         raise LarError(

@@ -11,13 +11,14 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from lar_cli import __version__
 from lar_cli.core.errors import LarError
-from lar_cli.methods import method_names
 from lar_cli.core.provenance import utc_now
+from lar_cli.methods import method_names
 
 GROUPS = {"passive": "Passive", "random": "Random views", "prior": "Prior active", "ours": "Ours"}
 
@@ -135,22 +136,33 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
             top = max(float(v) for v in shown.values())
             best |= {(i, j) for i, v in shown.items() if float(v) == top}
     runs = sorted({run for cs in per_dataset.values() for c in cs for run in c.runs})
-    protocols = list({json.dumps(r["key"]["protocol"], sort_keys=True): r["key"]["protocol"]
-                      for r in records if "key" in r}.values())
+    protocols = list(
+        {json.dumps(r["key"]["protocol"], sort_keys=True): r["key"]["protocol"] for r in records if "key" in r}.values()
+    )
     return Table(columns, rows, best, runs, protocols)
 
 
 def _provenance_line(table: Table) -> str:
     """How the table was made: lar version, time, the evaluation protocol(s), which runs."""
-    return json.dumps({"lar_version": __version__, "created": utc_now(), "protocols": table.protocols,
-                       "n_runs": len(table.runs), "runs_under": os.path.commonpath(table.runs)})
+    return json.dumps(
+        {
+            "lar_version": __version__,
+            "created": utc_now(),
+            "protocols": table.protocols,
+            "n_runs": len(table.runs),
+            "runs_under": os.path.commonpath(table.runs),
+        }
+    )
 
 
 def to_markdown(table: Table) -> str:
     """A GitHub Markdown table; the group is named on its first row; best values in bold."""
     header = ["group", "method"] + [f"{d} T={t}" for d, t in table.columns]
-    lines = [f"<!-- made by lar eval: {_provenance_line(table)} -->",
-             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = [
+        f"<!-- made by lar eval: {_provenance_line(table)} -->",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
     previous = None
     for i, (group, label, cells) in enumerate(table.rows):
         out = [GROUPS.get(group, group) if group != previous else "", label]
@@ -160,8 +172,9 @@ def to_markdown(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _cell_texts(table: Table, row: int, cells: list, missing: str, plus_minus: str,
-                bold: Callable[[str], str]) -> list[str]:  # fmt: skip
+def _cell_texts(
+    table: Table, row: int, cells: list, missing: str, plus_minus: str, bold: Callable[[str], str]
+) -> list[str]:
     """Row ``row``'s cells as text in one output format: mean ± s.e., each column's best in bold."""
     texts = []
     for j, cell in enumerate(cells):
@@ -174,8 +187,18 @@ def _cell_texts(table: Table, row: int, cells: list, missing: str, plus_minus: s
     return texts
 
 
-_LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
-                  "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\\": r"\textbackslash{}"}
+_LATEX_SPECIAL = {
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+    "\\": r"\textbackslash{}",
+}
 
 
 def latex_escape(text: str) -> str:

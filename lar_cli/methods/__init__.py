@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 from lar_cli.core.errors import LarError
 from lar_cli.methods.base import Agent, Method, Rollout
 
@@ -30,13 +29,15 @@ def get_method(name: str) -> Method:
 
 
 # Importing the modules registers them; the order here is the order of the table's rows.
-from lar_cli.methods import chance  # noqa: E402,F401
-from lar_cli.methods import single_view  # noqa: E402,F401
-from lar_cli.methods import random_average  # noqa: E402,F401
-from lar_cli.methods import random_recurrent  # noqa: E402,F401
-from lar_cli.methods import prior  # noqa: E402,F401
-from lar_cli.methods import active_rnn  # noqa: E402,F401
-from lar_cli.methods import lookahead_active_rnn  # noqa: E402,F401
-from lar_cli.methods import lookahead_active_rnn_average  # noqa: E402,F401
+# isort: off
+from lar_cli.methods import chance  # noqa: E402, F401
+from lar_cli.methods import single_view  # noqa: E402, F401
+from lar_cli.methods import random_average  # noqa: E402, F401
+from lar_cli.methods import random_recurrent  # noqa: E402, F401
+from lar_cli.methods import prior  # noqa: E402, F401
+from lar_cli.methods import active_rnn  # noqa: E402, F401
+from lar_cli.methods import lookahead_active_rnn  # noqa: E402, F401
+from lar_cli.methods import lookahead_active_rnn_average  # noqa: E402, F401
+# isort: on
 
 __all__ = ["Agent", "Method", "Rollout", "get_method", "method_names", "register"]

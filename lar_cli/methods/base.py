@@ -14,9 +14,8 @@ from typing import ClassVar, Protocol
 
 import torch
 
-from lar_cli.env import ViewGridEnv
 from lar_cli.core.runs import RunDir
-
+from lar_cli.env import ViewGridEnv
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
 

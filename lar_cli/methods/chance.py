@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import torch
 
+from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout
-from lar_cli.training.context import TrainContext
-from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import Config
+from lar_cli.training.context import TrainContext
 
 
 class PriorAgent:

@@ -12,12 +12,12 @@ from typing import ClassVar
 
 import torch
 
+from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods.base import Method, Rollout
-from lar_cli.training.context import TrainContext
 from lar_cli.models import ActiveRecognizer, answer
-from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import NeuralConfig
+from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import Recipe, fit, load_model
 
 

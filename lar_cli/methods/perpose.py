@@ -24,10 +24,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lar_cli.data.statistics import view_statistics
-from lar_cli.data.viewgrid import SplitData
 from lar_cli.core.progress import progress
 from lar_cli.core.runs import RunDir
+from lar_cli.data.statistics import view_statistics
+from lar_cli.data.viewgrid import SplitData
 from lar_cli.training.configs import PriorConfig
 
 _INSTANCE_CHUNK = 64  # instances per batched forward pass when only inference is needed
@@ -75,9 +75,7 @@ class PerPoseBank:
         order = torch.argsort(cells)
         present, counts = torch.unique_consecutive(cells[order], return_counts=True)
         blocks = ((feats[order] - self.mean) / self.std).split(counts.tolist())
-        logits = torch.cat(
-            [block @ self.weight[c] + self.bias[c] for block, c in zip(blocks, present.tolist())]
-        )
+        logits = torch.cat([block @ self.weight[c] + self.bias[c] for block, c in zip(blocks, present.tolist())])
         out = torch.empty_like(logits)
         out[order] = torch.log_softmax(logits, dim=-1)
         return out
@@ -86,7 +84,7 @@ class PerPoseBank:
         return {"weight": self.weight, "bias": self.bias, "mean": self.mean, "std": self.std}
 
     @classmethod
-    def from_state(cls, state: dict[str, torch.Tensor], device: str | torch.device = "cpu") -> "PerPoseBank":
+    def from_state(cls, state: dict[str, torch.Tensor], device: str | torch.device = "cpu") -> PerPoseBank:
         return cls(**{k: state[k].to(device).float() for k in ("weight", "bias", "mean", "std")})
 
 
@@ -96,9 +94,9 @@ class PerPoseBank:
 def _masked_pose_nll(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Per-pose sum of the log-loss over existing views: (P, B, C), (B,), (P, B) -> (P,)."""
     n_poses, batch, n_classes = logits.shape
-    nll = F.cross_entropy(
-        logits.reshape(-1, n_classes), labels.repeat(n_poses), reduction="none"
-    ).reshape(n_poses, batch)
+    nll = F.cross_entropy(logits.reshape(-1, n_classes), labels.repeat(n_poses), reduction="none").reshape(
+        n_poses, batch
+    )
     return (nll * mask).sum(dim=1)
 
 
@@ -175,10 +173,10 @@ def train_bank(
         optimizer.load_state_dict(state["optimizer"])
     best = PerPoseBank(state["best_weight"].to(dev), state["best_bias"].to(dev), bank.mean, bank.std)
     best_nll = state["best_nll"].to(dev)
-    epoch, stale = int(state["epoch"]), int(state["stale"])
+    first_epoch, stale = int(state["epoch"]), int(state["stale"])
     batch_size, l2 = config.batch_size, config.l2
 
-    for epoch in progress(range(epoch, config.epochs), desc="per-pose classifiers", quiet=quiet):
+    for epoch in progress(range(first_epoch, config.epochs), desc="per-pose classifiers", quiet=quiet):
         if stale >= config.patience:
             break
         started = time.perf_counter()
@@ -253,7 +251,9 @@ class EvidencePool:
     class_count: torch.Tensor  # (C,) long: pool rows of each class
 
     @classmethod
-    def from_labels(cls, log_post: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, n_classes: int) -> "EvidencePool":
+    def from_labels(
+        cls, log_post: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, n_classes: int
+    ) -> EvidencePool:
         order = torch.argsort(labels, stable=True)
         labels = labels[order]
         count = torch.bincount(labels, minlength=n_classes)
@@ -275,7 +275,9 @@ class EvidencePool:
         return {"log_post": self.log_post.clamp(min=-60.0).half(), "valid": self.valid, "labels": self.labels}
 
     @classmethod
-    def from_state(cls, state: dict[str, torch.Tensor], n_classes: int, device: str | torch.device = "cpu") -> "EvidencePool":
+    def from_state(
+        cls, state: dict[str, torch.Tensor], n_classes: int, device: str | torch.device = "cpu"
+    ) -> EvidencePool:
         return cls.from_labels(
             state["log_post"].to(device), state["valid"].to(device), state["labels"].to(device), n_classes
         )

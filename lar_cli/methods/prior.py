@@ -29,14 +29,14 @@ from typing import ClassVar, cast
 
 import torch
 
+from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout
-from lar_cli.training.context import TrainContext
 from lar_cli.methods.chance import class_prior
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, train_bank
-from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import PriorConfig
+from lar_cli.training.context import TrainContext
 
 
 def entropy(log_p: torch.Tensor) -> torch.Tensor:
@@ -195,8 +195,14 @@ class PriorActiveMethod(Method):
         config = cast(PriorConfig, context.config)  # the driver built it from config_class
         n_classes = len(context.meta.classes)
         bank = train_bank(
-            context.run, context.train, context.val, n_classes, config,
-            context.seed, context.device, context.quiet,
+            context.run,
+            context.train,
+            context.val,
+            n_classes,
+            config,
+            context.seed,
+            context.device,
+            context.quiet,
         )
         rows = choose_pool(context.train.labs, config.mc_pool_per_class, context.seed)
         pool = build_pool(bank, context.train, rows, n_classes)

@@ -41,9 +41,15 @@ class StepBatchNorm(nn.BatchNorm1d):
             return out.view_as(x)
         self._update_running_statistics(x.detach()[:, counted:])
         out = F.batch_norm(
-            x.reshape(batch, steps * hidden), None, None, self.weight.repeat(steps), self.bias.repeat(steps),
-            True, 0.0, self.eps,
-        )  # fmt: skip
+            x.reshape(batch, steps * hidden),
+            None,
+            None,
+            self.weight.repeat(steps),
+            self.bias.repeat(steps),
+            True,
+            0.0,
+            self.eps,
+        )
         return out.view_as(x)
 
     @torch.no_grad()
@@ -278,9 +284,15 @@ class ClassifierBank(nn.Module):
             heads = tuple(h[pick] for h in heads)
         norm_weight, norm_bias, mean, var, weight, bias = heads
         normed = F.batch_norm(  # each step's features are their own channels (see StepBatchNorm)
-            aggregates.reshape(batch, steps * hidden), mean.reshape(-1), var.reshape(-1),
-            norm_weight.reshape(-1), norm_bias.reshape(-1), self.training, self.MOMENTUM, self.EPS,
-        ).view(batch, steps, hidden)  # fmt: skip
+            aggregates.reshape(batch, steps * hidden),
+            mean.reshape(-1),
+            var.reshape(-1),
+            norm_weight.reshape(-1),
+            norm_bias.reshape(-1),
+            self.training,
+            self.MOMENTUM,
+            self.EPS,
+        ).view(batch, steps, hidden)
         return torch.baddbmm(bias[:, None], normed.transpose(0, 1), weight).transpose(0, 1)
 
 
@@ -289,9 +301,7 @@ class Lookahead(nn.Module):
 
     def __init__(self, hidden: int, proprio_dim: int, width: int = 100):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(hidden + 2 + proprio_dim, width), nn.ReLU(), nn.Linear(width, hidden)
-        )
+        self.net = nn.Sequential(nn.Linear(hidden + 2 + proprio_dim, width), nn.ReLU(), nn.Linear(width, hidden))
 
     def forward(self, a: torch.Tensor, motion: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([a, motion, proprio], dim=-1))

@@ -18,14 +18,15 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable, Mapping
 from dataclasses import Field, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Mapping, TypeVar, get_type_hints
+from typing import Any, ClassVar, TypeVar, get_type_hints
 
-from lar_cli.data.viewgrid import ViewGridMeta
 from lar_cli.core.errors import LarError
-from lar_cli.models.parts import ACTOR_HEADS, CELLS
 from lar_cli.core.provenance import write_text_atomic
+from lar_cli.data.viewgrid import ViewGridMeta
+from lar_cli.models.parts import ACTOR_HEADS, CELLS
 from lar_cli.training.objective import BASELINES
 from lar_cli.training.space import Choice, LogUniform, Range, Uniform
 
@@ -35,7 +36,7 @@ FALSE_WORDS = ("false", "0", "no", "off")
 
 
 def dataset_kind(meta: ViewGridMeta) -> str:
-    """"germs" for a one-axis grid (a turntable), "sun360" for a two-axis one.
+    """ "germs" for a one-axis grid (a turntable), "sun360" for a two-axis one.
 
     A file may say so itself with ``extra["kind"]``; otherwise the grid's shape decides.
     """
@@ -63,12 +64,20 @@ PROBABILITY = Bound("in [0, 1)", lambda v: 0 <= v < 1)
 BATCH = Bound(">= 2", lambda v: v >= 2, "BatchNorm needs at least 2 episodes per batch")
 
 
-def option(default: Any, help: str, *, bound: Bound | None = None, choices: tuple[str, ...] = (),
-           key: str | None = None, space: Range | None = None) -> Any:  # fmt: skip
+def option(
+    default: Any,
+    help: str,
+    *,
+    bound: Bound | None = None,
+    choices: tuple[str, ...] = (),
+    key: str | None = None,
+    space: Range | None = None,
+) -> Any:
     """A config field: ``key`` is the user-facing name when the field's own cannot be it;
     ``space`` is where ``lar tune`` searches for it (no space: it keeps its value)."""
-    return field(default=default, metadata={"help": help, "bound": bound, "choices": choices, "key": key,
-                                            "space": space})  # fmt: skip
+    return field(
+        default=default, metadata={"help": help, "bound": bound, "choices": choices, "key": key, "space": space}
+    )
 
 
 def user_key(f: Field) -> str:
@@ -184,23 +193,23 @@ class NeuralConfig(Config):
     PER_KIND = {"sun360": {}, "germs": {"dropout": 0.5, "view_dropout": 0.2}}
 
     hidden: int = option(256, "width of s_t and a_t", bound=POSITIVE)
-    motion_dim: int = option(16, "width of the sensor's motion pipeline (the single-view net has none)",
-                             bound=NON_NEGATIVE)  # fmt: skip
-    dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY,
-                           space=Uniform(0.0, 0.6))
-    view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY,
-                                space=Uniform(0.0, 0.5))
+    motion_dim: int = option(
+        16, "width of the sensor's motion pipeline (the single-view net has none)", bound=NON_NEGATIVE
+    )
+    dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY, space=Uniform(0.0, 0.6))
+    view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY, space=Uniform(0.0, 0.5))
     lr: float = option(7e-3, "SGD learning rate", bound=NON_NEGATIVE, space=LogUniform(1e-3, 5e-2))
     momentum: float = option(0.9, "SGD momentum (its buffers survive --resume)", bound=NON_NEGATIVE)
-    weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE,
-                                 space=LogUniform(1e-5, 1e-2))
+    weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE, space=LogUniform(1e-5, 1e-2))
     batch_size: int = option(32, "episodes per SGD step", bound=BATCH, space=Choice((16, 32, 64)))
     max_epochs: int = option(60, "at most this many epochs", bound=POSITIVE)
-    min_epoch_episodes: int = option(2048, "an epoch repeats shuffled passes (fresh starts each) until it has"
-                                     " this many episodes", bound=POSITIVE)  # fmt: skip
+    min_epoch_episodes: int = option(
+        2048, "an epoch repeats shuffled passes (fresh starts each) until it has this many episodes", bound=POSITIVE
+    )
     standardise: bool = option(True, "standardise views with the training split's per-dimension mean and std")
-    patience: int = option(12, "stop after this many epochs without a better validation accuracy at step T",
-                           bound=NON_NEGATIVE)  # fmt: skip
+    patience: int = option(
+        12, "stop after this many epochs without a better validation accuracy at step T", bound=NON_NEGATIVE
+    )
     val_starts: int = option(16, "random start poses per validation instance, drawn once per run", bound=POSITIVE)
     threads: int = option(1, "torch intra-op threads (0: torch's default)", bound=NON_NEGATIVE)
 
@@ -209,26 +218,34 @@ class NeuralConfig(Config):
 class MemoryConfig(NeuralConfig):
     """Neural methods with a recurrent memory (an AGGREGATOR over the views so far)."""
 
-    cell: str = option("rnn", "recurrent cell: rnn (the paper's a_t = ReLU(s_t + W a_{t-1})) or lstm",
-                       choices=tuple(c for c in CELLS if c != "none"),
-                       space=Choice(("rnn", "lstm")))  # fmt: skip
+    cell: str = option(
+        "rnn",
+        "recurrent cell: rnn (the paper's a_t = ReLU(s_t + W a_{t-1})) or lstm",
+        choices=tuple(c for c in CELLS if c != "none"),
+        space=Choice(("rnn", "lstm")),
+    )
 
 
 @dataclass(frozen=True)
 class PolicyConfig(MemoryConfig):
     """Neural methods with a learned policy (ACTOR trained by REINFORCE)."""
 
-    actor_head: str = option("softmax", "the actor's output: softmax, or clamp (the paper figure's clamp + L1"
-                             " normalisation)", choices=ACTOR_HEADS,
-                             space=Choice(ACTOR_HEADS))  # fmt: skip
+    actor_head: str = option(
+        "softmax",
+        "the actor's output: softmax, or clamp (the paper figure's clamp + L1 normalisation)",
+        choices=ACTOR_HEADS,
+        space=Choice(ACTOR_HEADS),
+    )
     actor_norm: bool = option(True, "LayerNorm on the actor's input; false is the paper's plain linear actor")
-    proprio: bool = option(True, "append proprioception (elevation / arm position) to ACTOR's and LOOKAHEAD's"
-                           " input")  # fmt: skip
+    proprio: bool = option(True, "append proprioception (elevation / arm position) to ACTOR's and LOOKAHEAD's input")
     policy_clip: float = option(10.0, "gradient-norm clip on the actor's weights", bound=POSITIVE)
     reward_scale: float = option(1.0, "multiplies the REINFORCE reward R = correct(y_T) - baseline")
-    baseline: str = option("batch", "REINFORCE baseline: batch (leave-one-out batch mean) or majority (the"
-                           " paper's)", choices=BASELINES,
-                           space=Choice(BASELINES))  # fmt: skip
+    baseline: str = option(
+        "batch",
+        "REINFORCE baseline: batch (leave-one-out batch mean) or majority (the paper's)",
+        choices=BASELINES,
+        space=Choice(BASELINES),
+    )
 
 
 @dataclass(frozen=True)
@@ -239,30 +256,39 @@ class LookaheadConfig(PolicyConfig):
     run's config.json, every --config file and the paper's name valid.
     """
 
-    lam: float = option(1.5, "weight of the look-ahead loss on SENSOR and AGGREGATOR", bound=NON_NEGATIVE,
-                        key="lambda", space=Uniform(0.0, 3.0))  # fmt: skip
-    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}",
-                                 space=Choice((True, False)))
+    lam: float = option(
+        1.5,
+        "weight of the look-ahead loss on SENSOR and AGGREGATOR",
+        bound=NON_NEGATIVE,
+        key="lambda",
+        space=Uniform(0.0, 3.0),
+    )
+    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}", space=Choice((True, False)))
 
 
 @dataclass(frozen=True)
 class PriorConfig(Config):
     """The prior per-pose methods (Transinformation, SeqDP): classifier bank and Monte Carlo."""
 
-    lr: float = option(1e-3, "Adam learning rate of the per-pose classifiers", bound=POSITIVE,
-                       space=LogUniform(1e-4, 1e-2))
-    l2: float = option(1e-3, "L2 strength on each pose's weights (0.5 · l2 · ‖W_pose‖² in its loss)",
-                       bound=NON_NEGATIVE, space=LogUniform(1e-5, 1e-1))  # fmt: skip
+    lr: float = option(
+        1e-3, "Adam learning rate of the per-pose classifiers", bound=POSITIVE, space=LogUniform(1e-4, 1e-2)
+    )
+    l2: float = option(
+        1e-3,
+        "L2 strength on each pose's weights (0.5 · l2 · ‖W_pose‖² in its loss)",
+        bound=NON_NEGATIVE,
+        space=LogUniform(1e-5, 1e-1),
+    )
     epochs: int = option(30, "at most this many epochs", bound=POSITIVE)
-    patience: int = option(5, "stop when no pose's validation log-loss improved for this many epochs",
-                           bound=NON_NEGATIVE)  # fmt: skip
+    patience: int = option(
+        5, "stop when no pose's validation log-loss improved for this many epochs", bound=NON_NEGATIVE
+    )
     batch_size: int = option(128, "training instances (each with all its poses) per step", bound=POSITIVE)
-    mc_samples: int = option(32, "Monte Carlo draws per episode and step", bound=POSITIVE,
-                            space=Choice((16, 32, 64)))
-    mc_pool_per_class: int = option(100, "training instances per class kept for the draws (<= 0: all)",
-                                   space=Choice((50, 100, 200)))
-    mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)",
-                           bound=POSITIVE)  # fmt: skip
+    mc_samples: int = option(32, "Monte Carlo draws per episode and step", bound=POSITIVE, space=Choice((16, 32, 64)))
+    mc_pool_per_class: int = option(
+        100, "training instances per class kept for the draws (<= 0: all)", space=Choice((50, 100, 200))
+    )
+    mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)", bound=POSITIVE)
 
 
 FAMILIES: dict[str, type[Config]] = {
@@ -289,8 +315,11 @@ def _value_text(value: Any) -> str:
 def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
     """(field, type text) of ``cls``'s fields; only those it adds to its base with ``own_only``."""
     hints = get_type_hints(cls)
-    inherited = {f.name for base in cls.__mro__[1:] if hasattr(base, "__dataclass_fields__")
-                 for f in fields(base)} if own_only else set()  # fmt: skip
+    inherited = (
+        {f.name for base in cls.__mro__[1:] if hasattr(base, "__dataclass_fields__") for f in fields(base)}
+        if own_only
+        else set()
+    )
     return [(f, _type_text(f, hints[f.name])) for f in fields(cls) if f.name not in inherited]
 
 
@@ -308,8 +337,10 @@ def options_table(cls: type[Config]) -> str:
 
 def options_text(config: Config) -> str:
     """Plain-text columns of every option of ``config``: key, type, value, meaning."""
-    rows = [(user_key(f), type_text, _value_text(getattr(config, f.name)), f.metadata["help"])
-            for f, type_text in _rows(type(config), own_only=False)]  # fmt: skip
+    rows = [
+        (user_key(f), type_text, _value_text(getattr(config, f.name)), f.metadata["help"])
+        for f, type_text in _rows(type(config), own_only=False)
+    ]
     widths = [max(len(row[i]) for row in rows) for i in range(3)]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) + "  " + row[3] for row in rows)
 

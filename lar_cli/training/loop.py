@@ -14,15 +14,14 @@ from typing import Any, cast
 
 import torch
 
+from lar_cli.core.progress import progress
+from lar_cli.core.runs import RunDir
 from lar_cli.data.statistics import view_statistics
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
-from lar_cli.core.progress import progress
-from lar_cli.core.runs import RunDir
 from lar_cli.training.configs import LookaheadConfig, MemoryConfig, NeuralConfig, PolicyConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.objective import hybrid_loss
-
 
 EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded memory)
 
@@ -74,9 +73,7 @@ def loss_options(config: NeuralConfig) -> dict[str, Any]:
     return options
 
 
-def fixed_episodes(
-    env: ViewGridEnv, per_instance: int, seed: int, device: str
-) -> tuple[torch.Tensor, torch.Tensor]:
+def fixed_episodes(env: ViewGridEnv, per_instance: int, seed: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Validation episodes drawn once per run, so epochs are compared on the same episodes."""
     generator = torch.Generator(device).manual_seed(seed + 7919)
     instances = torch.arange(env.n_instances, device=device).repeat(per_instance)
@@ -213,11 +210,15 @@ def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim
     parameter tensor on CPU (the timings: benchmarks/README_train.md).
     """
     return torch.optim.SGD(
-        model.parameters(), lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay, fused=True,
-    )  # fmt: skip
+        model.parameters(),
+        lr=config.lr,
+        momentum=config.momentum,
+        weight_decay=config.weight_decay,
+        fused=True,
+    )
 
 
-def fit(context: "TrainContext", recipe: Recipe) -> None:
+def fit(context: TrainContext, recipe: Recipe) -> None:
     """Train a neural method into ``context.run``, continuing from its last checkpoint if any."""
     config = cast(NeuralConfig, context.config)  # the driver built it from the method's config_class
     run, device, T = context.run, context.device, context.T

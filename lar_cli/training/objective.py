@@ -81,7 +81,9 @@ def hybrid_loss(
     """
     logits = model.classify(traj)  # (B, T, C)
     steps = logits.shape[1]
-    softmax = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.repeat_interleave(steps), reduction="sum") / len(labels)
+    softmax = F.cross_entropy(
+        logits.reshape(-1, logits.shape[-1]), labels.repeat_interleave(steps), reduction="sum"
+    ) / len(labels)
     correct = logits.detach().argmax(dim=2) == labels[:, None]
     total = softmax
     reinforce = lookahead = reward_mean = 0.0

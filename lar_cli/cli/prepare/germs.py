@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import click
 
@@ -13,8 +13,14 @@ from lar_cli.data.germs import GermsConfig, Source, parse_source, prepare_germs
 
 def _split_option(split: str) -> Callable[[Callable], Callable]:
     """``--train``/``--val``/``--test``: for files whose names do not tell their split."""
-    return click.option(f"--{split}", f"{split}_sources", multiple=True, type=click.Path(), metavar="SRC",
-                        help=f"A {split} file or folder, whatever its name (repeatable).")
+    return click.option(
+        f"--{split}",
+        f"{split}_sources",
+        multiple=True,
+        type=click.Path(),
+        metavar="SRC",
+        help=f"A {split} file or folder, whatever its name (repeatable).",
+    )
 
 
 @click.command("germs")
@@ -24,25 +30,65 @@ def _split_option(split: str) -> Callable[[Callable], Callable]:
 @_split_option("val")
 @_split_option("test")
 @click.option("--bins", default=GermsConfig.bins, show_default=True, help="Positions K along the rotation axis.")
-@click.option("--val-videos", type=int, default=None,
-              help="Train videos per object moved to val (default 1; 0 when a val source is given).")
+@click.option(
+    "--val-videos",
+    type=int,
+    default=None,
+    help="Train videos per object moved to val (default 1; 0 when a val source is given).",
+)
 @click.option("--seed", default=GermsConfig.seed, show_default=True, help="Seed of the val choice.")
-@click.option("--label-base", type=click.Choice(["auto", "0", "1"]), default="auto", show_default=True,
-              help="Label of the first object; auto: 1 for .mat, 0 for pickles.")
-@click.option("--degrees-per-unit", type=float, default=GermsConfig.degrees_per_unit, show_default=True,
-              help="Degrees per joint unit (1 when joints are degrees).")
-@click.option("--wrap", type=click.Choice(["auto", "yes", "no"]), default="auto", show_default=True,
-              help="Whether the axis wraps; auto: only when the angles cover the full circle.")
-@click.option("--max-step", default=GermsConfig.max_step, show_default=True,
-              help="Default moves: every step from -S to +S positions (stay included).")
-@click.option("--dataset", default=GermsConfig.dataset, show_default=True,
-              help="Dataset name recorded in the file (and shown in results tables).")
+@click.option(
+    "--label-base",
+    type=click.Choice(["auto", "0", "1"]),
+    default="auto",
+    show_default=True,
+    help="Label of the first object; auto: 1 for .mat, 0 for pickles.",
+)
+@click.option(
+    "--degrees-per-unit",
+    type=float,
+    default=GermsConfig.degrees_per_unit,
+    show_default=True,
+    help="Degrees per joint unit (1 when joints are degrees).",
+)
+@click.option(
+    "--wrap",
+    type=click.Choice(["auto", "yes", "no"]),
+    default="auto",
+    show_default=True,
+    help="Whether the axis wraps; auto: only when the angles cover the full circle.",
+)
+@click.option(
+    "--max-step",
+    default=GermsConfig.max_step,
+    show_default=True,
+    help="Default moves: every step from -S to +S positions (stay included).",
+)
+@click.option(
+    "--dataset",
+    default=GermsConfig.dataset,
+    show_default=True,
+    help="Dataset name recorded in the file (and shown in results tables).",
+)
 @click.option("--allow-pickle", is_flag=True, help="Read pickles (unpickling can run code: trusted files only).")
 @quiet_option
-def command(sources: tuple[str, ...], out: str, train_sources: tuple[str, ...], val_sources: tuple[str, ...],
-            test_sources: tuple[str, ...], bins: int, val_videos: int | None, seed: int, label_base: str,
-            degrees_per_unit: float, wrap: str, max_step: int, dataset: str, allow_pickle: bool,
-            quiet: bool) -> None:
+def command(
+    sources: tuple[str, ...],
+    out: str,
+    train_sources: tuple[str, ...],
+    val_sources: tuple[str, ...],
+    test_sources: tuple[str, ...],
+    bins: int,
+    val_videos: int | None,
+    seed: int,
+    label_base: str,
+    degrees_per_unit: float,
+    wrap: str,
+    max_step: int,
+    dataset: str,
+    allow_pickle: bool,
+    quiet: bool,
+) -> None:
     """Bin GERMS frames by joint angle into K positions, one instance per video.
 
     SRC are .mat (v5 or v7.3) or pickle files, or folders of them. Each one's split (train,
@@ -52,9 +98,17 @@ def command(sources: tuple[str, ...], out: str, train_sources: tuple[str, ...], 
     given = [parse_source(s) for s in sources]
     for split, paths in (("train", train_sources), ("val", val_sources), ("test", test_sources)):
         given += [Source(Path(p), split) for p in paths]
-    config = GermsConfig(bins=bins, val_videos=val_videos, seed=seed, label_base=label_base,
-                         allow_pickle=allow_pickle, degrees_per_unit=degrees_per_unit, wrap=wrap,
-                         max_step=max_step, dataset=dataset)
+    config = GermsConfig(
+        bins=bins,
+        val_videos=val_videos,
+        seed=seed,
+        label_base=label_base,
+        allow_pickle=allow_pickle,
+        degrees_per_unit=degrees_per_unit,
+        wrap=wrap,
+        max_step=max_step,
+        dataset=dataset,
+    )
     summary = prepare_germs(given, out, config, quiet=quiet)
     if not quiet:
         sizes = ", ".join(f"{split} {n}" for split, n in summary.sizes.items())

@@ -7,8 +7,8 @@ from pathlib import Path
 import click
 
 from lar_cli.cli.common import quiet_option
-from lar_cli.data.sun360 import merge_shards
 from lar_cli.core.errors import LarError
+from lar_cli.data.sun360 import merge_shards
 
 
 @click.command("merge")

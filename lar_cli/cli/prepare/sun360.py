@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from lar_cli.cli.common import quiet_option
+from lar_cli.core.errors import LarError
 from lar_cli.data.sun360 import (
     PrepareSummary,
     Sun360Config,
@@ -14,7 +15,6 @@ from lar_cli.data.sun360 import (
     parse_shard,
     prepare_sun360,
 )
-from lar_cli.core.errors import LarError
 
 _DEFAULT = Sun360Config()
 
@@ -23,17 +23,14 @@ def _grid(text: str) -> tuple[int, int]:
     try:
         n_elev, n_azim = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        raise LarError(
-            f"--grid must look like 12x12 (elevations x azimuths), got '{text}'"
-        ) from None
+        raise LarError(f"--grid must look like 12x12 (elevations x azimuths), got '{text}'") from None
     return n_elev, n_azim
 
 
 def report(summary: PrepareSummary) -> str:
     """The few lines a user wants after a run: where, how many, what was left out and why."""
     sizes = ", ".join(f"{split} {n}" for split, n in summary.sizes.items())
-    lines = [f"wrote {summary.out_path} ({sizes}) in {summary.seconds:.1f} s",
-             f"manifest: {summary.manifest_path}"]
+    lines = [f"wrote {summary.out_path} ({sizes}) in {summary.seconds:.1f} s", f"manifest: {summary.manifest_path}"]
     if summary.resumed:
         lines.append(f"resumed: {summary.resumed} panoramas were already done")
     folders = {path: reason for path, reason in summary.skipped.items() if path.endswith("/")}
@@ -169,8 +166,9 @@ def report(summary: PrepareSummary) -> str:
     help="Dataset name recorded in the file.",
 )
 @quiet_option
-def command(pano_root: str, out: str, grid: str, shard: str | None, categories: str | None,
-            quiet: bool, **options) -> None:
+def command(
+    pano_root: str, out: str, grid: str, shard: str | None, categories: str | None, quiet: bool, **options
+) -> None:
     """Render every panorama below PANO_ROOT as a grid of views, extract a feature per view and
     write the view-grid file OUT (plus OUT.manifest.csv). A category is a folder that holds
     images, at any depth (PANO_ROOT/beach/ or PANO_ROOT/outdoor/beach/). Rerun the same

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lar_cli.core.errors import LarError, file_error
 from lar_cli.data.germs.config import GermsConfig
 from lar_cli.data.germs.readers import FrameFile
-from lar_cli.core.errors import LarError, file_error
 
 FLOAT16_MAX = float(np.finfo(np.float16).max)
 
@@ -135,4 +135,3 @@ def videos_of(f: FrameFile, classes: np.ndarray, bins: AngleBins) -> list[Video]
         label = int(classes[rows[valid][0]])
         videos.append(Video(f"{f.path}:{track}", label, f.split, grid, valid))
     return videos
-

@@ -41,5 +41,3 @@ def check_config(config: GermsConfig) -> None:
         raise LarError(f"--wrap must be auto, yes or no (got {config.wrap})")
     if config.default_T < 1:
         raise LarError(f"default_T must be at least 1 (got {config.default_T})")
-
-

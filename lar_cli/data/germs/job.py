@@ -2,21 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import provenance, sha256_file
 from lar_cli.data.germs.binning import AngleBins, Video, angle_bins, class_table, videos_of
 from lar_cli.data.germs.config import GermsConfig, check_config
 from lar_cli.data.germs.readers import FrameFile, read_frames
 from lar_cli.data.germs.sources import Source, find_sources
-from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
 from lar_cli.data.motions import axis_motions
-from lar_cli.core.errors import LarError, file_error
-from lar_cli.core.progress import progress
-from lar_cli.core.provenance import provenance, sha256_file
+from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, write_viewgrid
 
 
 @dataclass
@@ -29,6 +30,7 @@ class GermsSummary:
     bins: AngleBins
     filled_fraction: float
     extra: dict[str, Any] = field(default_factory=dict)
+
 
 def assign_val(videos: list[Video], per_object: int, seed: int) -> None:
     """Move ``per_object`` train videos of every object to val, chosen with ``seed``; an object
@@ -47,7 +49,9 @@ def _split_data(videos: list[Video], split: str, bins: int, feature_dim: int) ->
     if not chosen:
         return SplitData(
             feats=np.zeros((0, 1, bins, feature_dim), np.float16),
-            labs=np.zeros(0, np.int64), ids=[], valid=np.zeros((0, 1, bins), bool),
+            labs=np.zeros(0, np.int64),
+            ids=[],
+            valid=np.zeros((0, 1, bins), bool),
         )
     return SplitData(
         feats=np.stack([v.feats for v in chosen])[:, None],
@@ -77,8 +81,14 @@ def read_sources(sources: list[Source | str | Path], config: GermsConfig) -> lis
     return files
 
 
-def _meta(files: list[FrameFile], classes: list[str], bins: AngleBins, config: GermsConfig,
-          sources: list[Source | str | Path], extra: dict[str, Any]) -> ViewGridMeta:
+def _meta(
+    files: list[FrameFile],
+    classes: list[str],
+    bins: AngleBins,
+    config: GermsConfig,
+    sources: list[Source | str | Path],
+    extra: dict[str, Any],
+) -> ViewGridMeta:
     return ViewGridMeta(
         dataset=config.dataset,
         grid=GridSpec((0.0,), tuple(float(c) for c in bins.centers_deg), False, bins.wrap),

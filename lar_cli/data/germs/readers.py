@@ -10,18 +10,20 @@ from __future__ import annotations
 import contextlib
 import functools
 import pickle
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, ContextManager, NamedTuple
+from typing import Any, NamedTuple
 
 import h5py
 import numpy as np
 import scipy.io
 
+from lar_cli.core.errors import file_error
 from lar_cli.data.germs.config import GermsConfig
 from lar_cli.data.germs.sources import SUFFIX_FORMAT
 from lar_cli.data.germs.validation import check_labels, check_tracks, per_frame_vector, whole_numbers
-from lar_cli.core.errors import file_error
 
 MAT_KEYS = ("data", "joints", "labels", "track")
 DEFAULT_LABEL_BASE = {"mat": 1, "pickle": 0}
@@ -37,7 +39,7 @@ class _Raw(NamedTuple):
     names: list[str | None] | None
     data_shape: tuple[int, ...]
     prefer_rows: bool  # the format's own layout, used when N == F leaves it open
-    open_matrix: Callable[[], ContextManager[Any]]
+    open_matrix: Callable[[], AbstractContextManager[Any]]
 
 
 @dataclass
@@ -68,7 +70,7 @@ def _rows_first(shape: tuple[int, ...], n: int, prefer_rows: bool, path: Path) -
 
 
 def _read_rows(
-    open_matrix: Callable[[], ContextManager[Any]], rows_first: bool, feature_dim: int, rows: np.ndarray
+    open_matrix: Callable[[], AbstractContextManager[Any]], rows_first: bool, feature_dim: int, rows: np.ndarray
 ) -> np.ndarray:
     """The feature vectors of frames ``rows`` (sorted, unique) as float32, read in blocks of
     neighbouring frames so an HDF5 matrix is read sequentially rather than frame by frame."""
@@ -157,9 +159,7 @@ def _read_mat(path: Path) -> _Raw:
 def _require_keys(path: Path, present: set[str]) -> None:
     missing = [key for key in MAT_KEYS if key not in present]
     if missing:
-        raise file_error(
-            path, f"missing key(s) {', '.join(missing)} (a GERMS MAT file holds {', '.join(MAT_KEYS)})"
-        )
+        raise file_error(path, f"missing key(s) {', '.join(missing)} (a GERMS MAT file holds {', '.join(MAT_KEYS)})")
 
 
 def _pickle_names(value: Any, base: int, path: Path) -> list[str | None]:

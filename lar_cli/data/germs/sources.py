@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 from lar_cli.core.errors import LarError, file_error
 
@@ -61,8 +61,9 @@ def split_of(path: Path, root: Path | None = None) -> str:
         if found:
             return found[0]
     raise file_error(
-        path, "cannot tell its split: put train, val or test in the file name or a SRC folder's name, "
-        "or give it (--train SRC, or SRC:train)"
+        path,
+        "cannot tell its split: put train, val or test in the file name or a SRC folder's name, "
+        "or give it (--train SRC, or SRC:train)",
     )
 
 
@@ -108,4 +109,3 @@ def find_sources(sources: Iterable[Source | str | Path]) -> list[tuple[Path, str
                 f"with --{needed} SRC or SRC:{needed}, or name it with '{needed}' in a file or folder name)"
             )
     return found
-

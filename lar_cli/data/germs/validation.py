@@ -48,10 +48,7 @@ def check_labels(path: Path, labels: np.ndarray, base: int, names: list[str | No
     if len(set(present)) != len(present):
         raise file_error(path, "object names repeat")
     if labels.max() - base >= len(names):
-        raise file_error(
-            path, f"label {labels.max()} is beyond the {len(present)} object names (label base {base})"
-        )
+        raise file_error(path, f"label {labels.max()} is beyond the {len(present)} object names (label base {base})")
     unnamed = [int(k) + base for k in np.unique(labels - base) if names[k] is None]
     if unnamed:
         raise file_error(path, f"label {unnamed[0]} has no object name")
-

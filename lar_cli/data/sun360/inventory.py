@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lar_cli.data.viewgrid import SPLITS
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import progress
 from lar_cli.core.provenance import atomic_path, sha256_file
+from lar_cli.data.viewgrid import SPLITS
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MANIFEST_FIELDS = ("path", "category", "split", "sha256")
@@ -102,16 +102,20 @@ def select_categories(
     found = sorted({f.name for f in folders})
     missing = [name for name in requested or () if name not in found]
     if missing:
-        raise file_error(root, f"--categories: no folder named {', '.join(missing)} holds panoramas; "
-                               f"found: {', '.join(found)}")
+        raise file_error(
+            root, f"--categories: no folder named {', '.join(missing)} holds panoramas; found: {', '.join(found)}"
+        )
     keep = set(found if requested is None else requested)
     chosen = [f for f in folders if f.name in keep]
     left_out = {f"{f.rel}/": "category not selected (--categories)" for f in folders if f.name not in keep}
     where: dict[str, str] = {}
     for f in chosen:
         if f.name in where:
-            raise file_error(root, f"category '{f.name}' is both {where[f.name]}/ and {f.rel}/ "
-                                   "(a class is a folder name: rename one, or leave it out with --categories)")
+            raise file_error(
+                root,
+                f"category '{f.name}' is both {where[f.name]}/ and {f.rel}/ "
+                "(a class is a folder name: rename one, or leave it out with --categories)",
+            )
         where[f.name] = f.rel
     return chosen, left_out
 
@@ -159,20 +163,29 @@ def scan_panoramas(
     chosen, skipped = select_categories(root, folders, categories)
     skipped.update({f"{rel}/": "empty category folder (no .jpg/.png files)" for rel in empty})
     files = [p for f in chosen for p in f.files]
-    digests = {path: sha256_file(path) if path.stat().st_size else None
-               for path in progress(files, total=len(files), desc="hashing", quiet=quiet)}
+    digests = {
+        path: sha256_file(path) if path.stat().st_size else None
+        for path in progress(files, total=len(files), desc="hashing", quiet=quiet)
+    }
     entries, dropped = _distinct_entries(root, chosen, digests)
     counts = collections.Counter(e.category for e in entries)
     small = [f for f in chosen if counts[f.name] < min_per_category]
     if small:
-        skipped.update({f"{f.rel}/": f"fewer than {min_per_category} panoramas (has {counts[f.name]}; "
-                                     "--min-per-category)" for f in small})
+        skipped.update(
+            {
+                f"{f.rel}/": f"fewer than {min_per_category} panoramas (has {counts[f.name]}; --min-per-category)"
+                for f in small
+            }
+        )
         chosen = [f for f in chosen if counts[f.name] >= min_per_category]
         entries, dropped = _distinct_entries(root, chosen, digests)
     if not entries:
         if small:
-            raise file_error(root, f"no category has {min_per_category} or more panoramas "
-                                   f"(the most is {max(counts.values(), default=0)}; see --min-per-category)")
+            raise file_error(
+                root,
+                f"no category has {min_per_category} or more panoramas "
+                f"(the most is {max(counts.values(), default=0)}; see --min-per-category)",
+            )
         raise file_error(root, "no panoramas found (expected <category>/*.jpg or *.png, at any depth)")
     return Inventory(entries, {**skipped, **dropped})
 

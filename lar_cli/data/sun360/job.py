@@ -10,7 +10,11 @@ from typing import Any
 
 import numpy as np
 
+from lar_cli.core.errors import LarError
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import provenance, sha256_file
 from lar_cli.data.features import FeatureExtractor, build_extractor
+from lar_cli.data.motions import block_motions
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.sun360.inventory import (
     Inventory,
@@ -24,10 +28,6 @@ from lar_cli.data.sun360.parts import PartStore
 from lar_cli.data.sun360.rendering import RenderSpec, default_workers, extract, rendered_stream
 from lar_cli.data.sun360.shards import shard_rows
 from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, write_instances
-from lar_cli.data.motions import block_motions
-from lar_cli.core.errors import LarError
-from lar_cli.core.progress import progress
-from lar_cli.core.provenance import provenance, sha256_file
 
 
 @dataclass(frozen=True)
@@ -63,11 +63,12 @@ class Sun360Config:
             (self.batch_size >= 1, f"--batch-size must be at least 1, got {self.batch_size}"),
             (self.workers is None or self.workers >= 0, f"--workers must be >= 0: {self.workers}"),
             (min(self.grid) >= 1, f"--grid sizes must be positive, got {self.grid}"),
-            (self.min_per_category >= 0,
-             f"--min-per-category must be 0 or more, got {self.min_per_category}"),
-            (not (self.manifest and (self.categories is not None or self.min_per_category)),
-             "--categories and --min-per-category choose panoramas while scanning; a --manifest "
-             "has already chosen them (its rows are the selection)"),
+            (self.min_per_category >= 0, f"--min-per-category must be 0 or more, got {self.min_per_category}"),
+            (
+                not (self.manifest and (self.categories is not None or self.min_per_category)),
+                "--categories and --min-per-category choose panoramas while scanning; a --manifest "
+                "has already chosen them (its rows are the selection)",
+            ),
         ]
         for ok, message in checks:
             if not ok:
@@ -112,11 +113,8 @@ class PrepareSummary:
 def _inventory(pano_root: Path, config: Sun360Config, quiet: bool) -> Inventory:
     if config.manifest:
         return read_manifest(Path(config.manifest), pano_root, quiet)
-    inventory = scan_panoramas(pano_root, quiet, categories=config.categories,
-                               min_per_category=config.min_per_category)
-    inventory.entries = assign_splits(
-        inventory.entries, config.train_fraction, config.val_fraction, config.seed
-    )
+    inventory = scan_panoramas(pano_root, quiet, categories=config.categories, min_per_category=config.min_per_category)
+    inventory.entries = assign_splits(inventory.entries, config.train_fraction, config.val_fraction, config.seed)
     return inventory
 
 
@@ -129,16 +127,20 @@ def prepare_sun360(
     inventory = _inventory(pano_root, config, quiet)
     entries = inventory.entries
     extractor = build_extractor(
-        config.backbone, config.weights, config.device, config.precision, config.seed,
-        offline=config.offline, quiet=quiet,
+        config.backbone,
+        config.weights,
+        config.device,
+        config.precision,
+        config.seed,
+        offline=config.offline,
+        quiet=quiet,
     )
     manifest_path = manifest_path_for(out_path)
     write_manifest(manifest_path, entries)
     manifest_sha = sha256_file(manifest_path)
     grid = sun360_grid(*config.grid)
     rows = shard_rows(len(entries), config.shard)
-    job = {"config": config.job_key(), "manifest_sha256": manifest_sha,
-           "weights_sha256": extractor.weights_sha256}
+    job = {"config": config.job_key(), "manifest_sha256": manifest_sha, "weights_sha256": extractor.weights_sha256}
     store = PartStore(out_path, job)
     todo = [r for r in rows if not store.done(r)]
     tasks = [(r, pano_root / entries[r].path) for r in todo]
@@ -149,8 +151,7 @@ def prepare_sun360(
         reason = store.skip_reason(r)
         if reason is not None:
             skipped[entries[r].path] = reason
-    kept = {s: [r for r in rows if entries[r].split == s and entries[r].path not in skipped]
-            for s in SPLITS}
+    kept = {s: [r for r in rows if entries[r].split == s and entries[r].path not in skipped] for s in SPLITS}
     classes = sorted({e.category for e in entries})
     meta = _meta(config, grid, classes, extractor, manifest_sha, skipped)
     if config.shard is not None:
@@ -158,19 +159,24 @@ def prepare_sun360(
     labels = {s: [classes.index(entries[r].category) for r in kept[s]] for s in SPLITS}
     ids = {s: [entries[r].path for r in kept[s]] for s in SPLITS}
     thumb = (config.thumbnails, config.thumbnails) if config.thumbnails else None
-    write_instances(out_path, meta, thumb, labels, ids,
-                    lambda s, i: store.load(kept[s][i]), quiet)
+    write_instances(out_path, meta, thumb, labels, ids, lambda s, i: store.load(kept[s][i]), quiet)
     store.remove()
     sizes = {s: len(kept[s]) for s in SPLITS}
-    return PrepareSummary(out_path, manifest_path, sizes, skipped, len(rows) - len(todo),
-                          time.monotonic() - start)
+    return PrepareSummary(out_path, manifest_path, sizes, skipped, len(rows) - len(todo), time.monotonic() - start)
 
 
-def _render_parts(store: PartStore, tasks: list[tuple[int, Path]], grid: GridSpec,
-                  extractor: FeatureExtractor, config: Sun360Config, quiet: bool) -> None:
+def _render_parts(
+    store: PartStore,
+    tasks: list[tuple[int, Path]],
+    grid: GridSpec,
+    extractor: FeatureExtractor,
+    config: Sun360Config,
+    quiet: bool,
+) -> None:
     """Render, featurise and save every task; CNN inference here overlaps the workers."""
-    spec = RenderSpec(grid, config.fov_deg, config.view_size, config.thumbnails,
-                      extractor if extractor.in_worker else None)
+    spec = RenderSpec(
+        grid, config.fov_deg, config.view_size, config.thumbnails, extractor if extractor.in_worker else None
+    )
     workers = config.workers
     if workers is None:
         workers = default_workers(extractor, config.device)
@@ -186,8 +192,14 @@ def _render_parts(store: PartStore, tasks: list[tuple[int, Path]], grid: GridSpe
             store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
 
 
-def _meta(config: Sun360Config, grid: GridSpec, classes: list[str],
-          extractor: FeatureExtractor, manifest_sha: str, skipped: dict[str, str]) -> ViewGridMeta:
+def _meta(
+    config: Sun360Config,
+    grid: GridSpec,
+    classes: list[str],
+    extractor: FeatureExtractor,
+    manifest_sha: str,
+    skipped: dict[str, str],
+) -> ViewGridMeta:
     """The file's metadata: the paper's episode setting plus how the features were made."""
     return ViewGridMeta(
         dataset=config.dataset,
@@ -201,9 +213,10 @@ def _meta(config: Sun360Config, grid: GridSpec, classes: list[str],
         weights_sha256=extractor.weights_sha256,
         fov_deg=config.fov_deg,
         view_size=(config.view_size, config.view_size),
-        provenance=provenance(
-            asdict(config), {"manifest": manifest_sha, "weights": extractor.weights_sha256}
-        ),
-        extra={"weights": extractor.weights_label, "manifest_sha256": manifest_sha,
-               "skipped": dict(sorted(skipped.items()))},
+        provenance=provenance(asdict(config), {"manifest": manifest_sha, "weights": extractor.weights_sha256}),
+        extra={
+            "weights": extractor.weights_label,
+            "manifest_sha256": manifest_sha,
+            "skipped": dict(sorted(skipped.items())),
+        },
     )

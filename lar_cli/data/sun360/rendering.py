@@ -8,20 +8,20 @@ from __future__ import annotations
 
 import collections
 import os
+from collections.abc import Iterator
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
 
+from lar_cli.core.errors import LarError
+from lar_cli.core.processes import worker_pool
 from lar_cli.data.features import FeatureExtractor
 from lar_cli.data.projection import project_views
 from lar_cli.data.viewgrid import GridSpec
-from lar_cli.core.errors import LarError
-from lar_cli.core.processes import worker_pool
 
 ASPECT_TOLERANCE = 0.01  # width / height may be 2 +- 1 %: resized SUN360 files are exactly 2:1
 
@@ -107,9 +107,7 @@ def _render_in_worker(row: int, path: str) -> Rendered:
     return render(_WORKER_SPEC, row, Path(path))
 
 
-def rendered_stream(
-    spec: RenderSpec, tasks: list[tuple[int, Path]], workers: int
-) -> Iterator[Rendered]:
+def rendered_stream(spec: RenderSpec, tasks: list[tuple[int, Path]], workers: int) -> Iterator[Rendered]:
     """Render ``tasks`` in order, with at most ``2 * workers`` panoramas in flight.
 
     The bounded window keeps memory flat however many panoramas there are, and lets the
@@ -130,17 +128,14 @@ def rendered_stream(
                 yield pending.popleft().result()
     except BrokenProcessPool:
         raise LarError(
-            "a worker process died (out of memory?); finished panoramas are kept, "
-            "rerun the same command to resume"
+            "a worker process died (out of memory?); finished panoramas are kept, rerun the same command to resume"
         ) from None
 
 
 def extract(extractor: FeatureExtractor, views: np.ndarray, batch_size: int) -> np.ndarray:
     """Features of one panorama's views in fixed batches (so results never depend on which
     other panoramas were in flight: a resumed or sharded run gives identical numbers)."""
-    return np.concatenate(
-        [extractor(views[i : i + batch_size]) for i in range(0, len(views), batch_size)]
-    )
+    return np.concatenate([extractor(views[i : i + batch_size]) for i in range(0, len(views), batch_size)])
 
 
 def default_workers(extractor: FeatureExtractor, device: str) -> int:

@@ -10,9 +10,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from lar_cli.data.viewgrid import SPLITS, ViewGrid, ViewGridMeta, decode_bytes, open_viewgrid, write_instances
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.provenance import provenance, sha256_file
+from lar_cli.data.viewgrid import SPLITS, ViewGrid, ViewGridMeta, decode_bytes, open_viewgrid, write_instances
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -64,8 +64,9 @@ def merge_shards(shard_paths: list[Path], out_path: Path, quiet: bool = False) -
     inputs = {g.path.name: sha256_file(g.path) for g in grids}
     meta = replace(first, extra=extra, provenance=provenance(config, inputs))
     # Global manifest row -> (shard, position in that shard), split by split.
-    where = {s: sorted((row, k, i) for k, info in enumerate(infos)
-                       for i, row in enumerate(info["rows"][s])) for s in SPLITS}
+    where = {
+        s: sorted((row, k, i) for k, info in enumerate(infos) for i, row in enumerate(info["rows"][s])) for s in SPLITS
+    }
     handles = [h5py.File(g.path, "r") for g in grids]
     try:
         labels = {s: [int(handles[k][s]["labs"][i]) for _, k, i in where[s]] for s in SPLITS}
@@ -90,8 +91,7 @@ def merge_shards(shard_paths: list[Path], out_path: Path, quiet: bool = False) -
 def _check_same_job(first: ViewGridMeta, first_has_views: bool, grid: ViewGrid) -> None:
     """Shards of one job share the manifest, the grid, the backbone and its weights."""
     meta = grid.meta
-    for key in ("classes", "grid", "feature_dim", "backbone", "weights_sha256", "fov_deg",
-                "view_size", "dataset"):
+    for key in ("classes", "grid", "feature_dim", "backbone", "weights_sha256", "fov_deg", "view_size", "dataset"):
         if getattr(meta, key) != getattr(first, key):
             raise file_error(grid.path, f"{key} differs from the first shard's: not the same job")
     if grid.has_views != first_has_views:

@@ -7,7 +7,6 @@ import click
 from lar_cli.cli.common import quiet_option
 from lar_cli.core.errors import LarError
 from lar_cli.core.provenance import write_text_atomic
-from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render
 
 
 def parse_steps(text: str) -> tuple[int, ...]:
@@ -60,6 +59,8 @@ def command(
       lar eval runs/ --table latex --out table1.tex      # every run under runs/, as LaTeX
       lar eval runs/ --steps 1,2,3,4,5 --plot acc.png    # and accuracy against step
     """
+    from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render  # torch: only when run
+
     columns = parse_steps(steps)
     records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet)
     text = render(build_table(records, columns), fmt)

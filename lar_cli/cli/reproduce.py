@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import click
 
-from lar_cli.app.reproduce import SlurmOptions, reproduce
 from lar_cli.cli.common import quiet_option
 from lar_cli.cli.eval import parse_steps
-from lar_cli.evaluation import parse_starts
 
 
 @click.command("reproduce")
@@ -66,6 +64,9 @@ def command(
       lar reproduce sun360.h5 --launcher slurm --slurm-partition gpu
       lar reproduce sun360.h5 --tuned tune             # configs chosen by lar tune
     """
+    from lar_cli.app.reproduce import SlurmOptions, reproduce  # torch: only when run
+    from lar_cli.evaluation import parse_starts
+
     slurm = SlurmOptions(partition=slurm_partition, time_min=slurm_time, cpus=slurm_cpus)
     outcome, paths = reproduce(
         data,

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import click
 
-from lar_cli.evaluation.pictures import show_run
-
 
 @click.command("show")
 @click.argument("run_dir", type=click.Path(file_okay=False))
@@ -26,4 +24,6 @@ def command(run_dir: str, instances: int, seed: int, out: str, device: str) -> N
     Example:
       lar show runs/la0 --instances 4 --out views.png
     """
+    from lar_cli.evaluation.pictures import show_run  # torch: only when run
+
     click.echo(f"wrote {show_run(run_dir, out, instances, seed, device)}")

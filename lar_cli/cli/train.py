@@ -6,15 +6,15 @@ import json
 
 import click
 
-from lar_cli.app import train_run
 from lar_cli.cli.common import quiet_option
 from lar_cli.data.viewgrid import open_viewgrid
-from lar_cli.methods import get_method, method_names
-from lar_cli.training.configs import dataset_kind, options_text
 
 
 def print_options(data: str, method: str) -> None:
     """Print METHOD's options with their defaults for DATA's dataset kind (which picks some)."""
+    from lar_cli.methods import get_method
+    from lar_cli.training.configs import dataset_kind, options_text
+
     impl = get_method(method)
     kind = dataset_kind(open_viewgrid(data).meta)
     if not impl.config_class.keys():
@@ -24,9 +24,20 @@ def print_options(data: str, method: str) -> None:
     click.echo(options_text(impl.config_class.for_kind(kind)))
 
 
-@click.command("train")
+class TrainCommand(click.Command):
+    """``lar train``, whose help ends with the registered methods: the registry (and torch) is
+    imported for ``lar train --help`` only, so ``lar --help`` stays fast."""
+
+    def format_epilog(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        from lar_cli.methods import get_method, method_names
+
+        with formatter.section("Methods (--method NAME: its row of Table 1)"):
+            formatter.write_dl([(name, get_method(name).label) for name in method_names()])
+
+
+@click.command("train", cls=TrainCommand)
 @click.argument("data", type=click.Path(dir_okay=False), metavar="DATA.h5")
-@click.option("--method", required=True, help=f"One of: {', '.join(method_names())}.")
+@click.option("--method", required=True, help="The method (a row of Table 1) to train; listed below.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Fixes every random choice.")
 @click.option("--T", "T", type=int, default=None, help="Episode length [default: the file's default_T].")
 @click.option(
@@ -80,6 +91,8 @@ def command(
     if list_options:
         print_options(data, method)
         return
+    from lar_cli.app import train_run  # torch: only when run
+
     run = train_run(
         data,
         method,

@@ -8,7 +8,6 @@ finished.
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -18,7 +17,7 @@ import torch
 
 from lar_cli import __version__
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.core.provenance import sha256_file, utc_now
+from lar_cli.core.provenance import read_json, sha256_file, utc_now
 from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.methods import get_method
@@ -34,12 +33,7 @@ _IDENTITY = ("method", "data_sha256", "seed", "T", "hparams")
 
 def read_config_file(path: Path) -> dict[str, Any]:
     """The key: value pairs of a JSON config file, or of a run's config.json (its "hparams")."""
-    try:
-        loaded = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise file_error(path, "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    loaded = read_json(path)
     loaded = loaded.get("hparams", loaded) if isinstance(loaded, dict) else loaded
     if not isinstance(loaded, dict):
         raise file_error(path, "must hold a JSON object of key: value pairs")

@@ -46,6 +46,7 @@ from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import progress_enabled
 from lar_cli.core.provenance import (
     atomic_path,
+    read_json,
     sha256_file,
     utc_now,
     write_json_atomic,
@@ -175,12 +176,7 @@ def build_space(defaults: Config, spec: Mapping[str, Any] | None = None, where: 
 def read_space_file(path: str | Path, defaults: Config) -> SearchSpace:
     """:func:`build_space` from a JSON ``--space`` file; errors name the file."""
     path = Path(path)
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise file_error(path, "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    spec = read_json(path)
     if not isinstance(spec, dict):
         raise file_error(path, "must hold a JSON object (sections search, fixed, declared)")
     return build_space(defaults, spec, str(path))

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from lar_cli import __version__
+from lar_cli.core.errors import file_error
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
@@ -71,3 +72,14 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as indented JSON, atomically."""
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """A JSON file's value; a missing or malformed file is a one-line error naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise file_error(path, "no such file") from None
+    except json.JSONDecodeError as exc:
+        raise file_error(path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None

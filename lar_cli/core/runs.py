@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from lar_cli.core.errors import file_error
-from lar_cli.core.provenance import atomic_path, write_json_atomic
+from lar_cli.core.provenance import atomic_path, read_json, write_json_atomic
 
 
 class RunDir:
@@ -50,10 +50,7 @@ class RunDir:
     def read_config(self) -> dict[str, Any]:
         if not self.config_path.is_file():
             raise file_error(self.path, "not a lar run directory (no config.json)")
-        try:
-            return json.loads(self.config_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise file_error(self.config_path, f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+        return read_json(self.config_path)
 
     def is_finished(self) -> bool:
         return self.finished_path.is_file()

@@ -135,7 +135,7 @@ def test_the_cli_reports_an_interruption_in_one_line(monkeypatch, tmp_path, inte
     def interrupted(*args, **kwargs):
         raise interruption
 
-    monkeypatch.setattr("lar_cli.cli.reproduce.reproduce", interrupted)
+    monkeypatch.setattr("lar_cli.app.reproduce.reproduce", interrupted)  # the command imports it when run
     result = run_cli("reproduce", "--out", tmp_path, expect=code)
     assert message in result.output and "Traceback" not in result.output
     assert len(result.output.strip().splitlines()) == 1

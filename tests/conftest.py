@@ -100,6 +100,24 @@ def kill_group(proc: subprocess.Popen) -> tuple[str, str]:
     return proc.communicate()
 
 
+def signal_main_process_when(args, ready, what: str, sig: int) -> tuple[set[tuple[int, int]], int, str]:
+    """Start ``lar ARGS`` in a session of its own, send ``sig`` to its main process alone (as a
+    job manager might) once ``ready()`` holds, and wait for its whole process tree to end.
+
+    Returns the tree as it was when signalled, the exit status and stderr; whatever is left is
+    killed, so a failing test leaves no process behind."""
+    proc = lar_subprocess(*args, start_new_session=True)
+    try:
+        wait_for(ready, 120, what)
+        tree = process_tree(proc.pid)
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=60)  # not its pipes yet: orphans would hold them open
+        wait_for(lambda: not still_running(tree), 10, f"the process tree to end after {sig!r}")
+    finally:
+        _, stderr = kill_group(proc)
+    return tree, proc.returncode, stderr
+
+
 needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads processes from /proc")
 
 

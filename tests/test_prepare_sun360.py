@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 import signal
 from pathlib import Path
@@ -30,7 +29,11 @@ from lar_cli.data.sun360 import (
     scan_panoramas,
 )
 from lar_cli.data.viewgrid import SPLITS, open_viewgrid
-from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
+from tests.conftest import (
+    needs_proc,
+    run_cli,
+    signal_main_process_when,
+)
 
 FAST = ("--backbone", "hog", "--view-size", "16", "--thumbnails", "8", "--quiet")
 N_PER_CLASS = 24
@@ -413,19 +416,14 @@ def _interrupt_mid_run(pano_root: Path, out: Path, sig: int):
     alone (as a job manager might) once a few panoramas are done; the workers and the rest of
     the process tree must end with it."""
     parts = out.with_name(out.name + ".parts")
-    proc = lar_subprocess("prepare", "sun360", pano_root, out, *FAST, "--workers", "2", start_new_session=True)
-    try:
-        wait_for(lambda: len(list(parts.glob("*.npz"))) >= 5, 120, "five finished panoramas")
-        tree = process_tree(proc.pid)
-        os.kill(proc.pid, sig)
-        proc.wait(timeout=60)  # not its pipes yet: orphans would hold them open
-        wait_for(lambda: not still_running(tree), 10, f"the workers to end after {sig!r}")
-    finally:
-        _, stderr = kill_group(proc)
+    args = ["prepare", "sun360", pano_root, out, *FAST, "--workers", "2"]
+    tree, returncode, stderr = signal_main_process_when(
+        args, lambda: len(list(parts.glob("*.npz"))) >= 5, "five finished panoramas", sig
+    )
     assert len(tree) >= 2, "the two workers were running"
     done = len(list(parts.glob("*.npz")))
     assert 5 <= done < 2 * N_PER_CLASS and not out.exists(), "the interruption must land mid-run"
-    return proc.returncode, stderr
+    return returncode, stderr
 
 
 @needs_proc

@@ -13,7 +13,11 @@ from lar_cli import methods as registry
 from lar_cli.app import reproduce as rep
 from lar_cli.core.errors import LarError
 from lar_cli.core.runs import RunDir
-from tests.conftest import kill_group, lar_subprocess, needs_proc, process_tree, run_cli, still_running, wait_for
+from tests.conftest import (
+    needs_proc,
+    run_cli,
+    signal_main_process_when,
+)
 from tests.evalkit import make_run, stand_in_trainer, toy_grid
 
 
@@ -150,18 +154,12 @@ def _signal_mid_run(tmp_path, sig: int) -> tuple[list, int, str]:
     data = toy_grid(tmp_path / "toy.h5")
     out = tmp_path / "out"
     args = ["reproduce", data, "--methods", "chance", "--seeds", str(SEEDS), "--out", out, "--quiet"]
-    proc = lar_subprocess(*args, "--jobs", "2", start_new_session=True)
-    try:
-        wait_for(lambda: any(out.glob("runs/toy/chance/seed*/finished.json")), 120, "a finished run")
-        tree = process_tree(proc.pid)
-        os.kill(proc.pid, sig)
-        proc.wait(timeout=60)  # not its pipes yet: orphans would hold them open
-        wait_for(lambda: not still_running(tree), 10, f"the training processes to end after {sig!r}")
-    finally:
-        _, stderr = kill_group(proc)
+    tree, returncode, stderr = signal_main_process_when(
+        [*args, "--jobs", "2"], lambda: any(out.glob("runs/toy/chance/seed*/finished.json")), "a finished run", sig
+    )
     assert len(tree) >= 2, "the two training processes were running"
     assert not (out / "results.md").exists() and len(_finished(out)) < SEEDS, "the signal must land mid-run"
-    return args, proc.returncode, stderr
+    return args, returncode, stderr
 
 
 def _finished(out) -> list:

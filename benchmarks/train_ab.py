@@ -25,6 +25,7 @@ import importlib
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -33,9 +34,7 @@ import torch
 from lar_cli.data.statistics import view_statistics
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import SplitData, open_viewgrid
-from lar_cli.env import ViewGridEnv
-from lar_cli.training import loop
-from lar_cli.training.defaults import neural_defaults
+from lar_cli.training import configs, loop
 
 RECIPES = {
     "lookahead": {"policy": "learned", "memory": True, "lookahead": True},
@@ -43,8 +42,28 @@ RECIPES = {
 }
 
 
-def import_other(root: Path) -> ModuleType:
-    """The training loop module of the ``lar_cli`` package under ``root``, imported beside this one.
+Options = Callable[[str, int, int], object]  # (recipe, batch size, episodes per epoch) -> the loop's options
+
+
+def options_of(package_configs: ModuleType | None, package_defaults: ModuleType | None) -> Options:
+    """The SUN360 defaults of a checkout's look-ahead or random-recurrent method, with the batch
+    size and epoch size set: a typed config where the checkout has ``training.configs``, the
+    plain dict of ``training.defaults`` in checkouts from before it."""
+
+    def options(recipe: str, batch: int, episodes: int) -> object:
+        sizes = {"batch_size": batch, "min_epoch_episodes": episodes}
+        if package_configs is not None:
+            family = package_configs.LookaheadConfig if recipe == "lookahead" else package_configs.MemoryConfig
+            return family.for_kind("sun360").with_values(sizes, "train_ab")
+        learned = recipe == "lookahead"
+        return {**package_defaults.neural_defaults("sun360", True, learned, learned), **sizes}
+
+    return options
+
+
+def import_other(root: Path) -> tuple[ModuleType, Options]:
+    """The training loop module of the ``lar_cli`` package under ``root``, imported beside this
+    one, and how that checkout spells a method's options.
 
     Both packages are called ``lar_cli`` and import themselves by that name, so this one's
     modules are set aside while the other's are imported, then put back; the other's modules
@@ -56,6 +75,10 @@ def import_other(root: Path) -> ModuleType:
     sys.path.insert(0, str(root))
     try:
         other = importlib.import_module("lar_cli.training.loop")
+        try:
+            other_options = options_of(importlib.import_module("lar_cli.training.configs"), None)
+        except ModuleNotFoundError:
+            other_options = options_of(None, importlib.import_module("lar_cli.training.defaults"))
     finally:
         sys.path.remove(str(root))
         for name in [name for name in sys.modules if name.split(".")[0] == "lar_cli"]:
@@ -63,7 +86,7 @@ def import_other(root: Path) -> ModuleType:
         sys.modules.update(ours)
     if Path(other.__file__).resolve().is_relative_to(Path(loop.__file__).resolve().parents[2]):
         raise SystemExit(f"--other {root} did not provide its own lar_cli")
-    return other
+    return other, other_options
 
 
 def block(split: SplitData, lo: int, hi: int) -> SplitData:
@@ -78,18 +101,24 @@ def quartiles(values: list[float]) -> tuple[float, float, float]:
 
 
 class Contender:
-    """One code's model and optimizer, trained chunk by chunk."""
+    """One code's model and optimizer, trained chunk by chunk. Each code steps episodes with its
+    own ``ViewGridEnv`` (the environment's interface changes between checkouts)."""
 
-    def __init__(self, code: ModuleType, recipe: dict, hp: dict, env: ViewGridEnv, statistics_: tuple):
+    def __init__(self, code: ModuleType, recipe: dict, hp: object, split: SplitData, meta, statistics_: tuple):
         torch.manual_seed(0)
-        self.code, self.hp = code, hp
+        self.code, self.hp, self.meta = code, hp, meta
+        env = code.ViewGridEnv(split, meta)
         self.model = code.ActiveRecognizer(code.build_spec(code.Recipe(**recipe), hp, env, 5))
         self.model.sensor.set_standardisation(*statistics_)
         self.optimizer = code.make_optimizer(self.model, hp)
         self.generator = torch.Generator().manual_seed(0)
         self.seconds: list[float] = []
 
-    def chunk(self, env: ViewGridEnv, majority: int) -> float:
+    def env(self, split: SplitData):
+        return self.code.ViewGridEnv(split, self.meta)
+
+    def chunk(self, split: SplitData, majority: int) -> float:
+        env = self.env(split)
         began = time.perf_counter()
         self.code.train_epoch(self.model, self.optimizer, env, self.hp, 5, majority, self.generator)
         self.seconds.append(time.perf_counter() - began)
@@ -105,14 +134,16 @@ def copy_weights(source: torch.nn.Module, target: torch.nn.Module) -> None:
         state[name].copy_(value.T if name in transposed else value)
 
 
-def compare_evaluation(ours: Contender, other: Contender, val_env: ViewGridEnv, rounds: int) -> None:
+def compare_evaluation(ours: Contender, other: Contender, val: SplitData, rounds: int) -> None:
     """Same weights, same episodes: the largest log-posterior difference, the moves, and throughput."""
     copy_weights(other.model, ours.model)
-    instances, starts = loop.fixed_episodes(val_env, 4, 0, "cpu")
+    envs = {id(ours): ours.env(val), id(other): other.env(val)}
+    instances, starts = loop.fixed_episodes(envs[id(ours)], 4, 0, "cpu")
     outputs = []
-    for code, model in ((loop, ours.model), (other.code, other.model)):
+    for contender in (ours, other):
         generator = torch.Generator().manual_seed(0)
-        outputs.append(code.answer(model, val_env, instances[:2048], starts[:2048], 5, True, generator))
+        episodes = (instances[:2048], starts[:2048], 5, True, generator)
+        outputs.append(contender.code.answer(contender.model, envs[id(contender)], *episodes))
     (mine, _, my_moves), (theirs, _, their_moves) = outputs
     print(
         f"evaluation, same weights, 2048 episodes: max |log p difference| {(mine - theirs).abs().max():.2e},"
@@ -120,10 +151,10 @@ def compare_evaluation(ours: Contender, other: Contender, val_env: ViewGridEnv, 
     )
     rates: dict[str, list[float]] = {"this": [], "other": []}
     for r in range(rounds):
-        pair = [("this", loop, ours.model), ("other", other.code, other.model)]
-        for label, code, model in pair if r % 2 == 0 else pair[::-1]:
+        pair = [("this", ours), ("other", other)]
+        for label, contender in pair if r % 2 == 0 else pair[::-1]:
             began = time.perf_counter()
-            code.episode_accuracy(model, val_env, instances, starts, 5, "step", 0)
+            contender.code.episode_accuracy(contender.model, envs[id(contender)], instances, starts, 5, "step", 0)
             rates[label].append(len(instances) / (time.perf_counter() - began))
     ratio = [a / b for a, b in zip(rates["this"], rates["other"])]
     q1, median, q3 = quartiles(ratio)
@@ -147,15 +178,15 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=16, help="chunks per code and configuration")
     parser.add_argument("--eval", type=int, default=0, metavar="ROUNDS", help="also compare evaluation")
     args = parser.parse_args()
-    other_code = import_other(args.other)
+    other_code, other_options = import_other(args.other)
+    our_options = options_of(configs, None)
     if not args.data.is_file():
         print(f"writing {args.data} (8992 x 12 x 12 x 1024 float16) ...", flush=True)
         write_synthetic_viewgrid(args.data, instances=8992, classes=26, grid=(12, 12), dim=1024)
     grid = open_viewgrid(args.data)
     train = grid.load_split("train")
-    env = ViewGridEnv(train, grid.meta)
     statistics_of_views = view_statistics(train)
-    majority = int(torch.bincount(env.labels).argmax())
+    majority = int(torch.bincount(torch.from_numpy(train.labs)).argmax())
     print(f"this: {loop.__file__}\nother: {other_code.__file__}")
     print(
         "| threads | batch | recipe | other, s per 7200 episodes (median) | this |"
@@ -166,17 +197,20 @@ def main() -> None:
     for config in args.configs.split(","):
         threads, batch, recipe = config.split(":")
         torch.set_num_threads(int(threads))
-        hp = dict(neural_defaults("sun360", True, recipe == "lookahead", recipe == "lookahead"))
-        hp.update(batch_size=int(batch), min_epoch_episodes=args.episodes)
-        contenders = [Contender(code, RECIPES[recipe], hp, env, statistics_of_views) for code in (loop, other_code)]
+        contenders = [
+            Contender(
+                code, RECIPES[recipe], options(recipe, int(batch), args.episodes), train, grid.meta, statistics_of_views
+            )
+            for code, options in ((loop, our_options), (other_code, other_options))
+        ]
         if recipe == "lookahead" and evaluated is None:
             evaluated = contenders
         ratios = []
         for pair in range(args.pairs):
             lo = (pair * args.episodes) % (len(train) - args.episodes)
-            chunk_env = ViewGridEnv(block(train, lo, lo + args.episodes), grid.meta)
+            chunk = block(train, lo, lo + args.episodes)
             order = contenders if pair % 2 == 0 else contenders[::-1]
-            seconds = {id(c): c.chunk(chunk_env, majority) for c in order}
+            seconds = {id(c): c.chunk(chunk, majority) for c in order}
             ratios.append(seconds[id(contenders[0])] / seconds[id(contenders[1])])
         per_7200 = [7200 / args.episodes * statistics.median(c.seconds) for c in contenders]
         q1, median, q3 = quartiles(ratios)
@@ -187,8 +221,7 @@ def main() -> None:
         )
     if args.eval and evaluated is not None:
         torch.set_num_threads(1)
-        val_env = ViewGridEnv(grid.load_split("val"), grid.meta)
-        compare_evaluation(*evaluated, val_env, args.eval)
+        compare_evaluation(*evaluated, grid.load_split("val"), args.eval)
 
 
 if __name__ == "__main__":

@@ -101,6 +101,28 @@ def test_an_interrupted_pool_ends_its_workers_at_once():
     assert all(future.done() for future in busy) and not still_running(workers)
 
 
+def test_a_pool_interrupted_while_a_worker_sends_a_large_result_still_ends():
+    # A result larger than a pipe's buffer is sent in pieces; a worker killed between two of
+    # them once left the pool's reader waiting forever for the rest, and the command hung.
+    child = _python("""
+        import os, signal
+        from lar_cli.core.processes import worker_pool
+        try:
+            with worker_pool(2) as pool:
+                results = [pool.submit(bytes, 20_000_000) for _ in range(100)]
+                results[0].result()  # the workers are now busy sending the others
+                os.kill(os.getpid(), signal.SIGINT)
+                signal.pause()
+        except KeyboardInterrupt:
+            print("stopped", flush=True)
+    """)
+    try:
+        out, _ = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert out == "stopped\n" and child.returncode == 0
+
+
 def test_a_pool_left_normally_finishes_its_work():
     with worker_pool(1) as pool:
         future = pool.submit(sum, [1, 2, 3])

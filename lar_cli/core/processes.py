@@ -108,10 +108,19 @@ def _start_worker(parent_pid: int, pickled_initializer: bytes) -> None:
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
     """End the pool's workers now, work in flight included, and shut the pool down.
 
-    Python 3.10-3.13 have no public way to reach a pool's processes (3.14 adds
-    ``terminate_workers``), hence ``_processes``.
+    A worker killed halfway through sending its result leaves the pool's manager thread
+    waiting forever for the rest of that message (this process keeps the result pipe's write
+    end open, so no end-of-file ever comes), and ``shutdown`` waits for that thread: a
+    rendered panorama is larger than a pipe's buffer, so that is no rare case. Once every
+    worker is dead, closing our copy of the write end turns the wait into end-of-file, and the
+    manager thread ends the pool as broken.
+
+    Python 3.10-3.13 have no public way to reach a pool's processes, pipe or thread (3.14's
+    ``terminate_workers`` has the same wait), hence the private attributes.
     """
     workers = list((pool._processes or {}).values())
+    results, manager = pool._result_queue, pool._executor_manager_thread
+    pool.shutdown(wait=False, cancel_futures=True)  # nothing more is handed out
     for worker in workers:
         worker.terminate()
     for worker in workers:
@@ -119,7 +128,10 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
         if worker.is_alive():
             worker.kill()
             worker.join()
-    pool.shutdown(wait=True, cancel_futures=True)
+    if results is not None:
+        results._writer.close()
+    if manager is not None:
+        manager.join()
 
 
 @contextmanager

@@ -47,6 +47,7 @@ class ViewGridEnv:
         every = self.pose(torch.arange(self.n_elev * self.n_azim, device=self.device))
         self._next = self._landing_table(every)  # (cells, M): where each move leads
         self._proprio = self._proprio_table(every)  # (cells, P)
+        self.displacements = self._displacement_table(every)  # (cells, M, 2)
 
     def _landing_table(self, every: torch.Tensor) -> torch.Tensor:
         """(cells, M): the cell each move leads to from each pose of ``every``; each axis
@@ -56,6 +57,23 @@ class ViewGridEnv:
         elev = elev % self.n_elev if self.wrap_elev else elev.clamp(0, self.n_elev - 1)
         azim = azim % self.n_azim if self.wrap_azim else azim.clamp(0, self.n_azim - 1)
         return self.cell(torch.stack([elev, azim], dim=-1))
+
+    def _displacement_table(self, every: torch.Tensor) -> torch.Tensor:
+        """(cells, M, 2): the signed (d_elev, d_azim) each move really makes from each pose.
+
+        On a clamped axis a move is cut short at the edge (+2 from the top row is 0); on a
+        wrapped axis it is the shortest way round (+7 of 8 azimuths is -1; exactly half way
+        keeps the move's own sign). So a move's size here is how far it takes the view.
+        """
+        landing = self.pose(self._next)  # (cells, M, 2)
+        moved = landing - every[:, None, :]
+        for axis, (wraps, size) in enumerate(((self.wrap_elev, self.n_elev), (self.wrap_azim, self.n_azim))):
+            if wraps:
+                step = self.motions[:, axis].expand_as(moved[..., axis])
+                short = step.remainder(size)
+                short = torch.where(2 * short > size, short - size, short)
+                moved[..., axis] = torch.where((2 * short == size) & (step < 0), -short, short)
+        return moved
 
     def _proprio_table(self, every: torch.Tensor) -> torch.Tensor:
         """(cells, P): the agent's knowledge of its own pose along the proprioceptive axis,
@@ -81,6 +99,11 @@ class ViewGridEnv:
     @property
     def proprio_dim(self) -> int:
         return 0 if self.proprio_axis == "none" else 1
+
+    @property
+    def n_proprio_values(self) -> int:
+        """How many poses proprioception tells apart: the length of its axis (1 without one)."""
+        return {"none": 1, "elevation": self.n_elev, "azimuth": self.n_azim}[self.proprio_axis]
 
     # -- poses ----------------------------------------------------------------------------------
     def random_starts(self, instances: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -146,6 +169,13 @@ class ViewGridEnv:
         """The agent's knowledge of its own pose along the proprioceptive axis, scaled to
         [-1, 1], (B, P): one table lookup."""
         return self._proprio[cells]
+
+    def proprio_index_cells(self, cells: torch.Tensor) -> torch.Tensor:
+        """The index along the proprioceptive axis of ``cells`` (0 without one): what the agent
+        knows of its pose, as an integer in [0, n_proprio_values)."""
+        if self.proprio_axis == "none":
+            return torch.zeros_like(cells)
+        return cells // self.n_azim if self.proprio_axis == "elevation" else cells % self.n_azim
 
     def move_vectors(self, taken: torch.Tensor) -> torch.Tensor:
         """(B, T, 2) float: the (d_elev, d_azim) of the move that led to each view, from the

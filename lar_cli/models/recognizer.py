@@ -1,7 +1,7 @@
 """The composed network and its batched rollout: SENSOR -> AGGREGATOR -> ACTOR, per time step.
 
 One class serves every neural method of the table; they differ only by a few fields of
-:class:`ModelSpec` (which cell, learned or random policy, with or without LOOKAHEAD) and by
+:class:`ModelSpec` (which cell, learned policy or a content-blind walk, with or without LOOKAHEAD) and by
 how the per-step outputs are read out (see :func:`answer`).
 """
 
@@ -15,8 +15,11 @@ from torch import nn
 
 from lar_cli.env import ViewGridEnv
 from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor
+from lar_cli.models.walks import OpenLoop, Walk, large_moves, random_walk
 
-POLICIES = ("learned", "random")
+# "learned" is the ACTOR; the others are content-blind walks (lar_cli.models.walks)
+POLICIES = ("learned", "random", "large-moves", "open-loop")
+WALKS: dict[str, Walk] = {"random": random_walk, "large-moves": large_moves}
 READOUTS = ("step", "average", "first")
 
 
@@ -70,7 +73,8 @@ class ModelSpec:
     cell: str = "rnn"
     dropout: float = 0.0
     view_dropout: float = 0.0
-    policy: str = "learned"
+    policy: str = "learned"  # one of POLICIES
+    open_loop_bins: int = 0  # the "open-loop" table's rows: one per start proprioception value
     actor_head: str = "softmax"
     actor_norm: bool = False  # LayerNorm on the actor's input (see parts.Actor)
     lookahead: bool = False
@@ -97,7 +101,7 @@ class _Episode:
     """An explored episode and what replaying it with gradients needs (no tensor here has a graph)."""
 
     trajectory: Trajectory
-    policy: str  # "learned" or "random"
+    learned: bool  # moves from the ACTOR (else from a walk)
     cells: torch.Tensor  # (B, T): the grid cell of each view
     allowed: torch.Tensor | None  # (B, T-1, M): the allowed moves at each choice, where views are masked
     prepared: torch.Tensor | None  # (B, T, F): the sensor's input at each step, where exploring sensed it
@@ -119,6 +123,23 @@ class ActiveRecognizer(nn.Module):
             else None
         )
         self.lookahead = Lookahead(spec.hidden, spec.proprio_dim) if spec.lookahead else None
+        if spec.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, not {spec.policy!r}")
+        if spec.policy == "open-loop":  # chosen by training, saved with the weights; -1: not yet
+            steps = max(spec.n_steps - 1, 1)
+            self.register_buffer("open_loop", torch.full((spec.open_loop_bins, steps), -1, dtype=torch.long))
+
+    def walk(self, policy: str | Walk) -> Walk:
+        """The content-blind walk a policy names (or ``policy`` itself, a walk)."""
+        if not isinstance(policy, str):
+            return policy
+        if policy == "open-loop":
+            if self.spec.policy != "open-loop":
+                raise ValueError("this model has no open-loop table")
+            return OpenLoop(self.open_loop)
+        if policy not in WALKS:
+            raise ValueError(f"no walk named {policy!r} (choose from {', '.join(WALKS)}, open-loop)")
+        return WALKS[policy]
 
     def rollout(
         self,
@@ -128,9 +149,10 @@ class ActiveRecognizer(nn.Module):
         T: int,
         greedy: bool,
         generator: torch.Generator,
-        policy: str | None = None,
+        policy: str | Walk | None = None,
     ) -> Trajectory:
-        """Run a batch of T-step episodes; moves from the actor (arg-max or sampled) or random.
+        """Run a batch of T-step episodes; moves from the actor (arg-max or sampled) or a walk
+        (a policy name of :data:`POLICIES`, or a :class:`~lar_cli.models.walks.Walk` itself).
 
         Moves are never differentiated (REINFORCE treats them as samples), so the episode is
         explored step by step without autograd (:meth:`_explore`), recording the views seen,
@@ -158,15 +180,15 @@ class ActiveRecognizer(nn.Module):
         T: int,
         greedy: bool,
         generator: torch.Generator,
-        policy: str,
+        policy: str | Walk,
         replay: bool,
     ) -> _Episode:
         """The episode step by step: each view, its s_t and a_t, then the next move.
 
         Sensing updates the sensor's running statistics once per step, as a step-by-step
         rollout does. ``replay``: keep the sensor's input for :meth:`_replay`, which then also
-        senses the last view (a_T chooses no move). Random moves need no view, so with a
-        replay to come they are only walked here, and the replay senses all views.
+        senses the last view (a_T chooses no move). A walk needs no view, so it is walked
+        first, and with a replay to come only the replay senses the views.
         """
         batch = len(instances)
         learned, masked = policy == "learned", env.valid is not None
@@ -181,6 +203,7 @@ class ActiveRecognizer(nn.Module):
         prepared = torch.empty((batch, T, env.feature_dim), device=env.device) if replay and sense else None
         aggregates, path, moves, proprios, allowed = [], [], [], [], []
         proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
+        walked = None if learned else self.walk(policy)(env, instances, cells, T, generator)
         for t in range(T):
             if t:
                 if learned:
@@ -189,7 +212,7 @@ class ActiveRecognizer(nn.Module):
                     move = choice.argmax(dim=1) if greedy else sample(choice, noise[t - 1])
                     allowed.append(mask)
                 else:
-                    move = env.random_moves_cells(instances, cells, generator)
+                    move = walked[:, t - 1]
                 cells = env.move_cells(cells, move)
                 motion = None if table is None else table.index_select(0, move + 1)
                 proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
@@ -213,7 +236,7 @@ class ActiveRecognizer(nn.Module):
             entropy=None,
         )
         allowed = _over_time(allowed) if learned and masked else None
-        return _Episode(trajectory, policy, cells, allowed, prepared, dropout)
+        return _Episode(trajectory, learned, cells, allowed, prepared, dropout)
 
     def _replay(self, env: ViewGridEnv, instances: torch.Tensor, episode: _Episode) -> None:
         """Recompute the explored episode's a_t (and log pi of its moves) with autograd, in place.
@@ -226,13 +249,13 @@ class ActiveRecognizer(nn.Module):
         table = self.sensor.motion_table(env.motions)
         prepared, batch, steps = episode.prepared, *episode.cells.shape
         counted = steps - 1  # the steps whose views exploring sensed (see _explore)
-        if prepared is None:  # the random walk: every view at once
+        if prepared is None:  # a walk: every view at once
             rows = env.first_rows(instances)[:, None] + episode.cells
             seen = env.stored_views(rows.reshape(-1)).view(batch, steps, -1)
             prepared, counted = self.sensor.prepare(seen, view_mask), 0
         s = self.sensor(prepared, _motion_rows(table, trajectory.moves), merge_mask, counted)
         trajectory.aggregates = self.aggregator.sequence(s)
-        if episode.policy == "learned" and trajectory.moves.shape[1]:  # only the training losses use them
+        if episode.learned and trajectory.moves.shape[1]:  # only the training losses use them
             trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.allowed)
 
     def _policy(self, trajectory: Trajectory, allowed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -271,7 +294,7 @@ def answer(
     greedy: bool,
     generator: torch.Generator,
     readout: str = "step",
-    policy: str | None = None,
+    policy: str | Walk | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Evaluate episodes: the class log-posterior after every step (B, T, C), poses, moves.
 

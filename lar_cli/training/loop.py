@@ -22,6 +22,7 @@ from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.training.configs import LookaheadConfig, MemoryConfig, NeuralConfig, PolicyConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.objective import hybrid_loss
+from lar_cli.training.open_loop import choose_open_loop, searches_after
 
 EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded memory)
 
@@ -30,7 +31,9 @@ EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded 
 class Recipe:
     """What distinguishes one neural method from another; fixed by the method, not by --set."""
 
-    policy: str  # "learned" (ACTOR + REINFORCE) or "random" (uniform random moves)
+    # "learned" (ACTOR + REINFORCE), or a content-blind walk (lar_cli.models.walks): "random"
+    # (uniform random moves), "large-moves", "open-loop" (a table chosen on validation)
+    policy: str
     memory: bool  # a recurrent AGGREGATOR; False is the pose-agnostic single-view net
     lookahead: bool  # train a LOOKAHEAD module with the look-ahead loss
     readout: str = "step"  # how the agent reads per-step outputs (see lar_cli.models.answer)
@@ -59,6 +62,7 @@ def build_spec(recipe: Recipe, config: NeuralConfig, env: ViewGridEnv, T: int) -
         actor_head=actor.actor_head if actor else ModelSpec.actor_head,
         actor_norm=actor.actor_norm if actor else ModelSpec.actor_norm,
         lookahead=recipe.lookahead,
+        open_loop_bins=env.n_proprio_values if recipe.policy == "open-loop" else 0,
     )
 
 
@@ -242,6 +246,8 @@ def fit(context: TrainContext, recipe: Recipe) -> None:
             break
         began = time.perf_counter()
         record = train_epoch(model, optimizer, env, config, T, majority, generator)
+        if recipe.policy == "open-loop" and searches_after(epoch + 1):  # the next epochs train on it
+            record["open_loop"] = choose_open_loop(model, val_env, val_instances, val_starts, T).tolist()
         record["val_acc"], record["val_move_hist"] = episode_accuracy(
             model, val_env, val_instances, val_starts, T, recipe.readout, context.seed
         )

@@ -26,8 +26,15 @@ def pyplot() -> Any:
     return plt
 
 
-# One line style per group, so the paper's four families read apart even in grey print.
-_STYLE = {"passive": ("s", ":"), "random": ("^", "--"), "prior": ("D", "-."), "ours": ("o", "-")}
+# One line style per group, so the paper's four families and the content-blind controls read
+# apart even in grey print.
+_STYLE = {
+    "passive": ("s", ":"),
+    "random": ("^", "--"),
+    "heuristic": ("v", (0, (6, 2))),  # long dashes
+    "prior": ("D", "-."),
+    "ours": ("o", "-"),
+}
 
 
 def _panel(ax: Any, dataset: str, dataset_curves: list[Curve], colours: dict[str, Any]) -> None:

@@ -2,8 +2,9 @@
 
 Records are grouped by dataset and method; a cell is the mean over the seeds with its standard
 error (sample standard deviation / sqrt(n), shown when there are two or more seeds). Rows come
-in the registry's order inside the paper's four groups; one column per dataset and T, only for
-T up to the longest episode trained on that dataset; the best value of each column is bold.
+in the registry's order inside the paper's four groups and the content-blind controls
+(Heuristic); one column per dataset and T, only for T up to the longest episode trained on
+that dataset; the best value of each column is bold.
 """
 
 from __future__ import annotations
@@ -20,7 +21,13 @@ from lar_cli.core.errors import LarError
 from lar_cli.core.provenance import utc_now
 from lar_cli.methods import method_names
 
-GROUPS = {"passive": "Passive", "random": "Random views", "prior": "Prior active", "ours": "Ours"}
+GROUPS = {
+    "passive": "Passive",
+    "random": "Random views",
+    "heuristic": "Heuristic",
+    "prior": "Prior active",
+    "ours": "Ours",
+}
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,8 @@ from lar_cli.methods import chance  # noqa: E402, F401
 from lar_cli.methods import single_view  # noqa: E402, F401
 from lar_cli.methods import random_average  # noqa: E402, F401
 from lar_cli.methods import random_recurrent  # noqa: E402, F401
+from lar_cli.methods import large_moves  # noqa: E402, F401
+from lar_cli.methods import best_open_loop  # noqa: E402, F401
 from lar_cli.methods import prior  # noqa: E402, F401
 from lar_cli.methods import active_rnn  # noqa: E402, F401
 from lar_cli.methods import lookahead_active_rnn  # noqa: E402, F401

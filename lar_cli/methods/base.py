@@ -49,7 +49,7 @@ class Method:
 
     name: ClassVar[str]
     label: ClassVar[str]  # the row name in the results table
-    group: ClassVar[str]  # "passive", "random", "prior" or "ours": the table's row groups
+    group: ClassVar[str]  # "passive", "random", "heuristic", "prior" or "ours": the table's row groups
     readout_of: ClassVar[str | None] = None  # evaluated from another method's trained run
     # Its options: ``config_class.for_kind(kind)`` are the defaults, and building one validates
     # it, so a bad --set is refused before the driver writes anything.

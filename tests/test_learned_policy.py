@@ -5,12 +5,10 @@ from __future__ import annotations
 import pytest
 
 from lar_cli.evaluation.evaluate import evaluate_run
-from tests._train_data import one_row_benchmark
+from tests._train_data import BUDGET, one_row_benchmark
 from tests.conftest import run_cli
 
 T = 2
-# The same budget for both methods: about 2 s each on one CPU core.
-BUDGET = ("max_epochs=8", "min_epoch_episodes=512", "hidden=32", "motion_dim=8", "val_starts=4")
 
 
 @pytest.fixture(scope="module")

@@ -221,6 +221,6 @@ def stand_in_trainer(job) -> None:
 
     if job.method == "broken":
         raise RuntimeError("stand-in failure\nthe last line names the problem")
-    make_run(job.run_dir, job.data, job.method, job.seed)
+    make_run(job.run_dir, job.data, job.method, job.seed, job.T)
     note = {"pid": os.getpid(), "threads": torch.get_num_threads()}
     (Path(job.run_dir) / "trained-by.json").write_text(json.dumps(note))

@@ -105,6 +105,42 @@ def test_lar_reproduce_end_to_end_and_resume(tmp_path, two_datasets, toy_methods
     assert body == [line for line in first.splitlines() if line.startswith("|")]
 
 
+def test_per_T_trains_a_run_for_every_column_and_the_table_says_so(tmp_path, two_datasets, toy_methods, monkeypatch):
+    calls = []
+    monkeypatch.setattr(rep, "train_job", lambda job: (calls.append(job.name), stand_in_trainer(job)))
+    out = tmp_path / "out"
+    args = ["reproduce", two_datasets[0], "--seeds", "2", "--out", out, "--steps", "1,2,3", "--quiet"]
+    table = run_cli(*args, "--per-T").stdout
+    trained = [f"toy-a/template{T}/seed{s}" for T in ("", "-T1", "-T2") for s in (0, 1)]
+    assert sorted(calls) == sorted(["toy-a/chance/seed0", "toy-a/chance/seed1", *trained])  # chance ignores T
+    for T in (1, 2):
+        assert RunDir(out / "runs" / "toy-a" / f"template-T{T}" / "seed1").read_config()["T"] == T
+    assert "- toy-a: each column from runs trained for its T, except Chance: T=1, 2 read off runs trained for T=3" in (
+        table
+    )
+    assert r"\footnotesize toy-a: each column from runs trained for its T" in (out / "results.tex").read_text()
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["settings"]["per_T"] is True and {r["T"] for r in saved["records"]} == {1, 2, 3}
+    run_cli(*args, "--per-T")
+    assert len(calls) == 8  # a rerun trains nothing again
+    read_off = run_cli(*[tmp_path / "other" if a == out else a for a in args]).stdout
+    assert "- toy-a: T=1, 2 read off runs trained for T=3" in read_off
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--tune", "0"], "--tune must be at least 1 trial"),
+        (["--tune", "2", "--tuned", "t"], "give one"),
+        (["--tune-dir", "t"], "give --tune N too"),
+    ],
+)
+def test_bad_tuning_options_are_one_line_errors(tmp_path, two_datasets, toy_methods, extra, message):
+    result = run_cli("reproduce", two_datasets[0], "--out", tmp_path / "out", *extra, expect=2)
+    assert message in result.output and len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
 def test_slurm_launcher_through_submitit_local_executor(tmp_path, two_datasets, toy_methods):
     pytest.importorskip("submitit", reason="submitit (lar[slurm]) is not installed")
     slurm = rep.SlurmOptions(partition="ignored-locally", time_min=5, cpus=1, cluster="local")

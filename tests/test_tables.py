@@ -30,6 +30,8 @@ def _rows(markdown: str) -> dict[str, list[str]]:
     """Markdown body rows by method label: the cells after the group and label columns."""
     rows = {}
     for line in markdown.splitlines()[3:]:
+        if not line.startswith("|"):
+            continue  # the reading of the T columns, under the table
         cells = [c.strip() for c in line.strip("|").split("|")]
         rows[cells[1]] = cells[2:]
     return rows
@@ -110,3 +112,28 @@ def test_lar_eval_end_to_end(tmp_path, toy_methods):
     import matplotlib.image
 
     assert matplotlib.image.imread(png).shape[2] in (3, 4)
+
+
+def test_a_column_reads_the_runs_trained_for_its_T_and_the_table_says_which():
+    def runs(method, per_step, T_label, **kw):
+        records = [_record(method, s, [v + s for v in per_step], **kw) for s in (0, 1)]
+        for r in records:
+            r["run"] += T_label
+        return records
+
+    long, short = runs("active", [10.0, 20.0, 30.0], "T3"), runs("active", [11.0, 25.0], "T2")
+    passive = runs("chance", [5.0] * 3, "T3", group="passive", label="Chance")
+    read_off = build_table(long + passive, steps=(2, 3))
+    assert read_off.reading == ["sun: T=2 read off runs trained for T=3"]
+    assert _rows(to_markdown(read_off))["Active"][0].strip("*") == "20.50±0.50"
+    per_T = build_table(long + short + passive, steps=(2, 3))
+    rows = _rows(to_markdown(per_T))
+    assert rows["Active"][0].strip("*") == "25.50±0.50"  # the T=2 runs' own last step, not the T=3 runs'
+    assert rows["Active"][1].strip("*") == "30.50±0.50"
+    reading = "sun: each column from runs trained for its T, except Chance: T=2 read off runs trained for T=3"
+    assert per_T.reading == [reading] and to_markdown(per_T).rstrip().endswith(f"- {reading}")
+    assert rf"\multicolumn{{4}}{{l}}{{\footnotesize {reading}}} \\" in to_latex(per_T)
+    mixed = build_table(long + short, steps=(1, 2))  # no T=1 run: that column is read off T=3
+    assert mixed.reading == ["sun: T=1 read off runs trained for T=3"]
+    only_own = build_table(long + short, steps=(2, 3))
+    assert only_own.reading == ["sun: each column from runs trained for its T"]

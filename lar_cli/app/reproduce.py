@@ -1,11 +1,13 @@
 """Reproducing the paper's Table 1 in one call: train every method over the seeds on every
 dataset, evaluate, and write the tables and the plot.
 
-Each (dataset, method, seed) is one job with its own run directory under ``OUT/runs``; a job
+Each (dataset, method, seed) is one job with its own run directory under ``OUT/runs`` (with
+``per_T``, one for every column's T of a method whose training depends on T); a job
 whose run is finished is skipped, so an interrupted reproduction resumes where it stopped, and
 an unfinished run resumes from its last checkpoint. Jobs run in parallel local processes or on
 a SLURM cluster through submitit. Evaluation results are cached in the run directories, so the
-final tables cost nothing when rerun.
+final tables cost nothing when rerun. With ``tune_trials``, every method's hyper-parameters are
+first chosen on validation by ``lar tune`` (its studies continue when rerun, too).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from lar_cli import __version__
+from lar_cli.app.slurm import SlurmOptions, slurm_executor
 from lar_cli.app.train import train_run
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.processes import worker_pool
@@ -42,20 +45,11 @@ class Job:
     seed: int
     run_dir: Path
     config_file: Path | None = None  # the method's tuned best.json (lar reproduce --tuned); None: defaults
+    T: int | None = None  # the episode length of a --per-T run; None: the data file's default_T
 
     @property
     def name(self) -> str:
-        return f"{self.dataset}/{self.method}/seed{self.seed}"
-
-
-@dataclass(frozen=True)
-class SlurmOptions:
-    """What each SLURM job asks for; ``cluster`` is submitit's name ("local" runs jobs here)."""
-
-    partition: str | None = None
-    time_min: int = 240
-    cpus: int = 2
-    cluster: str = "slurm"
+        return f"{self.dataset}/{self.method}{'' if self.T is None else f'-T{self.T}'}/seed{self.seed}"
 
 
 Trainer = Callable[[Job], None]
@@ -63,7 +57,9 @@ Trainer = Callable[[Job], None]
 
 def train_job(job: Job) -> None:
     """The real trainer: :func:`lar_cli.app.train.train_run`, resuming an interrupted run."""
-    train_run(job.data, job.method, job.run_dir, seed=job.seed, config_file=job.config_file, resume=True, quiet=True)
+    train_run(
+        job.data, job.method, job.run_dir, seed=job.seed, T=job.T, config_file=job.config_file, resume=True, quiet=True
+    )
 
 
 def training_methods(methods: str | Sequence[str]) -> list[str]:
@@ -80,14 +76,14 @@ def training_methods(methods: str | Sequence[str]) -> list[str]:
     return [n for n in method_names() if n in wanted]
 
 
-def _check_resumable(job: Job, data_sha: str) -> None:
-    """A finished run in the way must be this very job's, never one from other data, seed or
+def _check_resumable(job: Job, data_sha: str, T: int) -> None:
+    """A finished run in the way must be this very job's, never one from other data, seed, T or
     (for a tuned job) other hyper-parameters."""
     run = RunDir(job.run_dir)
     if not run.config_path.is_file():
         return
     config = run.read_config()
-    mine = {"method": job.method, "seed": job.seed, "data_sha256": data_sha}
+    mine = {"method": job.method, "seed": job.seed, "data_sha256": data_sha, "T": T}
     if job.config_file is not None:
         from lar_cli.app.train import read_config_file
 
@@ -97,15 +93,28 @@ def _check_resumable(job: Job, data_sha: str) -> None:
         raise file_error(run.path, f"holds a different run ({other}); use another --out or remove it")
 
 
+def run_lengths(method: str, default_T: int, steps: Sequence[int], per_T: bool) -> list[int | None]:
+    """The episode lengths ``method`` is trained for: the file's T (None), and with ``per_T``
+    every shorter column's T too, unless its training does not depend on T (its one run serves
+    every column)."""
+    if not (per_T and get_method(method).depends_on_T):
+        return [None]
+    return [None, *sorted({t for t in steps if 1 <= t < default_T})]
+
+
 def plan(
     data_files: Sequence[str | Path],
     methods: str | Sequence[str],
     seeds: int,
     out_dir: str | Path,
     tuned: str | Path | None = None,
+    per_T: bool = False,
+    steps: Sequence[int] = (),
 ) -> list[Job]:
-    """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN; with
-    ``tuned`` (a ``lar tune`` TUNE_DIR), each method's chosen config where it has one."""
+    """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN (and
+    OUT/runs/DATASET/METHOD-T<t>/seedN for the ``per_T`` runs of the ``steps`` below the file's T);
+    with ``tuned`` (a ``lar tune`` TUNE_DIR), each method's chosen config where it has one: the
+    one chosen at the file's T, for the per-T runs as well."""
     if seeds < 1:
         raise LarError(f"--seeds must be at least 1, not {seeds}")
     names = training_methods(methods)
@@ -123,17 +132,12 @@ def plan(
                 from lar_cli.app.tune import tuned_config
 
                 config_file = tuned_config(tuned, data, data_sha, dataset, method, meta.default_T)
-            for seed in range(seeds):
-                job = Job(
-                    data.resolve(),
-                    dataset,
-                    method,
-                    seed,
-                    Path(out_dir) / "runs" / dataset / method / f"seed{seed}",
-                    config_file,
-                )
-                _check_resumable(job, data_sha)
-                jobs.append(job)
+            for T in run_lengths(method, meta.default_T, steps, per_T):
+                folder = Path(out_dir) / "runs" / dataset / (method if T is None else f"{method}-T{T}")
+                for seed in range(seeds):
+                    job = Job(data.resolve(), dataset, method, seed, folder / f"seed{seed}", config_file, T)
+                    _check_resumable(job, data_sha, meta.default_T if T is None else T)
+                    jobs.append(job)
     return jobs
 
 
@@ -175,15 +179,7 @@ def _local(todo: list[Job], trainer: Trainer, n_jobs: int, outcome: Outcome, qui
 def _slurm(
     todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOptions, outcome: Outcome, quiet: bool
 ) -> None:
-    try:
-        import submitit
-    except ImportError:
-        raise LarError("--launcher slurm needs submitit: pip install 'lar[slurm]'") from None
-    executor = submitit.AutoExecutor(folder=folder, cluster=options.cluster)
-    params: dict[str, Any] = {"timeout_min": options.time_min, "cpus_per_task": options.cpus, "name": "lar"}
-    if options.partition:
-        params["slurm_partition"] = options.partition
-    executor.update_parameters(**params)
+    executor = slurm_executor(folder, options)
     with executor.batch():
         submitted = [(job, executor.submit(_run_one, job, trainer, options.cpus)) for job in todo]
     for job, handle in progress(submitted, total=len(submitted), desc="runs", quiet=quiet):
@@ -284,6 +280,41 @@ def prepare_builtin_benchmark(
     return [sun360, germs]
 
 
+def tune_methods(
+    files: Sequence[Path],
+    methods: str | Sequence[str],
+    n_trials: int,
+    tune_dir: Path,
+    n_jobs: int,
+    launcher: str,
+    slurm: SlurmOptions,
+    quiet: bool,
+) -> None:
+    """``lar reproduce --tune N``: a study of N trials (``lar tune``'s defaults: random search,
+    seed 0, at the file's T) for every method with hyper-parameters, on every file, into
+    ``tune_dir``; a study that has its trials already costs nothing, so a rerun continues."""
+    from lar_cli.app.tune import declared_space, tune
+
+    for data in files:
+        for method in training_methods(methods):
+            if not declared_space(get_method(method).config_class):
+                continue  # nothing to search (chance)
+            result = tune(data, method, tune_dir, n_trials, jobs=n_jobs, launcher=launcher, slurm=slurm, quiet=quiet)
+            best = "none complete" if result.best is None else f"{result.best:.4f}"
+            note(f"tuned {result.target.study_name}: {result.done} trials, best validation accuracy {best}", quiet)
+
+
+def _check_tuning(tuned: str | Path | None, tune_trials: int | None, tune_dir: str | Path | None) -> None:
+    if tune_trials is None:
+        if tune_dir is not None:
+            raise LarError("--tune-dir is where --tune N puts its studies: give --tune N too")
+        return
+    if tune_trials < 1:
+        raise LarError(f"--tune must be at least 1 trial, not {tune_trials}")
+    if tuned is not None:
+        raise LarError("--tune N tunes into --tune-dir (default OUT/tune); --tuned reuses a TUNE_DIR: give one")
+
+
 def reproduce(
     data_files: Sequence[str | Path],
     out_dir: str | Path,
@@ -297,14 +328,24 @@ def reproduce(
     trainer: Trainer | None = None,
     quiet: bool = False,
     tuned: str | Path | None = None,
+    tune_trials: int | None = None,
+    tune_dir: str | Path | None = None,
+    per_T: bool = False,
 ) -> tuple[Outcome, list[Path]]:
     """Train what is missing, evaluate every run and write the results into ``out_dir``.
 
     With ``tuned``, every method trains with its config chosen on validation by ``lar tune``
-    (defaults where it has no study: the table marks those rows)."""
+    (defaults where it has no study: the table marks those rows); with ``tune_trials``, those
+    studies are run (or continued) first, into ``tune_dir`` (default OUT/tune). With ``per_T``,
+    the methods whose training depends on T train a run for every column's T."""
+    _check_tuning(tuned, tune_trials, tune_dir)
     out = Path(out_dir)
     files = [Path(f) for f in data_files] or prepare_builtin_benchmark(out / "data", quiet=quiet)
-    jobs = plan(files, methods, seeds, out, tuned)
+    jobs = plan(files, methods, seeds, out, tuned, per_T, steps)  # refuses bad input before any tuning
+    if tune_trials is not None:
+        tuned = Path(tune_dir) if tune_dir is not None else out / "tune"
+        tune_methods(files, methods, tune_trials, tuned, n_jobs, launcher, slurm, quiet)
+        jobs = plan(files, methods, seeds, out, tuned, per_T, steps)
     outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)
     if outcome.failed:
         name, message = next(iter(outcome.failed.items()))
@@ -312,7 +353,7 @@ def reproduce(
         raise LarError(
             f"{len(outcome.failed)} of {len(jobs)} runs failed (first: {name}: {message}); finished runs"
             f" are kept, rerun to resume; to see the failure: lar train {job.data} --method {job.method}"
-            f" --seed {job.seed} --out {job.run_dir} --resume"
+            f" --seed {job.seed}{'' if job.T is None else f' --T {job.T}'} --out {job.run_dir} --resume"
         )
     records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet)
     settings = {
@@ -323,7 +364,10 @@ def reproduce(
         "jobs": n_jobs,
         "steps": list(steps),
         "starts": starts,
+        "per_T": per_T,  # True: a run for every column's T (where training depends on T)
     }
+    if tune_trials is not None:
+        settings["tune"] = {"trials": tune_trials, "sampler": "random", "seed": 0, "chosen_on": "validation"}
     if tuned is not None:
         from lar_cli.app.tune import config_provenance, mark_untuned
 

@@ -10,7 +10,8 @@ opened with train and val only (:data:`TUNING_SPLITS`), and so is every trial's.
 
 Optuna keeps the study (a journal file in the study's folder by default, or a database URL that
 workers on several machines share); it is why a rerun continues, why a trial whose worker was
-killed is marked failed instead of poisoning the study, and why ``tpe`` is one word away.
+killed is marked failed instead of poisoning the study, and why ``tpe`` is one word away. The
+workers are local processes (``--jobs``) or SLURM jobs through submitit (``--launcher slurm``).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from optuna.distributions import (
 from optuna.trial import TrialState
 
 from lar_cli import __version__
+from lar_cli.app.slurm import SlurmOptions, slurm_executor
 from lar_cli.app.train import TRAINING_SPLITS, check_T, read_config_file
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import progress_enabled
@@ -64,6 +66,8 @@ VAL_STARTS = 16  # validation starts per instance for methods whose training doe
 SPACE_SECTIONS = ("search", "fixed", "declared")
 RANGE_KINDS = {"log": LogUniform, "uniform": Uniform, "int": IntUniform, "choice": Choice}
 DONE_STATES = ("COMPLETE", "PRUNED")  # trials that count towards --trials
+LAUNCHERS = ("local", "slurm")
+POLL_S = 1.0  # how often the command looks at its workers and the study while they run
 
 
 # ------------------------------------------------------------------------------------- the space
@@ -618,7 +622,9 @@ class TuneResult:
     paths: list[Path]
 
 
-def _check_counts(n_trials: int, jobs: int, timeout_min: float | None) -> None:
+def _check_counts(n_trials: int, jobs: int, timeout_min: float | None, launcher: str) -> None:
+    if launcher not in LAUNCHERS:
+        raise LarError(f"unknown launcher '{launcher}' (choose from {', '.join(LAUNCHERS)})")
     if n_trials < 1:
         raise LarError(f"--trials must be at least 1, not {n_trials}")
     if jobs < 1:
@@ -641,9 +647,12 @@ def tune(
     prune: bool = False,
     jobs: int = 1,
     quiet: bool = False,
+    launcher: str = "local",
+    slurm: SlurmOptions = SlurmOptions(),
 ) -> TuneResult:
-    """Run (or continue) the study of ``method`` on ``data`` until it has ``n_trials`` done."""
-    _check_counts(n_trials, jobs, timeout_min)
+    """Run (or continue) the study of ``method`` on ``data`` until it has ``n_trials`` done:
+    in this process, in ``jobs`` local worker processes, or in ``jobs`` SLURM jobs."""
+    _check_counts(n_trials, jobs, timeout_min, launcher)
     make_sampler(sampler, seed)  # refuse an unknown sampler before anything is written
     target = plan_study(data, method, out, T, space_file)
     existing_study(target, storage)  # refuses another file's or T's study, writing nothing
@@ -659,54 +668,81 @@ def tune(
         leave=False,
         disable=not progress_enabled(quiet),
     )
+    worker_args = (target, storage, sampler, n_trials, seed, deadline, prune)
     try:
-        if jobs == 1:
+        if launcher == "slurm":
+            wait_for_workers(submit_slurm_workers(worker_args, jobs, slurm), study, n_trials, bar)
+        elif jobs == 1:
             work(target, study, n_trials, seed, deadline, prune, bar)
         else:
-            run_workers(target, study, storage, sampler, n_trials, seed, deadline, prune, jobs, bar)
+            run_workers(worker_args, jobs, study, n_trials, bar)
     finally:
         bar.close()
         paths = write_outputs(target, study, sampler)
     return TuneResult(target, _counts(study)[0], stale, best_value(study), paths)
 
 
+WorkerArgs = tuple[Target, str | None, str, int, int, float | None, bool]  # _worker's; deadline: monotonic
+
+
 def _worker(
     target: Target, storage: str | None, sampler: str, n_trials: int, seed: int, deadline_s: float | None, prune: bool
 ) -> None:
-    """One of ``--jobs`` processes: its own connection to the shared study, the same loop."""
+    """One worker (a local process or a SLURM job): its own connection to the shared study, the
+    same loop."""
     study = open_study(target, storage, sampler, seed, prune)
     deadline = None if deadline_s is None else time.monotonic() + deadline_s
     work(target, study, n_trials, seed, deadline, prune)
 
 
-def run_workers(
-    target: Target,
-    study: Any,
-    storage: str | None,
-    sampler: str,
-    n_trials: int,
-    seed: int,
-    deadline: float | None,
-    prune: bool,
-    jobs: int,
-    bar: Any,
-) -> None:
+def _portable(args: WorkerArgs) -> tuple[Any, ...]:
+    """The workers' arguments with the deadline as seconds left: another process (or machine)
+    has another monotonic clock."""
+    *head, deadline, prune = args
+    return (*head, None if deadline is None else max(0.0, deadline - time.monotonic()), prune)
+
+
+def wait_for_workers(handles: Sequence[Any], study: Any, n_trials: int, bar: Any) -> None:
+    """Wait for workers (futures or submitit jobs: both answer ``done`` and ``result``), showing
+    the study's progress; a worker's error is raised here, in one line."""
+    pending = list(handles)
+    while pending:
+        for handle in [h for h in pending if h.done()]:
+            pending.remove(handle)
+            try:
+                handle.result()
+            except LarError:
+                raise
+            except Exception as exc:  # a SLURM job's failure arrives as its traceback's text
+                lines = str(exc).strip().splitlines()
+                raise LarError(f"a worker failed: {lines[-1] if lines else exc.__class__.__name__}") from None
+        bar.n = min(_counts(study)[0], n_trials)
+        best = best_value(study)
+        bar.set_postfix_str(f"best val {best:.3f}" if best is not None else "", refresh=True)
+        if pending:
+            time.sleep(POLL_S)
+
+
+def run_workers(args: WorkerArgs, jobs: int, study: Any, n_trials: int, bar: Any) -> None:
     """``jobs`` worker processes on one study; they die with this process (a kill -9 included),
     and their unfinished trials are then failed and re-queued by the next run."""
-    import concurrent.futures as futures
-
     from lar_cli.core.processes import worker_pool
 
-    left = None if deadline is None else max(0.0, deadline - time.monotonic())
     with worker_pool(jobs) as pool:
-        pending = {pool.submit(_worker, target, storage, sampler, n_trials, seed, left, prune) for _ in range(jobs)}
-        while pending:
-            finished, pending = futures.wait(pending, timeout=1.0)
-            for future in finished:
-                future.result()
-            bar.n = min(_counts(study)[0], n_trials)
-            best = best_value(study)
-            bar.set_postfix_str(f"best val {best:.3f}" if best is not None else "", refresh=True)
+        wait_for_workers([pool.submit(_worker, *_portable(args)) for _ in range(jobs)], study, n_trials, bar)
+
+
+def submit_slurm_workers(args: WorkerArgs, jobs: int, options: SlurmOptions) -> list[Any]:
+    """``jobs`` SLURM jobs (one array), each a worker on the study, logs in the study's ``slurm/``.
+
+    With the default journal file the jobs share the study through the file, so TUNE_DIR must be
+    on a filesystem every node mounts; a ``--storage`` database needs no shared files. An
+    interrupted command leaves submitted jobs running: they finish the study, a rerun waits less.
+    """
+    executor = slurm_executor(args[0].folder / "slurm", options, name=f"lar-tune-{args[0].method}")
+    with executor.batch():
+        handles = [executor.submit(_worker, *_portable(args)) for _ in range(jobs)]
+    return handles
 
 
 # ------------------------------------------------------------------------------------- summary
@@ -781,6 +817,7 @@ def config_provenance(jobs: Sequence[Any]) -> dict[str, dict[str, Any]]:
             "config": "tuned",
             "best_json": str(job.config_file),
             "chosen_on": best["chosen_on"],
+            "chosen_at_T": best["T"],
             "trial": best["trial"],
             "val_acc": best["val_acc"],
             "trials_complete": best["trials_complete"],

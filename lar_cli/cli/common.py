@@ -42,6 +42,27 @@ quiet_option = click.option(
 )
 
 
+def slurm_options(command):
+    """``--launcher`` and the ``--slurm-*`` options, for a command whose work can run as SLURM jobs
+    (read back with :func:`slurm_from`)."""
+    options = [
+        click.option("--launcher", type=click.Choice(["local", "slurm"]), default="local", show_default=True),
+        click.option("--slurm-partition", default=None, help="SLURM partition for --launcher slurm."),
+        click.option("--slurm-time", default=240, show_default=True, help="Minutes each SLURM job may run."),
+        click.option("--slurm-cpus", default=2, show_default=True, help="CPUs per SLURM job (= its torch threads)."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def slurm_from(partition: str | None, time_min: int, cpus: int):
+    """The :class:`~lar_cli.app.slurm.SlurmOptions` of the options :func:`slurm_options` added."""
+    from lar_cli.app.slurm import SlurmOptions
+
+    return SlurmOptions(partition=partition, time_min=time_min, cpus=cpus)
+
+
 def parse_size(text: str, option: str) -> tuple[int, int]:
     """Parse ``AxB`` (e.g. ``12x12`` or ``512x256``) into two positive ints, or fail in one line."""
     parts = text.lower().split("x")

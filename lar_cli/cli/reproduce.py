@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from lar_cli.cli.common import quiet_option
+from lar_cli.cli.common import quiet_option, slurm_from, slurm_options
 from lar_cli.cli.eval import parse_steps
 
 
@@ -25,10 +25,7 @@ from lar_cli.cli.eval import parse_steps
     help="Runs go to OUT/runs, tables and plot to OUT.",
 )
 @click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs trained at once (local launcher).")
-@click.option("--launcher", type=click.Choice(["local", "slurm"]), default="local", show_default=True)
-@click.option("--slurm-partition", default=None, help="SLURM partition for --launcher slurm.")
-@click.option("--slurm-time", default=240, show_default=True, help="Minutes each SLURM job may run.")
-@click.option("--slurm-cpus", default=2, show_default=True, help="CPUs per SLURM job (= its torch threads).")
+@slurm_options
 @click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
 @click.option("--starts", default="all", show_default=True, help="Evaluation start poses: all, spread or K.")
 @click.option(
@@ -36,6 +33,28 @@ from lar_cli.cli.eval import parse_steps
     type=click.Path(file_okay=False),
     default=None,
     help="A lar tune TUNE_DIR: train every method with its config chosen on validation.",
+)
+@click.option(
+    "--tune",
+    "tune_trials",
+    type=int,
+    default=None,
+    metavar="N",
+    help="First tune every method with hyper-parameters (N trials each, on validation), then train with"
+    " the chosen configs; a rerun continues the studies.",
+)
+@click.option(
+    "--tune-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where --tune puts its studies [default: OUT/tune].",
+)
+@click.option(
+    "--per-T",
+    "per_T",
+    is_flag=True,
+    help="Train a run for every column's T (methods whose training depends on T) instead of reading"
+    " the shorter columns off the run trained for the dataset's T.",
 )
 @quiet_option
 def command(
@@ -51,6 +70,9 @@ def command(
     steps: str,
     starts: str,
     tuned: str | None,
+    tune_trials: int | None,
+    tune_dir: str | None,
+    per_T: bool,
     quiet: bool,
 ) -> None:
     """Reproduce Table 1 on the view-grid files DATA (the built-in benchmark without DATA).
@@ -63,11 +85,13 @@ def command(
       lar reproduce sun360.h5 germs.h5 --out table1     # your prepared files
       lar reproduce sun360.h5 --launcher slurm --slurm-partition gpu
       lar reproduce sun360.h5 --tuned tune             # configs chosen by lar tune
+      lar reproduce sun360.h5 --tune 20 --jobs 2       # tune every method first, then train
+      lar reproduce sun360.h5 --per-T                  # a run for each column's T
     """
-    from lar_cli.app.reproduce import SlurmOptions, reproduce  # torch: only when run
+    from lar_cli.app.reproduce import reproduce  # torch: only when run
     from lar_cli.evaluation import parse_starts
 
-    slurm = SlurmOptions(partition=slurm_partition, time_min=slurm_time, cpus=slurm_cpus)
+    slurm = slurm_from(slurm_partition, slurm_time, slurm_cpus)
     outcome, paths = reproduce(
         data,
         out,
@@ -80,6 +104,9 @@ def command(
         parse_starts(starts),
         quiet=quiet,
         tuned=tuned,
+        tune_trials=tune_trials,
+        tune_dir=tune_dir,
+        per_T=per_T,
     )
     if not quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)

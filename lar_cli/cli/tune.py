@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from lar_cli.cli.common import quiet_option
+from lar_cli.cli.common import quiet_option, slurm_from, slurm_options
 from lar_cli.core.errors import LarError
 
 
@@ -43,7 +43,13 @@ from lar_cli.core.errors import LarError
     help="random is the paper's protocol.",
 )
 @click.option("--timeout", "timeout_min", type=float, default=None, help="Start no trial after this many minutes.")
-@click.option("--jobs", type=int, default=1, show_default=True, help="Local worker processes sharing the study.")
+@click.option(
+    "--jobs",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Workers sharing the study: local processes, or SLURM jobs with --launcher slurm.",
+)
 @click.option(
     "--storage",
     default=None,
@@ -58,6 +64,7 @@ from lar_cli.core.errors import LarError
     default=None,
     help="Print the chosen configs under this TUNE_DIR as a Markdown table, then exit.",
 )
+@slurm_options
 @quiet_option
 def command(
     data: str | None,
@@ -73,6 +80,10 @@ def command(
     storage: str | None,
     prune: bool,
     summary_dir: str | None,
+    launcher: str,
+    slurm_partition: str | None,
+    slurm_time: int,
+    slurm_cpus: int,
     quiet: bool,
 ) -> None:
     """Search METHOD's hyper-parameters on DATA's validation split; the test split is never read.
@@ -85,6 +96,7 @@ def command(
       lar tune sun360.h5 --method active-rnn --trials 20
       lar tune sun360.h5 --method seqdp --trials 20 --jobs 2
       lar tune sun360.h5 --method active-rnn --space narrow.json --sampler tpe --prune
+      lar tune sun360.h5 --method active-rnn --launcher slurm --jobs 8   # TUNE_DIR on a shared filesystem
       lar tune --summary tune
     """
     from lar_cli.app import tune as tuning  # Optuna is imported only by the command that needs it
@@ -94,8 +106,23 @@ def command(
         return
     if data is None or method is None:
         raise LarError("lar tune needs DATA.h5 and --method (or --summary TUNE_DIR)")
+    slurm = slurm_from(slurm_partition, slurm_time, slurm_cpus)
     result = tuning.tune(
-        data, method, out, n_trials, T, seed, space_file, sampler, timeout_min, storage, prune, jobs, quiet
+        data,
+        method,
+        out,
+        n_trials,
+        T,
+        seed,
+        space_file,
+        sampler,
+        timeout_min,
+        storage,
+        prune,
+        jobs,
+        quiet,
+        launcher,
+        slurm,
     )
     if quiet:
         return

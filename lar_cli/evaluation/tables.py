@@ -4,6 +4,11 @@ Records are grouped by dataset and method; a cell is the mean over the seeds wit
 error (sample standard deviation / sqrt(n), shown when there are two or more seeds). Rows come
 in the registry's order inside the paper's four groups; one column per dataset and T, only for
 T up to the longest episode trained on that dataset; the best value of each column is bold.
+
+The paper's text allows two readings of its T=2 and T=3 columns: read off runs trained for the
+dataset's T, or from runs trained for that T (``lar reproduce --per-T``). A cell here reads the
+runs trained for exactly its T where there are any, else the longest-trained ones, and the table
+says under it which reading every column got (:func:`reading`).
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ class Curve:
     dataset: str
     cells: list[Cell]
     runs: list[str] = field(default_factory=list)
+    trained_T: list[int] = field(default_factory=list)  # per step: the T its cell's runs were trained for
 
 
 def _check_unique(records: Iterable[dict[str, Any]]) -> None:
@@ -77,6 +83,16 @@ def rank(group: str, method: str) -> tuple[int, int, str]:
     return group_rank, names.index(method) if method in names else len(names), method
 
 
+def runs_for_step(records: Sequence[dict[str, Any]], t: int) -> list[dict[str, Any]]:
+    """The runs one method's cell at step ``t`` reads: those trained for exactly T=t when there are
+    any, else the longest-trained ones (T=2 read off a run trained for T=5)."""
+    exact = [r for r in records if r["T"] == t]
+    if exact:
+        return exact
+    longest = max(r["T"] for r in records)
+    return [r for r in records if r["T"] == longest]
+
+
 def curves(records: Sequence[dict[str, Any]]) -> dict[str, list[Curve]]:
     """Per dataset (in order of first appearance), one curve per method in table order."""
     _check_unique(records)
@@ -85,10 +101,11 @@ def curves(records: Sequence[dict[str, Any]]) -> dict[str, list[Curve]]:
         grouped.setdefault((r["dataset"], r["method"]), []).append(r)
     by_dataset: dict[str, list[Curve]] = {}
     for (dataset, method), rs in grouped.items():
-        T = max(r["T"] for r in rs)
-        cells = [mean_se([r["per_step"][t - 1] for r in rs if r["T"] >= t]) for t in range(1, T + 1)]
+        steps = [runs_for_step(rs, t) for t in range(1, max(r["T"] for r in rs) + 1)]
+        cells = [mean_se([r["per_step"][t] for r in read]) for t, read in enumerate(steps)]
         first = rs[0]
-        curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs])
+        trained_T = [read[0]["T"] for read in steps]
+        curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs], trained_T)
         by_dataset.setdefault(dataset, []).append(curve)
     for dataset_curves in by_dataset.values():
         dataset_curves.sort(key=lambda c: rank(c.group, c.method))
@@ -104,6 +121,7 @@ class Table:
     best: set[tuple[int, int]]  # (row index, column index) of the bold cells
     runs: list[str]
     protocols: list[dict[str, Any]]
+    reading: list[str] = field(default_factory=list)  # per dataset: how its T columns were read
 
 
 def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3, 5)) -> Table:
@@ -139,7 +157,38 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
     protocols = list(
         {json.dumps(r["key"]["protocol"], sort_keys=True): r["key"]["protocol"] for r in records if "key" in r}.values()
     )
-    return Table(columns, rows, best, runs, protocols)
+    reading_lines = [
+        reading(dataset, cs, [t for d, t in columns if d == dataset]) for dataset, cs in per_dataset.items()
+    ]
+    return Table(columns, rows, best, runs, protocols, reading_lines)
+
+
+def _read_off(pairs: Sequence[tuple[int, int]]) -> str:
+    """(column T, trained T) pairs -> "T=2, 3 read off runs trained for T=5"."""
+    by_source: dict[int, list[int]] = {}
+    for column, trained in pairs:
+        by_source.setdefault(trained, []).append(column)
+    return " and ".join(
+        f"T={', '.join(map(str, columns))} read off runs trained for T={trained}"
+        for trained, columns in sorted(by_source.items(), reverse=True)
+    )
+
+
+def reading(dataset: str, dataset_curves: Sequence[Curve], steps: Sequence[int]) -> str:
+    """One line saying where the dataset's T columns come from, naming the rows that differ:
+    "sun: T=2, 3 read off runs trained for T=5", or with ``--per-T`` "sun: each column from runs
+    trained for its T, except Chance, Single view: T=2, 3 read off runs trained for T=5"."""
+    rows_by_text: dict[str, list[str]] = {}
+    for curve in dataset_curves:
+        pairs = [(t, curve.trained_T[t - 1]) for t in steps if t <= len(curve.cells) and curve.trained_T[t - 1] != t]
+        rows_by_text.setdefault(_read_off(pairs), []).append(curve.label)
+    own = rows_by_text.pop("", None)
+    if not rows_by_text:
+        return f"{dataset}: each column from runs trained for its T"
+    if own is None and len(rows_by_text) == 1:
+        return f"{dataset}: {next(iter(rows_by_text))}"
+    parts = "; ".join(f"{', '.join(labels)}: {text}" for text, labels in rows_by_text.items())
+    return f"{dataset}: each column from runs trained for its T, except {parts}" if own else f"{dataset}: {parts}"
 
 
 def _provenance_line(table: Table) -> str:
@@ -169,6 +218,8 @@ def to_markdown(table: Table) -> str:
         previous = group
         out += _cell_texts(table, i, cells, "–", "±", lambda v: f"**{v}**")
         lines.append("| " + " | ".join(out) + " |")
+    if table.reading:
+        lines += ["", *(f"- {line}" for line in table.reading)]
     return "\n".join(lines) + "\n"
 
 
@@ -232,7 +283,10 @@ def to_latex(table: Table) -> str:
             head = rf"\multirow{{{len(members)}}}{{*}}{{{name}}}" if k == 0 else ""
             values = _cell_texts(table, i, cells, "--", r" $\pm$ ", lambda v: rf"\textbf{{{v}}}")
             lines.append(f"{head} & {latex_escape(label)} & " + " & ".join(values) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}"]
+    lines.append(r"\bottomrule")
+    width = len(table.columns) + 2
+    lines += [rf"\multicolumn{{{width}}}{{l}}{{\footnotesize {latex_escape(line)}}} \\" for line in table.reading]
+    lines.append(r"\end{tabular}")
     return "\n".join(lines) + "\n"
 
 

@@ -51,6 +51,9 @@ class Method:
     label: ClassVar[str]  # the row name in the results table
     group: ClassVar[str]  # "passive", "random", "prior" or "ours": the table's row groups
     readout_of: ClassVar[str | None] = None  # evaluated from another method's trained run
+    # Whether training uses the episode length T (a reward at T, a memory of T steps). False: one
+    # run serves every column, so ``lar reproduce --per-T`` does not train it again for each T.
+    depends_on_T: ClassVar[bool] = True
     # Its options: ``config_class.for_kind(kind)`` are the defaults, and building one validates
     # it, so a bad --set is refused before the driver writes anything.
     config_class: ClassVar[type[Config]]

@@ -46,6 +46,7 @@ class Chance(Method):
     label = "Chance"
     group = "passive"
     config_class = Config  # no options
+    depends_on_T = False  # the training set's class frequencies
 
     def train(self, context: TrainContext) -> None:
         prior = class_prior(torch.from_numpy(context.train.labs), len(context.meta.classes))

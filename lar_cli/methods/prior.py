@@ -188,6 +188,7 @@ class PriorActiveMethod(Method):
 
     group = "prior"
     config_class = PriorConfig
+    depends_on_T = False  # per-pose classifiers and an evidence pool: no episodes are trained
     fuse_views: ClassVar[bool]
     early_stop: ClassVar[bool]
 

@@ -17,3 +17,6 @@ class SingleView(NeuralMethod):
     group = "passive"
     recipe = Recipe(policy="random", memory=False, lookahead=False, readout="first")
     config_class = NeuralConfig
+    depends_on_T = (
+        False  # learns from single views (T only sets how many an episode gives); kept on the first's accuracy
+    )

@@ -1,12 +1,18 @@
-"""Test accuracy at every step of every neural method over several seeds (a quick check).
+"""Validation accuracy at every step of every neural method over several seeds (a quick check).
 
 Trains single-view, random-recurrent, active-rnn and lookahead-active-rnn for each seed on a
 built-in synthetic view grid (written if missing), reads out the two readout rows as well,
-and evaluates all on the test split from random start poses with greedy moves. Prints a
-Markdown table of mean +- standard error over seeds, and the training seconds per run.
-(The full evaluation protocol is ``lar eval``; this script only needs the training code.)
+and evaluates all on the **validation** split from random start poses with greedy moves. Prints
+a Markdown table of mean +- standard error over seeds, and the training seconds per run.
+
+This is the table to compare settings on (``--set``): anything chosen by looking at it is chosen
+on validation, as the paper chose its hyper-parameters. The test split is not even opened unless
+``--final-test`` asks for it, once the settings are fixed: it then prints a second table, headed
+as the final test table, that must not feed back into any choice. (The full evaluation protocol
+is ``lar eval``; this script only needs the training code.)
 
     PYTHONPATH=. python benchmarks/train_accuracy.py --seeds 5 --set baseline=majority
+    PYTHONPATH=. python benchmarks/train_accuracy.py --seeds 5 --final-test   # settings fixed
 """
 
 from __future__ import annotations
@@ -19,8 +25,9 @@ from pathlib import Path
 import torch
 
 from lar_cli.app import train_run
+from lar_cli.app.train import TRAINING_SPLITS
 from lar_cli.data.synthetic import write_synthetic_viewgrid
-from lar_cli.data.viewgrid import open_viewgrid
+from lar_cli.data.viewgrid import SPLITS, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method
 
@@ -36,7 +43,7 @@ ROWS = (
 )
 
 
-def test_accuracy(agent, env: ViewGridEnv, T: int, starts_per_instance: int) -> list[float]:
+def split_accuracy(agent, env: ViewGridEnv, T: int, starts_per_instance: int) -> list[float]:
     """Greedy accuracy after each step from fixed random starts (seed 123) on every instance."""
     inst = torch.arange(env.n_instances).repeat(starts_per_instance)
     starts = env.random_starts(inst, torch.Generator().manual_seed(123))
@@ -50,16 +57,22 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("/tmp/lar-train-accuracy"))
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--T", type=int, default=5)
-    parser.add_argument("--starts", type=int, default=8, help="random starts per test instance")
+    parser.add_argument("--starts", type=int, default=8, help="random starts per instance")
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], help="key=value for the methods that have the key"
+    )
+    parser.add_argument(
+        "--final-test",
+        action="store_true",
+        help="also the test split's table, for settings already fixed on validation",
     )
     args = parser.parse_args()
     if not args.data.is_file():
         write_synthetic_viewgrid(args.data, instances=400, classes=10, grid=(12, 12), dim=128, quiet=True)
-    grid = open_viewgrid(args.data)
-    env = ViewGridEnv(grid.load_split("test"), grid.meta)
-    acc: dict[str, list[list[float]]] = {row: [] for row in ROWS}
+    splits = ("val", "test") if args.final_test else ("val",)
+    grid = open_viewgrid(args.data, SPLITS if args.final_test else TRAINING_SPLITS)  # the test split unopened
+    envs = {split: ViewGridEnv(grid.load_split(split), grid.meta) for split in splits}
+    acc: dict[str, dict[str, list[list[float]]]] = {split: {row: [] for row in ROWS} for split in splits}
     seconds: dict[str, list[float]] = {m: [] for m in TRAINED}
     for seed in range(args.seeds):
         for method in TRAINED:
@@ -81,19 +94,29 @@ def main() -> None:
             for row in ROWS:
                 if row == method or get_method(row).readout_of == method:
                     agent = get_method(row).load_agent(run)
-                    acc[row].append(test_accuracy(agent, env, args.T, args.starts))
+                    for split, env in envs.items():
+                        acc[split][row].append(split_accuracy(agent, env, args.T, args.starts))
         print(f"seed {seed} done", flush=True)
-    print(f"\n{args.data}: test accuracy (%) by step, mean +- s.e. over {args.seeds} seeds\n")
-    print("| method | " + " | ".join(f"t={t + 1}" for t in range(args.T)) + " |")
-    print("|---" * (args.T + 1) + "|")
+    print_table(f"{args.data}: VALIDATION accuracy (%) by step", acc["val"], args.T, args.seeds)
+    print("\ntraining seconds per run: " + ", ".join(f"{m} {statistics.mean(s):.1f}" for m, s in seconds.items()))
+    if args.final_test:
+        print("\n" + "=" * 100)
+        print("FINAL TABLE on the test split: report it, choose nothing by it (choices are made on the table above)")
+        print_table(f"{args.data}: TEST accuracy (%) by step", acc["test"], args.T, args.seeds)
+
+
+def print_table(title: str, acc: dict[str, list[list[float]]], T: int, seeds: int) -> None:
+    """One split's Markdown table: every row's mean +- s.e. over the seeds at every step."""
+    print(f"\n{title}, mean +- s.e. over {seeds} seeds\n")
+    print("| method | " + " | ".join(f"t={t + 1}" for t in range(T)) + " |")
+    print("|---" * (T + 1) + "|")
     for row in ROWS:
         cells = []
-        for t in range(args.T):
+        for t in range(T):
             values = [100 * a[t] for a in acc[row]]
             se = statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else 0.0
             cells.append(f"{statistics.mean(values):.1f} ± {se:.1f}")
         print(f"| {row} | " + " | ".join(cells) + " |")
-    print("\ntraining seconds per run: " + ", ".join(f"{m} {statistics.mean(s):.1f}" for m, s in seconds.items()))
 
 
 if __name__ == "__main__":

@@ -416,3 +416,83 @@ def test_a_database_storage_holds_the_study_and_a_rerun_continues_it(tmp_path, p
     assert not tuning.journal_path(first.target).exists()  # the study is in the database
     again = tuning.tune(planted, "single-view", tmp_path / "b", n_trials=2, space_file=space, storage=url, quiet=True)
     assert again.done == 2 and [r["trial"] for r in trials_csv(again)] == ["0", "1"]
+
+
+# ------------------------------------------------------------------------------ lar reproduce --tune N
+
+
+@pytest.fixture
+def small_declared_space(monkeypatch):
+    """The declared space narrowed to lr, every other option fixed small: trials of a blink."""
+    original = tuning.build_space
+
+    def small(defaults, spec=None, where="--space"):
+        narrow = {"declared": False, "search": {"lr": {"log": [1e-3, 1e-1]}}, "fixed": SMALL}
+        return original(defaults, narrow if spec is None else spec, where)
+
+    monkeypatch.setattr(tuning, "build_space", small)
+
+
+def test_reproduce_tune_tunes_every_method_then_trains_the_chosen_configs_per_T(
+    tmp_path, planted, small_declared_space
+):
+    from lar_cli.core.runs import RunDir
+
+    out = tmp_path / "out"
+    study = out / "tune" / "planted" / "single-view"
+    tuning.tune(planted, "single-view", out / "tune", n_trials=1, quiet=True)  # a study begun earlier
+    first_trial = (study / "trials.csv").read_text().splitlines()[1]
+    args = ["reproduce", planted, "--methods", "chance,single-view,random-recurrent", "--seeds", 1, "--out", out]
+    lines = run_cli(*args, "--tune", 2, "--per-T", "--steps", "1,2", "--quiet").stdout.splitlines()
+    for method in ("single-view", "random-recurrent"):  # each tuned with 2 trials; chance has nothing to tune
+        rows = (out / "tune" / "planted" / method / "trials.csv").read_text().splitlines()[1:]
+        assert [r.split(",")[1] for r in rows] == ["COMPLETE", "COMPLETE"]
+    assert (study / "trials.csv").read_text().splitlines()[1] == first_trial  # the study was continued
+    assert not (out / "tune" / "planted" / "chance").exists()
+    best = json.loads((out / "tune" / "planted" / "random-recurrent" / "best.json").read_text())
+    for folder, T in (("random-recurrent", 2), ("random-recurrent-T1", 1)):  # the T=1 run: the config chosen at T=2
+        config = RunDir(out / "runs" / "planted" / folder / "seed0").read_config()
+        assert config["hparams"] == best["hparams"] and config["T"] == T
+    assert not (out / "runs" / "planted" / "single-view-T1").exists()  # single-view does not depend on T
+    assert lines[0].startswith("<!-- configs: ") and '"chosen_on": "validation"' in lines[0]
+    assert "(defaults)" not in "\n".join(lines)
+    assert lines[-1] == (
+        "- planted: each column from runs trained for its T, except Chance, Single view (neural net),"
+        " Random views (average): T=1 read off runs trained for T=2"
+    )
+    settings = json.loads((out / "results.json").read_text())["settings"]
+    assert settings["tune"]["trials"] == 2 and settings["tuned"] == str(out / "tune")
+    provenance = settings["configs"]["planted/random-recurrent"]
+    assert provenance["config"] == "tuned" and provenance["chosen_at_T"] == 2 and provenance["trials_complete"] == 2
+    again = run_cli(*args, "--tune", 2, "--per-T", "--steps", "1,2").output  # a rerun: nothing tuned or trained
+    assert "0 runs trained, 4 already finished" in again
+    assert len((study / "trials.csv").read_text().splitlines()) == 3
+
+
+# ------------------------------------------------------------------------------ lar tune --launcher slurm
+
+
+def test_lar_tune_launcher_slurm_runs_workers_as_submitit_jobs(tmp_path, planted, monkeypatch):
+    pytest.importorskip("submitit", reason="submitit (lar[slurm]) is not installed")
+    import os
+
+    from lar_cli.app.slurm import SlurmOptions
+    from lar_cli.cli import tune as tune_command
+
+    asked = []
+
+    def local_cluster(partition, time_min, cpus):  # what the options asked for, on submitit's local executor
+        asked.append((partition, time_min, cpus))
+        return SlurmOptions(partition, time_min, cpus, cluster="local")
+
+    monkeypatch.setattr(tune_command, "slurm_from", local_cluster)
+    out = tmp_path / "tune"
+    args = ["tune", planted, "--method", "single-view", "--trials", 2, "--out", out, "--space", lr_only(tmp_path)]
+    result = run_cli(*args, "--launcher", "slurm", "--slurm-partition", "p", "--slurm-cpus", 1, "--slurm-time", 5)
+    assert "2 trials done" in result.output and asked == [("p", 5, 1)]
+    folder = out / "planted" / "single-view"
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(folder / "study.journal")))
+    study = optuna.load_study(study_name="planted/single-view", storage=storage)
+    assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
+    assert {t.user_attrs["pid"] for t in study.trials} != {os.getpid()}  # trained in the job, not here
+    assert any((folder / "slurm").iterdir())  # submitit's job folder, beside the study

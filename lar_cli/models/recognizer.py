@@ -47,7 +47,7 @@ def _motion_rows(table: torch.Tensor | None, moves: torch.Tensor) -> torch.Tenso
     """The motion pipeline's rows (B, T, H) for the views of episodes that took ``moves`` (B, T-1)."""
     if table is None:
         return None
-    index = torch.cat([torch.zeros_like(moves[:, :1]), moves + 1], dim=1)  # row 0: no motion yet
+    index = torch.cat([moves.new_zeros(len(moves), 1), moves + 1], dim=1)  # row 0: no motion yet (T=1: no moves)
     return table.index_select(0, index.reshape(-1)).view(*index.shape, -1)
 
 

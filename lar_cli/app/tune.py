@@ -515,9 +515,14 @@ def work(
             if failures > n_trials:
                 raise LarError(f"{failures} trials of {target.study_name} failed (last: {error})")
         if bar is not None:
-            bar.n = _counts(study)[0]
-            best = best_value(study)
-            bar.set_postfix_str(f"best val {best:.3f}" if best is not None else "", refresh=True)
+            show_progress(bar, study, n_trials)
+
+
+def show_progress(bar: Any, study: Any, n_trials: int) -> None:
+    """The bar at the study's trials done (every worker's), with the best validation accuracy."""
+    bar.n = min(_counts(study)[0], n_trials)
+    best = best_value(study)
+    bar.set_postfix_str(f"best val {best:.3f}" if best is not None else "", refresh=True)
 
 
 # ------------------------------------------------------------------------------------- outputs
@@ -716,9 +721,7 @@ def wait_for_workers(handles: Sequence[Any], study: Any, n_trials: int, bar: Any
             except Exception as exc:  # a SLURM job's failure arrives as its traceback's text
                 lines = str(exc).strip().splitlines()
                 raise LarError(f"a worker failed: {lines[-1] if lines else exc.__class__.__name__}") from None
-        bar.n = min(_counts(study)[0], n_trials)
-        best = best_value(study)
-        bar.set_postfix_str(f"best val {best:.3f}" if best is not None else "", refresh=True)
+        show_progress(bar, study, n_trials)
         if pending:
             time.sleep(POLL_S)
 

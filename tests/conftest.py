@@ -48,6 +48,12 @@ def no_downloads(monkeypatch) -> None:
     monkeypatch.setenv("LAR_OFFLINE", "1")
 
 
+@pytest.fixture(autouse=True)
+def private_cache(monkeypatch, tmp_path_factory) -> None:
+    """What lar caches across processes (hashes of data files) goes to a folder of the session's."""
+    monkeypatch.setenv("LAR_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "lar-cache"))
+
+
 def _stat(pid: int) -> tuple[str, int, int] | None:
     """(state, parent pid, start time) of a process from /proc, or None when it is gone."""
     try:

@@ -17,7 +17,7 @@ import torch
 
 from lar_cli import __version__
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.core.provenance import read_json, sha256_file, utc_now
+from lar_cli.core.provenance import read_json, sha256_file_cached, utc_now
 from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.methods import get_method
@@ -151,7 +151,7 @@ def train_run(
     run_config = {
         "method": method,
         "data": str(data_path.resolve()),
-        "data_sha256": sha256_file(data_path),
+        "data_sha256": sha256_file_cached(data_path),
         "dataset": meta.dataset,
         "kind": kind,
         "seed": int(seed),

@@ -49,7 +49,7 @@ from lar_cli.core.progress import progress_enabled
 from lar_cli.core.provenance import (
     atomic_path,
     read_json,
-    sha256_file,
+    sha256_file_cached,
     utc_now,
     write_json_atomic,
     write_text_atomic,
@@ -235,7 +235,7 @@ def plan_study(
     space = read_space_file(space_file, defaults) if space_file is not None else build_space(defaults)
     return Target(
         data.resolve(),
-        sha256_file(data),
+        sha256_file_cached(data),
         meta.dataset,
         kind,
         method,

@@ -30,6 +30,42 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
+def hash_cache_dir() -> Path:
+    """Where :func:`sha256_file_cached` keeps what it hashed: ``$LAR_CACHE_DIR/sha256``, else
+    ``$XDG_CACHE_HOME/lar/sha256`` (``~/.cache/lar/sha256``)."""
+    root = os.environ.get("LAR_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lar"
+    return Path(root) / "sha256"
+
+
+def _stat_key(path: Path) -> str:
+    """A name for the file as it is now: its real path, size, inode and modification times."""
+    stat = path.stat()
+    identity = f"{path.resolve()}\0{stat.st_size}\0{stat.st_dev}\0{stat.st_ino}\0{stat.st_mtime_ns}\0{stat.st_ctime_ns}"
+    return hashlib.sha256(identity.encode()).hexdigest()
+
+
+def sha256_file_cached(path: str | os.PathLike) -> str:
+    """:func:`sha256_file` of a large data file, remembered across processes while the file is
+    unchanged (same path, size, inode, mtime and ctime, as git's index judges a file).
+
+    Every ``lar train`` and ``lar eval`` records or checks the sha256 of its view-grid file; at
+    SUN360's 2.6 GB that is seconds of hashing per process, for every run of a reproduction.
+    A file rewritten or touched gets a new key, so it is hashed again; a cache that cannot be
+    read or written only costs the hashing.
+    """
+    path = Path(path)
+    entry = hash_cache_dir() / _stat_key(path)
+    with contextlib.suppress(OSError):
+        digest = entry.read_text(encoding="ascii").strip()
+        if len(digest) == 64 and all(c in "0123456789abcdef" for c in digest):
+            return digest
+    digest = sha256_file(path)
+    if entry.name == _stat_key(path):  # unchanged while it was read
+        with contextlib.suppress(OSError):
+            write_text_atomic(entry, digest)
+    return digest
+
+
 def utc_now() -> str:
     """The current time as an ISO 8601 UTC string (seconds precision)."""
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()

@@ -18,7 +18,7 @@ from typing import Any
 from lar_cli import __version__
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import progress
-from lar_cli.core.provenance import sha256_file, utc_now, write_json_atomic
+from lar_cli.core.provenance import sha256_file, sha256_file_cached, utc_now, write_json_atomic
 from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
@@ -29,15 +29,9 @@ EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
 
 
-@functools.lru_cache(maxsize=64)
-def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
-    return sha256_file(path)
-
-
 def data_sha256(path: Path) -> str:
-    """sha256 of a data file, hashed once per process while its size and mtime stay the same."""
-    stat = path.stat()
-    return _sha256_cached(str(path), stat.st_size, stat.st_mtime_ns)
+    """sha256 of a data file, hashed once while it stays unchanged (:func:`sha256_file_cached`)."""
+    return sha256_file_cached(path)
 
 
 @functools.lru_cache(maxsize=1)

@@ -1,8 +1,7 @@
 """How fast the prior active methods evaluate a SUN360-scale test split, batched vs one by one.
 
 Builds random features of SUN360's shape (12x12 grid, 1024-d, 26 classes, 35 moves, T=5),
-a per-pose classifier bank with random weights and an evidence pool of the default size
-(``evidence_per_class`` training instances per class), then
+a per-pose classifier bank with random weights and an evidence pool of the default size, then
 times the agent's batched rollouts over every (instance, start) pair of a subset of instances
 from the 36 evaluation starts, and the same agent run one episode at a time on a few episodes
 (the naive loop) in the same process. It also times one training epoch of the classifier bank
@@ -42,7 +41,7 @@ def random_agent(args: argparse.Namespace, name: str, rng: np.random.Generator) 
     """An agent with the method's switches and defaults, random classifiers and pool."""
     method = get_method(name)
     defaults = method.config_class.for_kind("sun360")
-    n_poses, per_class = args.grid * args.grid, defaults.evidence_per_class
+    n_poses, per_class = args.grid * args.grid, defaults.mc_pool_per_class
     gen = torch.Generator().manual_seed(0)
     bank = PerPoseBank(
         torch.randn((n_poses, args.feature_dim, args.classes), generator=gen) * 0.05,
@@ -52,14 +51,17 @@ def random_agent(args: argparse.Namespace, name: str, rng: np.random.Generator) 
     )
     n_pool = per_class * args.classes
     log_post = torch.log_softmax(torch.randn((n_pool, n_poses, args.classes), generator=gen) * 2, -1)
-    pool = EvidencePool(log_post, torch.ones((n_pool, n_poses), dtype=torch.bool), torch.arange(n_pool) % args.classes)
+    pool = EvidencePool.from_labels(
+        log_post, torch.ones((n_pool, n_poses), dtype=torch.bool), torch.arange(n_pool) % args.classes, args.classes
+    )
     return InformationGainAgent(
         bank,
         pool,
         torch.full((args.classes,), -float(np.log(args.classes))),
         method.fuse_views,
         method.early_stop,
-        defaults.gain_chunk,
+        defaults.mc_samples,
+        defaults.mc_chunk,
     )
 
 

@@ -67,8 +67,9 @@ def test_every_method_keeps_its_documented_defaults():
         "epochs": 30,
         "patience": 5,
         "batch_size": 128,
-        "evidence_per_class": 8,
-        "gain_chunk": 256,
+        "mc_samples": 32,
+        "mc_pool_per_class": 100,
+        "mc_chunk": 256,
     }
     assert all(_defaults(m, kind) == prior for m in ("transinformation", "seqdp") for kind in ("sun360", "germs"))
 

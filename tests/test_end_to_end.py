@@ -95,8 +95,8 @@ def test_train_a_prior_method_through_the_cli(builtin, tmp_path):
     run_cli("train", builtin, "--method", "seqdp", "--out", run, "--set", "epochs=3", "--quiet")
     out = run_cli("eval", run, "--steps", "1,5", "--table", "md", "--quiet").output
     assert "SeqDP" in out
-    bad = run_cli("train", builtin, "--method", "seqdp", "--out", tmp_path / "x", "--set", "gain_chunk=0", expect=2)
-    assert "gain_chunk" in bad.output and "Traceback" not in bad.output
+    bad = run_cli("train", builtin, "--method", "seqdp", "--out", tmp_path / "x", "--set", "mc_samples=0", expect=2)
+    assert "mc_samples" in bad.output and "Traceback" not in bad.output
 
 
 def test_reproduce_trains_for_real_and_resumes(builtin, tmp_path):

@@ -15,7 +15,14 @@ from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method, method_names
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, choose_pool, train_bank
-from lar_cli.methods.prior import InformationGainAgent, PoseEvidence, entropy, expected_information_gain, fuse
+from lar_cli.methods.prior import (
+    InformationGainAgent,
+    entropy,
+    expected_information_gain,
+    fuse,
+    fused_entropies,
+    likelihood_terms,
+)
 from lar_cli.training.configs import PriorConfig
 from lar_cli.training.context import TrainContext
 
@@ -113,45 +120,27 @@ def test_fuse_is_bayes_rule_with_independent_views():
     torch.testing.assert_close(fuse(a, b, log_prior).exp()[0], expected / expected.sum())
 
 
-def _evidence(log_post: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor) -> PoseEvidence:
-    return PoseEvidence.from_pool(EvidencePool(log_post, valid, labels), torch.log(torch.full((3,), 1 / 3)))
-
-
 def test_information_gain_prefers_evidence_that_separates_the_believed_classes():
-    log_belief = torch.log(torch.tensor([[0.5, 0.5, 0.0]]))  # class 2 ruled out
-    sharp = torch.log(torch.tensor([[0.98, 0.01, 0.01], [0.01, 0.98, 0.01], [0.01, 0.01, 0.98]]))
-    flat = torch.log(torch.full((3, 3), 1 / 3))
-    log_post = torch.stack([flat, sharp], dim=1)  # (N=3 instances, one per class; P=2 poses; C)
-    valid = torch.ones((3, 2), dtype=torch.bool)
-    gain = expected_information_gain(log_belief, _evidence(log_post, valid, torch.arange(3)))[0]
-    assert gain[0].abs() < 1e-5 and gain[1] > 0.5  # an uninformative view gains nothing
-    valid[:2, 1] = False  # no instance of a class the belief holds possible has a view there
-    assert expected_information_gain(log_belief, _evidence(log_post, valid, torch.arange(3)))[0, 1] == 0
-
-
-def test_expected_gain_is_the_class_weighted_average_of_fusing_each_pool_view():
-    gen = torch.Generator().manual_seed(0)
-    n_pool, n_poses = 9, 4
+    log_belief = torch.log(torch.tensor([[0.5, 0.5, 1e-9]]))
     log_prior = torch.log(torch.full((3,), 1 / 3))
-    log_belief = torch.log_softmax(3 * torch.randn((5, 3), generator=gen), 1)
-    log_post = torch.log_softmax(4 * torch.randn((n_pool, n_poses, 3), generator=gen), 2)
-    labels = torch.tensor([0, 0, 0, 1, 1, 1, 2, 2, 2])
-    valid = torch.rand((n_pool, n_poses), generator=gen) > 0.3
-    valid[6:, 2] = False  # class 2 has no view at pose 2: the expectation there is over classes 0 and 1
-    gain = expected_information_gain(
-        log_belief, PoseEvidence.from_pool(EvidencePool(log_post, valid, labels), log_prior)
-    )
-    for b in range(5):
-        for p in range(n_poses):
-            belief, total, mass = log_belief[b].exp(), 0.0, 0.0
-            for c in range(3):
-                views = [n for n in range(n_pool) if labels[n] == c and valid[n, p]]
-                if views:
-                    after = [float(entropy(fuse(log_belief[b], log_post[n, p], log_prior))) for n in views]
-                    total += float(belief[c]) * sum(after) / len(after)
-                    mass += float(belief[c])
-            expected = float(entropy(log_belief[b])) - total / mass
-            assert abs(float(gain[b, p]) - expected) < 1e-4
+    sharp = torch.log(torch.tensor([[0.98, 0.01, 0.01], [0.01, 0.98, 0.01]]))
+    flat = torch.log(torch.full((2, 3), 1 / 3))
+    terms = likelihood_terms(torch.stack([flat, sharp])[None], log_prior)  # (1, M=2, S=2, 2C)
+    weight = torch.ones((1, 2, 2))
+    gain = expected_information_gain(log_belief, terms, weight)[0]
+    assert gain[0].abs() < 1e-5 and gain[1] > 0.5  # uninformative view: no gain
+    weight[0, 1] = 0.0  # no sampled instance has that view: it counts as no gain
+    assert expected_information_gain(log_belief, terms, weight)[0, 1] == 0
+
+
+def test_fused_entropies_shortcut_equals_fusing_then_taking_the_entropy():
+    gen = torch.Generator().manual_seed(0)
+    log_prior = torch.log_softmax(torch.randn(5, generator=gen), 0)
+    log_belief = torch.log_softmax(3 * torch.randn((4, 5), generator=gen), 1)
+    log_post = torch.log_softmax(4 * torch.randn((4, 7, 5), generator=gen), 2)
+    direct = entropy(fuse(log_belief[:, None, :], log_post, log_prior))
+    shortcut = fused_entropies(log_belief, likelihood_terms(log_post, log_prior))
+    torch.testing.assert_close(shortcut, direct, atol=1e-4, rtol=1e-4)
 
 
 def _constant_agent(early_stop: bool) -> InformationGainAgent:
@@ -159,10 +148,10 @@ def _constant_agent(early_stop: bool) -> InformationGainAgent:
     n_poses = N_ELEV * N_AZIM
     bias = torch.log(torch.tensor([0.6, 0.2, 0.2])).expand(n_poses, 3).clone()
     bank = PerPoseBank(torch.zeros((n_poses, FEAT, 3)), bias, torch.zeros(FEAT), torch.ones(FEAT))
-    pool = EvidencePool(
-        bias.expand(6, n_poses, 3).clone(), torch.ones((6, n_poses), dtype=torch.bool), torch.arange(6) % 3
+    pool = EvidencePool.from_labels(
+        bias.expand(6, n_poses, 3).clone(), torch.ones((6, n_poses), dtype=torch.bool), torch.arange(6) % 3, 3
     )
-    return InformationGainAgent(bank, pool, torch.log(torch.full((3,), 1 / 3)), True, early_stop)
+    return InformationGainAgent(bank, pool, torch.log(torch.full((3,), 1 / 3)), True, early_stop, mc_samples=4)
 
 
 def test_early_stop_keeps_answer_and_pose_once_the_hypothesis_repeats():
@@ -228,20 +217,29 @@ def test_evidence_pool_is_a_small_class_balanced_sample(trained):
     rows = choose_pool(np.array([0] * 50 + [1] * 5 + [2] * 20), per_class=10, seed=0)
     assert np.bincount(np.array([0] * 50 + [1] * 5 + [2] * 20)[rows]).tolist() == [10, 5, 10]
     state = trained.load_checkpoint("best")
-    per_class = PriorConfig().evidence_per_class  # of the 30 training instances of each class
-    assert np.bincount(state["pool"]["labels"].numpy()).tolist() == [per_class] * N_CLASSES
+    assert state["pool"]["log_post"].shape == (90, N_ELEV * N_AZIM, N_CLASSES)  # 30 per class < 100
     shapes = {key: tuple(value.shape) for key, value in state["pool"].items()}
-    n_pool = per_class * N_CLASSES
-    assert shapes == {"log_post": (n_pool, 8, N_CLASSES), "valid": (n_pool, 8), "labels": (n_pool,)}  # no features
+    assert shapes == {"log_post": (90, 8, N_CLASSES), "valid": (90, 8), "labels": (90,)}  # no features
+
+
+def test_pool_sampling_follows_the_belief():
+    labels = torch.tensor([0, 0, 1, 2, 2, 2])
+    pool = EvidencePool.from_labels(torch.zeros((6, 1, 3)), torch.ones((6, 1), dtype=torch.bool), labels, 3)
+    belief = torch.tensor([[0.0, 1.0, 0.0], [0.5, 0.0, 0.5]])
+    rows = pool.sample(belief, 400, torch.Generator().manual_seed(0))
+    assert set(pool.labels[rows[0]].tolist()) == {1}
+    drawn = pool.labels[rows[1]]
+    assert set(drawn.tolist()) == {0, 2} and abs(float((drawn == 0).float().mean()) - 0.5) < 0.1
+    assert set(rows[1][drawn == 2].tolist()) == {3, 4, 5}  # every instance of a class is used
 
 
 def test_bad_options_are_one_line_errors(trained, tmp_path):
-    with pytest.raises(LarError, match=r"^--set: bad option l2=-1.0 \(must be >= 0\), gain_chunk=0 \(must be > 0\)$"):
-        PriorConfig.for_kind("sun360").with_values({"gain_chunk": "0", "l2": "-1"}, "--set")
+    with pytest.raises(LarError, match=r"^--set: bad option l2=-1.0 \(must be >= 0\), mc_samples=0 \(must be > 0\)$"):
+        PriorConfig.for_kind("sun360").with_values({"mc_samples": "0", "l2": "-1"}, "--set")
     # a run whose config.json was edited by hand is refused by name when its agent is loaded
     run = RunDir(tmp_path / "edited")
-    run.write_config({**trained.read_config(), "hparams": {**FAST.to_dict(), "gain_chunk": 2.5}})
-    with pytest.raises(LarError, match=r"edited/config.json: bad option gain_chunk=2.5 \(expected an integer\)"):
+    run.write_config({**trained.read_config(), "hparams": {**FAST.to_dict(), "mc_chunk": 2.5}})
+    with pytest.raises(LarError, match=r"edited/config.json: bad option mc_chunk=2.5 \(expected an integer\)"):
         get_method("seqdp").load_agent(run)
 
 

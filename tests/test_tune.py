@@ -74,7 +74,7 @@ def test_each_family_declares_its_search_space_beside_its_fields():
     assert isinstance(space["dropout"], Uniform) and isinstance(space["lambda"], Uniform)
     assert space["detach_target"] == Choice((True, False)) and isinstance(space["cell"], Choice)
     assert {"actor_head", "baseline", "batch_size", "view_dropout"} <= set(space)
-    assert set(tuning.declared_space(PriorConfig)) == {"lr", "l2", "evidence_per_class"}
+    assert set(tuning.declared_space(PriorConfig)) == {"lr", "l2", "mc_samples", "mc_pool_per_class"}
     assert "cell" not in tuning.declared_space(NeuralConfig)  # the single-view net has no memory
     for config_class in (LookaheadConfig, PriorConfig):  # every declared range is valid for its field
         tuning.build_space(config_class())
@@ -164,7 +164,7 @@ def test_the_same_seed_gives_the_same_trials_and_a_rerun_continues(tmp_path, pla
 
 def test_a_prior_method_is_scored_on_validation_episodes(tmp_path, planted):
     space = space_file(
-        tmp_path, {"declared": False, "search": {"l2": [1e-4, 1e-2]}, "fixed": {"epochs": 3, "evidence_per_class": 2}}
+        tmp_path, {"declared": False, "search": {"l2": [1e-4, 1e-2]}, "fixed": {"epochs": 3, "mc_samples": 4}}
     )
     result = tuning.tune(planted, "seqdp", tmp_path / "tune", n_trials=2, space_file=space, quiet=True)
     assert result.done == 2 and 0.0 <= result.best <= 1.0
@@ -191,7 +191,7 @@ def test_the_test_split_is_never_read(tmp_path, planted, monkeypatch):
     touched.clear()
     for method, spec in (
         ("single-view", {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL}),
-        ("seqdp", {"fixed": {"epochs": 2, "evidence_per_class": 2}}),
+        ("seqdp", {"fixed": {"epochs": 2, "mc_samples": 4}}),
     ):
         result = tuning.tune(
             planted,

@@ -42,14 +42,9 @@ def _valid_views(split: SplitData) -> np.ndarray:
 
 
 def _views(split: SplitData, rows: np.ndarray, device: torch.device) -> torch.Tensor:
-    """The float32 features of some instances at every pose, pose-major (P, B, F).
-
-    Pose-major is the layout the bank's batched matrix product reads; converting from the
-    file's float16 and transposing happen in the same single copy.
-    """
-    chunk = torch.from_numpy(split.feats[rows]).to(device)
-    chunk = chunk.reshape(len(rows), -1, chunk.shape[-1])
-    return torch.empty((chunk.shape[1], len(rows), chunk.shape[2]), device=device).copy_(chunk.transpose(0, 1))
+    """The float32 features of some instances at every pose, (B, P, F)."""
+    chunk = split.feats[rows]
+    return torch.from_numpy(chunk.reshape(len(rows), -1, chunk.shape[-1])).to(device).float()
 
 
 @dataclass
@@ -66,14 +61,9 @@ class PerPoseBank:
         return int(self.weight.shape[0])
 
     def logits_all_poses(self, views: torch.Tensor) -> torch.Tensor:
-        """(P, B, F) views of whole instances -> (P, B, C) logits: ((x - mean) / std) W + b.
-
-        The standardisation is folded into the weights (W / std, b - (mean / std) W), a (P, F, C)
-        tensor, so the far larger views are read once by one batched product and never rewritten.
-        """
-        scaled = self.weight / self.std[:, None]
-        shift = self.bias - torch.einsum("f,pfc->pc", self.mean, scaled)
-        return torch.baddbmm(shift[:, None, :], views, scaled)
+        """(B, P, F) views of whole instances -> (P, B, C) logits, every pose in one bmm."""
+        x = ((views - self.mean) / self.std).transpose(0, 1)
+        return torch.baddbmm(self.bias[:, None, :], x, self.weight)
 
     def log_posteriors(self, feats: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """log p(class | view, pose) for single views, (B, F) at (B,) cells -> (B, C).
@@ -178,7 +168,7 @@ def train_bank(
     bank = PerPoseBank.from_state(state, dev)
     bank.weight.requires_grad_(True)
     bank.bias.requires_grad_(True)
-    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=config.lr, fused=True)  # one kernel, not ten per step
+    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=config.lr)
     if state["optimizer"] is not None:
         optimizer.load_state_dict(state["optimizer"])
     best = PerPoseBank(state["best_weight"].to(dev), state["best_bias"].to(dev), bank.mean, bank.std)
@@ -247,23 +237,50 @@ def train_bank(
 
 @dataclass
 class EvidencePool:
-    """Per-pose posteriors of a few training instances per class: what a view could show.
+    """Per-pose posteriors of training instances, sorted by class: the Monte Carlo samples.
 
-    The information criterion of the prior methods averages over them (class by class), so
-    they replace the training features at test time: a few MB instead of GB.
+    Sampling "a training instance in proportion to the current belief" is done as: draw a class
+    from the belief, then one of the pool's instances of that class uniformly. That makes the
+    class balance of the pool irrelevant, so a few instances per class suffice.
     """
 
     log_post: torch.Tensor  # (N, P, C) log p(class | view of instance n at pose p, p)
     valid: torch.Tensor  # (N, P) bool: the view exists
-    labels: torch.Tensor  # (N,) long
+    labels: torch.Tensor  # (N,) long, sorted ascending
+    class_start: torch.Tensor  # (C,) long: first pool row of each class
+    class_count: torch.Tensor  # (C,) long: pool rows of each class
+
+    @classmethod
+    def from_labels(
+        cls, log_post: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor, n_classes: int
+    ) -> EvidencePool:
+        order = torch.argsort(labels, stable=True)
+        labels = labels[order]
+        count = torch.bincount(labels, minlength=n_classes)
+        start = torch.cumsum(count, 0) - count
+        return cls(log_post[order].float(), valid[order], labels, start, count)
+
+    def sample(self, belief: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+        """(B, C) class probabilities -> (B, n) pool rows drawn in proportion to the belief."""
+        present = (self.class_count > 0).to(belief.dtype)
+        weights = belief * present
+        weights = torch.where(weights.sum(1, keepdim=True) > 0, weights, present.expand_as(weights))
+        classes = torch.multinomial(weights, n, replacement=True, generator=generator)
+        offset = torch.rand(classes.shape, generator=generator, device=belief.device)
+        count = self.class_count[classes]
+        return self.class_start[classes] + (offset * count).long().clamp(max=count - 1)
 
     def state(self) -> dict[str, torch.Tensor]:
         """Stored as float16 log-posteriors (clamped so no -inf is rounded into the file)."""
         return {"log_post": self.log_post.clamp(min=-60.0).half(), "valid": self.valid, "labels": self.labels}
 
     @classmethod
-    def from_state(cls, state: dict[str, torch.Tensor], device: str | torch.device = "cpu") -> EvidencePool:
-        return cls(state["log_post"].to(device).float(), state["valid"].to(device), state["labels"].to(device))
+    def from_state(
+        cls, state: dict[str, torch.Tensor], n_classes: int, device: str | torch.device = "cpu"
+    ) -> EvidencePool:
+        return cls.from_labels(
+            state["log_post"].to(device), state["valid"].to(device), state["labels"].to(device), n_classes
+        )
 
 
 def choose_pool(labels: np.ndarray, per_class: int, seed: int) -> np.ndarray:
@@ -286,4 +303,4 @@ def build_pool(bank: PerPoseBank, train: SplitData, rows: np.ndarray, n_classes:
             parts.append(torch.log_softmax(bank.logits_all_poses(_views(train, chunk, device)), -1).transpose(0, 1))
     log_post = torch.cat(parts) if parts else torch.zeros((0, bank.n_poses, n_classes))
     valid = torch.from_numpy(_valid_views(train)[rows]).to(device)
-    return EvidencePool(log_post, valid, torch.from_numpy(train.labs[rows]).to(device))
+    return EvidencePool.from_labels(log_post, valid, torch.from_numpy(train.labs[rows]).to(device), n_classes)

@@ -14,27 +14,20 @@ differs only by two switches:
 The next view is chosen greedily among the moves the environment allows, maximising the
 expected information gain about the class: the mutual information between the class and the
 view at the candidate pose, taking the current belief as the class prior,
-``H(b) - E[H(b')]`` with ``b' ∝ b · p(c | x', pose') / p(c)``. The expectation runs over what
-the view could show: a class c with probability b_c, then a view of that class at that pose,
-represented by the evidence pool (the posteriors of K training instances per class at every
-pose, their own coordinates taken as world coordinates). The sum over classes is exact and
-the views of a class are averaged, so the estimate is deterministic and every candidate move
-of every episode is scored on the same evidence. A pose already visited has a gain of exactly
-zero (its view is known), and its evidence is not fused twice.
-
-It used to be a Monte Carlo estimate (32 pool instances drawn per episode and step in
-proportion to the belief): gathering those draws' posteriors for every candidate move was
-most of the methods' evaluation time. Averaging the pool exactly turns the work into one
-matrix product per chunk of episodes over every pose at once (see :func:`expected_entropies`).
+``H(b) - E[H(b')]`` with ``b' ∝ b · p(c | x', pose') / p(c)``. The expectation is estimated by
+Monte Carlo: draw training instances in proportion to the belief (a class from b, then an
+instance of it), read their posteriors at the candidate pose (the instance's own coordinates as
+world coordinates), average the entropy after the update. The same draws serve every candidate
+move of an episode (common random numbers), so moves are compared on the same samples. A pose
+already visited has a gain of exactly zero (its view is known), and its evidence is not fused
+twice.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import ClassVar, cast
 
 import torch
-import torch.nn.functional as F
 
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
@@ -47,9 +40,8 @@ from lar_cli.training.context import TrainContext
 
 
 def entropy(log_p: torch.Tensor) -> torch.Tensor:
-    """Shannon entropy (nats) of log-distributions over the last axis (0 · log 0 taken as 0)."""
-    p = log_p.exp()
-    return -torch.where(p > 0, p * log_p, torch.zeros_like(p)).sum(-1)
+    """Shannon entropy (nats) of log-distributions over the last axis."""
+    return -(log_p.exp() * log_p).sum(-1)
 
 
 def fuse(log_belief: torch.Tensor, log_view: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
@@ -57,62 +49,48 @@ def fuse(log_belief: torch.Tensor, log_view: torch.Tensor, log_prior: torch.Tens
     return torch.log_softmax(log_belief + log_view - log_prior, dim=-1)
 
 
-@dataclass
-class PoseEvidence:
-    """The evidence pool as the information criterion reads it: pose-major, computed once.
+def likelihood_terms(log_post: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
+    """(..., C) log-posteriors -> (..., 2C): the ratio r = p(c | x) / p(c) and r · log r.
 
-    For each pose p and pool instance n with posterior q = p(c | x_n, p): the likelihood ratio
-    r = q / p(c) and r · log r over the classes, and the weight of the instance in its class's
-    average at that pose (1 / the number of its class's instances with a view there; 0 where
-    it has none). ``covered`` marks the classes with any evidence at a pose.
+    These are all :func:`fused_entropies` needs of a piece of evidence, so the evidence pool is
+    turned into them once, not at every step of every episode.
     """
-
-    ratio: torch.Tensor  # (P, N, C)
-    ratio_log_ratio: torch.Tensor  # (P, N, C)
-    share: torch.Tensor  # (P, N)
-    labels: torch.Tensor  # (N,)
-    covered: torch.Tensor  # (P, C) float, 1 where the class has a view at the pose
-
-    @classmethod
-    def from_pool(cls, pool: EvidencePool, log_prior: torch.Tensor) -> PoseEvidence:
-        log_ratio = (pool.log_post - log_prior).transpose(0, 1).contiguous()  # (P, N, C)
-        ratio = log_ratio.exp()
-        valid = pool.valid.T.to(ratio.dtype)  # (P, N)
-        onehot = F.one_hot(pool.labels, len(log_prior)).to(ratio.dtype)  # (N, C)
-        per_class = valid @ onehot  # (P, C): instances of each class with a view at each pose
-        share = valid / per_class[:, pool.labels].clamp(min=1.0)
-        return cls(ratio, ratio * log_ratio, share, pool.labels, (per_class > 0).to(ratio.dtype))
+    log_ratio = log_post - log_prior
+    ratio = log_ratio.exp()
+    return torch.cat([ratio, ratio * log_ratio], dim=-1)
 
 
-def expected_entropies(log_belief: torch.Tensor, evidence: PoseEvidence) -> tuple[torch.Tensor, torch.Tensor]:
-    """Expected entropy after one more view, at every pose: (B, C) -> (P, B), and the belief
-    mass of the classes with evidence there (P, B) that the expectation was taken over.
+def fused_entropies(log_belief: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
+    """Entropy of ``fuse(belief, e)`` for K pieces of evidence per episode: (B, C), (B, K, 2C) -> (B, K).
 
-    With u = b · r the fused posterior is u / Σu, so its entropy is
-    H = log Σu − (r · (b log b) + (r log r) · b) / Σu: three contractions over the classes,
-    done for every pose and pool instance as two matrix products, instead of a fusion and an
-    entropy per piece of evidence. The expectation weighs each instance by its class's belief
-    over the number of that class's instances at the pose.
+    With u = b · r the fused posterior is u / Σu, so H = log Σu − Σ u log u / Σu, and
+    Σ u log u = r · (b log b) + (r log r) · b. That is three contractions over the classes,
+    one batched matrix product, instead of a log-softmax and an entropy per piece of evidence:
+    the Monte Carlo estimate reads its samples once.
     """
-    n_poses, n_pool, n_classes = evidence.ratio.shape
     belief = log_belief.exp()
-    with_self_info = torch.cat([belief, torch.special.xlogy(belief, belief)]).T  # (C, 2B)
-    total, cross = (evidence.ratio.reshape(-1, n_classes) @ with_self_info).reshape(n_poses, n_pool, 2, -1).unbind(2)
-    own = (evidence.ratio_log_ratio.reshape(-1, n_classes) @ belief.T).reshape(n_poses, n_pool, -1)
-    total = total.clamp(min=torch.finfo(total.dtype).tiny)
-    after = torch.log(total) - (cross + own) / total  # (P, N, B)
-    weight = evidence.share[:, :, None] * belief.T[evidence.labels][None]  # (P, N, B)
-    return (after * weight).sum(1), evidence.covered @ belief.T
+    zero = torch.zeros_like(belief)
+    project = torch.stack(
+        [torch.cat([belief, zero], 1), torch.cat([belief * log_belief, zero], 1), torch.cat([zero, belief], 1)],
+        dim=2,
+    )  # (B, 2C, 3)
+    total, cross, self_info = torch.bmm(terms, project).unbind(-1)
+    return torch.log(total) - (cross + self_info) / total
 
 
-def expected_information_gain(log_belief: torch.Tensor, evidence: PoseEvidence) -> torch.Tensor:
-    """The expected entropy reduction of a view at every pose, (B, C) -> (B, P).
+def expected_information_gain(log_belief: torch.Tensor, terms: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Monte Carlo estimate of the entropy reduction of each candidate view, (B, M).
 
-    A pose where no class the belief holds possible has evidence gets a gain of zero.
+    ``log_belief`` (B, C); ``terms`` (B, M, S, 2C): :func:`likelihood_terms` of S sampled
+    training instances at each of M candidate poses; ``weight`` (B, M, S): 1 where that view
+    exists. A candidate none of whose samples has a view there gets a gain of zero.
     """
-    expected, mass = expected_entropies(log_belief, evidence)
-    gain = entropy(log_belief)[None, :] - expected / mass.clamp(min=torch.finfo(mass.dtype).tiny)
-    return torch.where(mass > 0, gain, torch.zeros_like(gain)).T
+    batch, n_moves, n_samples, _ = terms.shape
+    after = fused_entropies(log_belief, terms.reshape(batch, n_moves * n_samples, -1))
+    after = after.reshape(batch, n_moves, n_samples)
+    seen = weight.sum(-1)
+    gain = entropy(log_belief)[:, None] - (after * weight).sum(-1) / seen.clamp(min=1.0)
+    return torch.where(seen > 0, gain, torch.zeros_like(gain))
 
 
 class InformationGainAgent:
@@ -125,20 +103,28 @@ class InformationGainAgent:
         log_prior: torch.Tensor,
         fuse_views: bool,
         early_stop: bool,
+        mc_samples: int,
         chunk: int = 256,
+        seed: int = 0,
     ):
-        self.bank, self.log_prior = bank, log_prior
-        self.evidence = PoseEvidence.from_pool(pool, log_prior)
-        self.fuse_views, self.early_stop, self.chunk = fuse_views, early_stop, chunk
+        self.bank, self.pool, self.log_prior = bank, pool, log_prior
+        self.terms = likelihood_terms(pool.log_post, log_prior).flatten(0, 1)  # (N * P, 2C)
+        self.valid = pool.valid.flatten().to(self.terms.dtype)  # (N * P,)
+        self.fuse_views, self.early_stop = fuse_views, early_stop
+        self.mc_samples, self.chunk, self.seed = mc_samples, chunk, seed
 
-    def information_gains(self, log_belief: torch.Tensor, target_cells: torch.Tensor) -> torch.Tensor:
-        """(B, C) beliefs, (B, M) candidate cells -> (B, M) expected gains, in bounded chunks."""
-        gains = [
-            expected_information_gain(log_belief[lo : lo + self.chunk], self.evidence).gather(
-                1, target_cells[lo : lo + self.chunk]
-            )
-            for lo in range(0, len(log_belief), self.chunk)
-        ]
+    def information_gains(
+        self, log_belief: torch.Tensor, target_cells: torch.Tensor, generator: torch.Generator
+    ) -> torch.Tensor:
+        """(B, C) beliefs, (B, M) candidate cells -> (B, M) estimated gains."""
+        gains = []
+        for lo in range(0, len(log_belief), self.chunk):
+            belief, targets = log_belief[lo : lo + self.chunk], target_cells[lo : lo + self.chunk]
+            rows = self.pool.sample(belief.exp(), self.mc_samples, generator)[:, None, :]  # (b, 1, S)
+            pool_rows = (rows * self.bank.n_poses + targets[:, :, None]).reshape(-1)  # (b * M * S,)
+            terms = self.terms.index_select(0, pool_rows).reshape(*targets.shape, self.mc_samples, -1)
+            weight = self.valid.index_select(0, pool_rows).reshape(terms.shape[:-1])  # (b, M, S)
+            gains.append(expected_information_gain(belief, terms, weight))
         return torch.cat(gains)
 
     def choose(
@@ -148,11 +134,12 @@ class InformationGainAgent:
         cells: torch.Tensor,
         log_belief: torch.Tensor,
         visited: torch.Tensor,
+        generator: torch.Generator,
     ) -> torch.Tensor:
         """The next cell of each episode, (B,): the allowed move of largest expected gain."""
         every_move = torch.arange(env.n_moves, device=env.device)
         targets = env.move_cells(cells[:, None], every_move)  # (B, M)
-        gains = self.information_gains(log_belief, targets)
+        gains = self.information_gains(log_belief, targets, generator)
         gains = torch.where(visited.gather(1, targets), torch.zeros_like(gains), gains)
         gains = gains.masked_fill(~env.move_mask_cells(instances, cells), -torch.inf)
         return targets.gather(1, gains.argmax(dim=1, keepdim=True)).squeeze(1)
@@ -166,8 +153,10 @@ class InformationGainAgent:
         greedy: bool = True,
         generator: torch.Generator | None = None,
     ) -> Rollout:
-        """Episodes of T steps. The policy is always the arg-max of the gain, and nothing is
-        drawn at random (``greedy`` and ``generator`` are accepted for the common contract)."""
+        """Episodes of T steps. The policy is always the arg-max of the gain (``greedy`` is
+        accepted for the common contract); the only randomness is the Monte Carlo draws."""
+        if generator is None:
+            generator = torch.Generator(device=env.device).manual_seed(self.seed)
         batch, every = len(instances), torch.arange(len(instances), device=env.device)
         cells = env.cell(starts)
         visited = torch.zeros((batch, env.n_elev * env.n_azim), dtype=torch.bool, device=env.device)
@@ -179,7 +168,7 @@ class InformationGainAgent:
             idx = running.nonzero().squeeze(1)
             if len(idx):
                 old = belief[idx]
-                new_cells = self.choose(env, instances[idx], cells[idx], old, visited[idx])
+                new_cells = self.choose(env, instances[idx], cells[idx], old, visited[idx], generator)
                 view = self.bank.log_posteriors(env.observe_cells(instances[idx], new_cells), new_cells)
                 if self.fuse_views:
                     fresh = ~visited[idx, new_cells]
@@ -216,7 +205,7 @@ class PriorActiveMethod(Method):
             context.device,
             context.quiet,
         )
-        rows = choose_pool(context.train.labs, config.evidence_per_class, context.seed)
+        rows = choose_pool(context.train.labs, config.mc_pool_per_class, context.seed)
         pool = build_pool(bank, context.train, rows, n_classes)
         prior = class_prior(torch.from_numpy(context.train.labs), n_classes).clamp(min=1e-6)
         context.run.save_checkpoint(
@@ -238,11 +227,13 @@ class PriorActiveMethod(Method):
         log_prior = state["log_prior"].float()
         return InformationGainAgent(
             bank=PerPoseBank.from_state(state["bank"], device),
-            pool=EvidencePool.from_state(state["pool"], device),
+            pool=EvidencePool.from_state(state["pool"], len(log_prior), device),
             log_prior=log_prior,
             fuse_views=self.fuse_views,
             early_stop=self.early_stop,
-            chunk=config.gain_chunk,
+            mc_samples=config.mc_samples,
+            chunk=config.mc_chunk,
+            seed=int(run_config.get("seed", 0)),
         )
 
 

@@ -268,7 +268,7 @@ class LookaheadConfig(PolicyConfig):
 
 @dataclass(frozen=True)
 class PriorConfig(Config):
-    """The prior per-pose methods (Transinformation, SeqDP): the classifier bank and its evidence pool."""
+    """The prior per-pose methods (Transinformation, SeqDP): classifier bank and Monte Carlo."""
 
     lr: float = option(
         1e-3, "Adam learning rate of the per-pose classifiers", bound=POSITIVE, space=LogUniform(1e-4, 1e-2)
@@ -284,12 +284,11 @@ class PriorConfig(Config):
         5, "stop when no pose's validation log-loss improved for this many epochs", bound=NON_NEGATIVE
     )
     batch_size: int = option(128, "training instances (each with all its poses) per step", bound=POSITIVE)
-    evidence_per_class: int = option(
-        8,
-        "training instances per class whose views at every pose stand for what a view could show (<= 0: all)",
-        space=Choice((4, 8, 16)),
+    mc_samples: int = option(32, "Monte Carlo draws per episode and step", bound=POSITIVE, space=Choice((16, 32, 64)))
+    mc_pool_per_class: int = option(
+        100, "training instances per class kept for the draws (<= 0: all)", space=Choice((50, 100, 200))
     )
-    gain_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)", bound=POSITIVE)
+    mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)", bound=POSITIVE)
 
 
 FAMILIES: dict[str, type[Config]] = {

@@ -9,14 +9,18 @@
 
 Every extractor maps a batch of RGB uint8 views (B, h, w, 3) to float32 features (B, dim).
 Weight-free extractors are cheap and picklable, so the pipeline runs them inside its worker
-processes; torch models run in the main process on batches, overlapping the workers.
+processes; CNNs run in the main process on batches, overlapping the workers, with one of two
+runtimes: torch (eager, any device) or OpenVINO (CPU only, the same network converted after its
+weights are loaded; several times faster there). ``auto`` picks OpenVINO on a CPU when it is
+installed.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Protocol
@@ -32,6 +36,8 @@ from lar_cli.core.provenance import sha256_file
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PRECISIONS = ("auto", "bf16", "fp32")
+RUNTIMES = ("auto", "torch", "openvino")
+OPENVINO_INSTALL = "pip install 'lar[openvino]'"
 OFFLINE_VARIABLE = "LAR_OFFLINE"
 
 
@@ -43,15 +49,41 @@ class FeatureExtractor(Protocol):
     weights_sha256: str  # "" when no weight file was used
     weights_label: str  # "none", "random (seed N)" or the weight file's name
     in_worker: bool  # cheap and picklable: run it in the worker processes
+    runtime: str  # what computes the features: "numpy", "torch" or "openvino"
+    runtime_label: str  # the runtime with its version and precision, for provenance
 
     def __call__(self, views: np.ndarray) -> np.ndarray: ...
+
+    def submit(self, views: np.ndarray, batch_size: int) -> Callable[[], np.ndarray]: ...
+
+
+class BatchedExtractor:
+    """Features of many views in fixed batches: a panorama's views are always cut the same way,
+    so its features never depend on what else was in flight (a resumed or sharded run gives
+    identical numbers)."""
+
+    def __call__(self, views: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def submit(self, views: np.ndarray, batch_size: int) -> Callable[[], np.ndarray]:
+        """Start computing the features of ``views``; the returned function hands them over.
+
+        Synchronous here (computed now); an asynchronous runtime returns while its requests
+        run, so the caller can submit the next panorama before collecting this one.
+        """
+        feats = np.concatenate([self(views[i : i + batch_size]) for i in range(0, len(views), batch_size)])
+        return lambda: feats
 
 
 # --------------------------------------------------------------------------- weight-free ones
 
 
+def _numpy_label() -> str:
+    return f"numpy {np.__version__}"
+
+
 @dataclass
-class HogExtractor:
+class HogExtractor(BatchedExtractor):
     """HOG (Dalal & Triggs layout: 16-px cells on the grey view resized to 64 x 64, 9 unsigned
     orientation bins, 2 x 2-cell blocks, L2-Hys; 324-d) plus a joint 4 x 4 x 4 RGB histogram
     (64-d): shape and colour, no weights, any view size.
@@ -65,6 +97,8 @@ class HogExtractor:
     weights_sha256: str = ""
     weights_label: str = "none"
     in_worker: bool = True
+    runtime: str = "numpy"
+    runtime_label: str = field(default_factory=_numpy_label)
 
     def __call__(self, views: np.ndarray) -> np.ndarray:
         grey = np.stack([_grey64(v) for v in views])
@@ -140,7 +174,7 @@ def colour_histograms(views: np.ndarray, levels: int = 4) -> np.ndarray:
 
 
 @dataclass
-class PixelExtractor:
+class PixelExtractor(BatchedExtractor):
     """The view averaged down to 8 x 8 RGB in [0, 1] (192-d): a feature nobody has to trust."""
 
     name: str = "pixels"
@@ -148,6 +182,8 @@ class PixelExtractor:
     weights_sha256: str = ""
     weights_label: str = "none"
     in_worker: bool = True
+    runtime: str = "numpy"
+    runtime_label: str = field(default_factory=_numpy_label)
 
     def __call__(self, views: np.ndarray) -> np.ndarray:
         small = [cv2.resize(v, (8, 8), interpolation=cv2.INTER_AREA) for v in views]
@@ -343,7 +379,29 @@ def build_torchvision_model(model_name: str, weight_path: Path | None, seed: int
     return model.eval()
 
 
-class TorchExtractor:
+def imagenet_input(model: Any) -> Any:
+    """``model`` behind ImageNet normalisation of RGB uint8 views (B, h, w, 3).
+
+    Part of the network, so both runtimes compute the same function of the same pixels and
+    OpenVINO fuses the normalisation into its first convolution. Channels-last for free: the
+    (B, 3, h, w) permute of an (B, h, w, 3) array has channels-last strides.
+    """
+    import torch
+
+    class ImageNetInput(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.net = model
+            self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255)
+            self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255)
+
+        def forward(self, views: torch.Tensor) -> torch.Tensor:
+            return self.net((views.permute(0, 3, 1, 2).float() - self.mean) / self.std)
+
+    return ImageNetInput().eval()
+
+
+class TorchExtractor(BatchedExtractor):
     """A torchvision classifier cut before its last linear layer, run on batches.
 
     bf16 autocast with channels-last tensors and BatchNorm folded into the convolutions is
@@ -352,6 +410,7 @@ class TorchExtractor:
     """
 
     in_worker = False
+    runtime = "torch"
 
     def __init__(
         self,
@@ -378,20 +437,47 @@ class TorchExtractor:
         self.dim = _replace_classifier(model)
         self.device = torch.device(device)
         self.precision = resolve_precision(precision, device)
-        self.model = _fold_batchnorm(model).to(self.device, memory_format=torch.channels_last)
-        self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1) * 255
-        self._std = torch.tensor(IMAGENET_STD, device=self.device).view(1, 3, 1, 1) * 255
+        self.runtime_label = f"torch {torch.__version__} ({self.precision}, {device})"
+        folded = _fold_batchnorm(model).to(memory_format=torch.channels_last)
+        self.model = imagenet_input(folded).to(self.device)
 
     def __call__(self, views: np.ndarray) -> np.ndarray:
         import torch
 
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(views)).to(self.device)
-            x = x.permute(0, 3, 1, 2).float().sub_(self._mean).div_(self._std)
-            x = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
                 out = self.model(x)
             return out.float().cpu().numpy()
+
+
+def openvino_module() -> Any | None:
+    """The ``openvino`` package, or None where it is not installed (it is an optional extra)."""
+    try:
+        return importlib.import_module("openvino")
+    except ImportError:
+        return None
+
+
+def resolve_runtime(runtime: str, device: str, name: str) -> str:
+    """Which runtime runs backbone ``name``: ``auto`` is OpenVINO on a CPU where it is installed
+    (several times faster there), torch otherwise and on CUDA; weight-free backbones need none."""
+    if runtime not in RUNTIMES:
+        raise LarError(f"unknown runtime '{runtime}' (choose from {', '.join(RUNTIMES)})")
+    if name in WEIGHT_FREE:
+        if runtime != "auto":
+            raise LarError(f"backbone '{name}' runs no network; drop --runtime")
+        return "numpy"
+    on_cuda = device.startswith("cuda")
+    if runtime == "openvino":
+        if on_cuda:
+            raise LarError("--runtime openvino runs on the CPU; use --runtime torch with --device cuda")
+        if openvino_module() is None:
+            raise LarError(f"--runtime openvino needs the openvino package: {OPENVINO_INSTALL}")
+        return "openvino"
+    if runtime == "auto" and not on_cuda and openvino_module() is not None:
+        return "openvino"
+    return "torch"
 
 
 # -------------------------------------------------------------------------------- registry
@@ -410,16 +496,32 @@ def build_extractor(
     seed: int = 0,
     offline: bool = False,
     quiet: bool = False,
+    runtime: str = "auto",
+    cache_dir: Path | None = None,
 ) -> FeatureExtractor:
-    """The extractor called ``name``: a weight-free one, else a torchvision classifier.
+    """The extractor called ``name``: a weight-free one, else a torchvision classifier run by
+    ``runtime`` (see :func:`resolve_runtime`).
 
     ``offline`` forbids downloading missing ImageNet weights; ``quiet`` hides the download's
-    progress bar (see :func:`find_weights`).
+    progress bar (see :func:`find_weights`). ``cache_dir`` keeps OpenVINO's compiled network,
+    so a job that resumes does not compile it again.
     """
+    chosen = resolve_runtime(runtime, device, name)
     if name in WEIGHT_FREE:
         if weights not in (None, "", "random"):
             raise LarError(f"backbone '{name}' uses no weights; drop --weights")
         return WEIGHT_FREE[name]()
-    return TorchExtractor(
+    torch_extractor = TorchExtractor(
         name, weights=weights, device=device, precision=precision, seed=seed, offline=offline, quiet=quiet
     )
+    if chosen == "torch":
+        return torch_extractor
+    from lar_cli.data.openvino_runtime import ConversionFailed, OpenVinoExtractor
+
+    try:
+        return OpenVinoExtractor(torch_extractor, precision, cache_dir)
+    except ConversionFailed as exc:
+        if runtime == "openvino":
+            raise LarError(f"OpenVINO cannot run backbone '{name}' ({exc}); use --runtime torch") from None
+        note(f"warning: OpenVINO cannot run backbone '{name}' ({exc}); running it with torch")
+        return torch_extractor

@@ -8,6 +8,7 @@ import click
 
 from lar_cli.cli.common import quiet_option
 from lar_cli.core.errors import LarError
+from lar_cli.data.features import RUNTIMES
 from lar_cli.data.sun360 import (
     PrepareSummary,
     Sun360Config,
@@ -90,6 +91,13 @@ def report(summary: PrepareSummary) -> str:
     default="auto",
     show_default=True,
     help="auto: bf16 where the hardware is fast at it.",
+)
+@click.option(
+    "--runtime",
+    type=click.Choice(RUNTIMES),
+    default=_DEFAULT.runtime,
+    show_default=True,
+    help="What runs the CNN; auto: OpenVINO on the CPU when installed (pip install 'lar[openvino]'), else torch.",
 )
 @click.option(
     "--thumbnails",

@@ -13,7 +13,7 @@ import numpy as np
 from lar_cli.core.errors import LarError
 from lar_cli.core.progress import progress
 from lar_cli.core.provenance import provenance, sha256_file
-from lar_cli.data.features import FeatureExtractor, build_extractor
+from lar_cli.data.features import RUNTIMES, FeatureExtractor, build_extractor
 from lar_cli.data.motions import block_motions
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.sun360.inventory import (
@@ -24,8 +24,8 @@ from lar_cli.data.sun360.inventory import (
     scan_panoramas,
     write_manifest,
 )
-from lar_cli.data.sun360.parts import PartStore
-from lar_cli.data.sun360.rendering import RenderSpec, default_workers, extract, rendered_stream
+from lar_cli.data.sun360.parts import PartStore, parts_dir_for
+from lar_cli.data.sun360.rendering import RenderSpec, default_workers, featurised, rendered_stream
 from lar_cli.data.sun360.shards import shard_rows
 from lar_cli.data.viewgrid import SPLITS, GridSpec, ViewGridMeta, write_instances
 
@@ -41,6 +41,7 @@ class Sun360Config:
     weights: str | None = None
     offline: bool = False  # never download missing ImageNet weights (LAR_OFFLINE=1 too)
     precision: str = "auto"
+    runtime: str = "auto"  # torch, openvino, or auto: OpenVINO on a CPU where it is installed
     thumbnails: int = 0
     train_fraction: float = 0.8
     val_fraction: float = 0.1  # of the training part
@@ -60,6 +61,7 @@ class Sun360Config:
             (0 < self.fov_deg < 180, f"--fov must be between 0 and 180 deg, got {self.fov_deg}"),
             (self.view_size >= 8, f"--view-size must be at least 8 pixels, got {self.view_size}"),
             (self.thumbnails >= 0, f"--thumbnails must be 0 or a size, got {self.thumbnails}"),
+            (self.runtime in RUNTIMES, f"--runtime must be one of {', '.join(RUNTIMES)}, got '{self.runtime}'"),
             (self.batch_size >= 1, f"--batch-size must be at least 1, got {self.batch_size}"),
             (self.workers is None or self.workers >= 0, f"--workers must be >= 0: {self.workers}"),
             (min(self.grid) >= 1, f"--grid sizes must be positive, got {self.grid}"),
@@ -91,10 +93,11 @@ class Sun360Config:
 
     def job_key(self) -> dict[str, Any]:
         """The options that change the output (not how many workers compute it, nor whether
-        the weights could be downloaded: their sha256 is part of the job anyway)."""
+        the weights could be downloaded: their sha256 is part of the job anyway; nor the
+        runtime asked for: the job pins the one ``auto`` resolved to)."""
         key = asdict(self)
-        key.pop("workers")
-        key.pop("offline")
+        for name in ("workers", "offline", "runtime"):
+            key.pop(name)
         return key
 
 
@@ -134,13 +137,22 @@ def prepare_sun360(
         config.seed,
         offline=config.offline,
         quiet=quiet,
+        runtime=config.runtime,
+        cache_dir=parts_dir_for(out_path) / "openvino-cache",
     )
     manifest_path = manifest_path_for(out_path)
     write_manifest(manifest_path, entries)
     manifest_sha = sha256_file(manifest_path)
     grid = sun360_grid(*config.grid)
     rows = shard_rows(len(entries), config.shard)
-    job = {"config": config.job_key(), "manifest_sha256": manifest_sha, "weights_sha256": extractor.weights_sha256}
+    # The runtime is pinned: features of torch and OpenVINO agree to cosine > 0.999, not to
+    # the bit, and one file's features come from one runtime (its provenance says which).
+    job = {
+        "config": config.job_key(),
+        "manifest_sha256": manifest_sha,
+        "weights_sha256": extractor.weights_sha256,
+        "runtime": extractor.runtime,
+    }
     store = PartStore(out_path, job)
     todo = [r for r in rows if not store.done(r)]
     tasks = [(r, pano_root / entries[r].path) for r in todo]
@@ -182,13 +194,11 @@ def _render_parts(
         workers = default_workers(extractor, config.device)
     # closing: an interruption here (Ctrl-C during the CNN) stops the workers now, not at exit
     with contextlib.closing(rendered_stream(spec, tasks, workers)) as stream:
-        for result in progress(stream, total=len(tasks), desc="panoramas", quiet=quiet):
+        done = featurised(stream, extractor, config.batch_size)
+        for result, feats in progress(done, total=len(tasks), desc="panoramas", quiet=quiet):
             if result.error:
                 store.save_skip(result.row, result.error)
                 continue
-            feats = result.feats
-            if feats is None:
-                feats = extract(extractor, result.views, config.batch_size)
             store.save(result.row, feats.reshape(*grid.shape, -1).astype(np.float16), result.thumbs)
 
 
@@ -216,6 +226,7 @@ def _meta(
         provenance=provenance(asdict(config), {"manifest": manifest_sha, "weights": extractor.weights_sha256}),
         extra={
             "weights": extractor.weights_label,
+            "runtime": extractor.runtime_label,
             "manifest_sha256": manifest_sha,
             "skipped": dict(sorted(skipped.items())),
         },

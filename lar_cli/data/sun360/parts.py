@@ -18,6 +18,11 @@ from lar_cli.core.errors import file_error
 from lar_cli.core.provenance import write_json_atomic
 
 
+def parts_dir_for(out_path: Path) -> Path:
+    """``OUT.h5.parts/``: where the job writing ``out_path`` keeps what a resume needs."""
+    return out_path.with_name(out_path.name + ".parts")
+
+
 class PartStore:
     """Finished panoramas of one job, one small file each, in ``OUT.h5.parts/``.
 
@@ -25,7 +30,7 @@ class PartStore:
     """
 
     def __init__(self, out_path: Path, job: dict[str, Any]):
-        self.dir = out_path.with_name(out_path.name + ".parts")
+        self.dir = parts_dir_for(out_path)
         self.dir.mkdir(parents=True, exist_ok=True)
         # A job killed while writing the final file leaves its temporary sibling behind
         # (atomic_path cannot clean up after SIGKILL); one job per output, so it is stale.
@@ -34,11 +39,13 @@ class PartStore:
         job_file = self.dir / "job.json"
         if job_file.is_file():
             previous = json.loads(job_file.read_text(encoding="utf-8"))
-            if previous != json.loads(json.dumps(job, default=str)):
+            previous.setdefault("runtime", "torch")  # jobs begun before runtimes were pinned ran torch
+            current = json.loads(json.dumps(job, default=str))
+            if previous != current:
                 raise file_error(
                     self.dir,
-                    "holds an unfinished job with other options or inputs; rerun it with the "
-                    "same options, or delete the folder to start over",
+                    f"holds an unfinished job with other options or inputs ({_differences(previous, current)}); "
+                    "rerun it with the same options, or delete the folder to start over",
                 )
         else:
             write_json_atomic(job_file, job)
@@ -74,3 +81,16 @@ class PartStore:
 
     def remove(self) -> None:
         shutil.rmtree(self.dir)
+
+
+def _differences(previous: dict[str, Any], current: dict[str, Any]) -> str:
+    """What changed between two jobs, e.g. ``runtime: openvino, now torch; view_size``: the
+    options one level down (``config``) by name, so the user knows which one to restore."""
+    changed = []
+    for key in sorted(set(previous) | set(current)):
+        old, new = previous.get(key), current.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            changed += [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+        elif old != new:
+            changed.append(f"{key}: {old}, now {new}" if isinstance(new, str) and isinstance(old, str) else key)
+    return "; ".join(changed)

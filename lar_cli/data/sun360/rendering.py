@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import collections
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -132,10 +132,27 @@ def rendered_stream(spec: RenderSpec, tasks: list[tuple[int, Path]], workers: in
         ) from None
 
 
-def extract(extractor: FeatureExtractor, views: np.ndarray, batch_size: int) -> np.ndarray:
-    """Features of one panorama's views in fixed batches (so results never depend on which
-    other panoramas were in flight: a resumed or sharded run gives identical numbers)."""
-    return np.concatenate([extractor(views[i : i + batch_size]) for i in range(0, len(views), batch_size)])
+def featurised(
+    stream: Iterator[Rendered], extractor: FeatureExtractor, batch_size: int
+) -> Iterator[tuple[Rendered, np.ndarray | None]]:
+    """Each rendered panorama with its features (None when it could not be used), in order.
+
+    The CNN's batches of one panorama are submitted before the previous panorama's features
+    are collected, so an asynchronous runtime (OpenVINO) has requests in flight between
+    panoramas too. Each panorama's views are cut into the same fixed batches whatever else is
+    in flight, so a resumed or sharded run gives identical numbers.
+    """
+    waiting: tuple[Rendered, Callable[[], np.ndarray | None]] | None = None
+    for result in stream:
+        if result.views is not None:
+            collect = extractor.submit(result.views, batch_size)
+        else:
+            collect = lambda feats=result.feats: feats  # noqa: E731 - computed in the worker
+        if waiting is not None:
+            yield waiting[0], waiting[1]()
+        waiting = (result, collect)
+    if waiting is not None:
+        yield waiting[0], waiting[1]()
 
 
 def default_workers(extractor: FeatureExtractor, device: str) -> int:

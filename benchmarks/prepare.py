@@ -2,12 +2,19 @@
 
 1. projection: our cached single-remap projector vs ``py360convert.e2p`` producing the same
    views (checked: mean absolute difference printed), views/s and the ratio (target >= 20x);
-2. GoogLeNet: our extractor (bf16 autocast, channels-last, folded BatchNorm) vs a plain fp32
-   torchvision eval loop on the same batch with the same (random) weights, images/s and the
-   ratio (target >= 3x), plus the cosine similarity of their features;
-3. the built-in benchmark's path: ``--backbone hog`` on synthetic 512x256 panoramas, 12x12
+2. GoogLeNet, three runtimes on the same 32 views with the same (random) weights: a plain
+   fp32 torchvision eval loop (the baseline), lar's ``TorchExtractor`` (bf16 autocast where
+   the CPU is fast at it, channels-last, folded BatchNorm) and OpenVINO (the same folded
+   network converted, bf16 where the CPU has it, throughput hint, two batches of 16 in flight):
+   images/s, the ratio to the plain loop (target >= 10x for OpenVINO on an AMX CPU) and the
+   cosine similarity of their features to the plain loop's;
+3. ``prepare sun360`` end to end at the paper's settings (GoogLeNet, 12x12 views at 224 px,
+   batch 48) on the fixture panoramas with each runtime: panoramas/s once the network is
+   ready (its one-off load and conversion shown apart), and the time that projects to
+   SUN360's 8992 panoramas;
+4. the built-in benchmark's path: ``--backbone hog`` on synthetic 512x256 panoramas, 12x12
    grid, 64-px views, 32-px thumbnails, end to end (target well under 60 s for 300);
-4. peak memory (main process and workers) for two numbers of panoramas: it must stay flat.
+5. peak memory (main process and workers) for two numbers of panoramas: it must stay flat.
 
 Run:  PYTHONPATH=. python benchmarks/prepare.py [--quick]
 """
@@ -28,6 +35,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO / "tests" / "fixtures" / "panoramas"
+SUN360_PANORAMAS = 8992
 
 
 def synthetic_root(root: Path, n: int, size: tuple[int, int] = (256, 512), classes: int = 6) -> Path:
@@ -79,43 +87,102 @@ def bench_projection(n_panos: int) -> dict:
     }
 
 
-def bench_googlenet(batch: int, reps: int) -> dict:
+def bench_googlenet(batch: int, reps: int) -> list[tuple[str, dict]]:
+    """Rows for lar's torch extractor and OpenVINO (when installed), each against the plain
+    fp32 loop timed in the same interleaved repetitions."""
     import torch
 
-    from lar_cli.data.features import TorchExtractor, _replace_classifier, build_torchvision_model
+    from lar_cli.data.features import TorchExtractor, _replace_classifier, build_extractor, build_torchvision_model
 
     rng = np.random.default_rng(0)
     views = rng.integers(0, 256, size=(batch, 224, 224, 3), dtype=np.uint8)
-    ours = TorchExtractor("googlenet", weights="random", seed=0)
-    plain = build_torchvision_model("googlenet", None, seed=0)  # same weights as ``ours``
+    fns = {"torch": TorchExtractor("googlenet", weights="random", seed=0)}
+    try:
+        fns["openvino"] = build_extractor("googlenet", weights="random", seed=0, runtime="openvino")
+    except Exception as exc:  # noqa: BLE001 - the benchmark reports what it could measure
+        print(f"OpenVINO left out: {exc}")
+    labels = {name: ext.runtime_label for name, ext in fns.items()}
+    runs = {name: (lambda ext=ext: ext.submit(views, batch // 2)()) for name, ext in fns.items()}
+    runs["torch"] = lambda: fns["torch"](views)  # one batch, as lar's torch path runs it
+    plain = build_torchvision_model("googlenet", None, seed=0)  # same weights as the others
     _replace_classifier(plain)
     mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
     std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
-    def baseline(v: np.ndarray) -> np.ndarray:
+    def baseline() -> np.ndarray:
         with torch.inference_mode():
-            x = (torch.from_numpy(v).permute(0, 3, 1, 2).float() / 255 - mean) / std
+            x = (torch.from_numpy(views).permute(0, 3, 1, 2).float() / 255 - mean) / std
             return plain(x).numpy()
 
-    # Interleave the two and keep each one's best repetition, so a burst of load from other
-    # jobs on the machine cannot favour either side.
-    fns = {"ours": ours, "baseline": baseline}
-    outs = {name: fn(views) for name, fn in fns.items()}  # warm-up (oneDNN primitives)
-    best = dict.fromkeys(fns, float("inf"))
+    # Interleave them and keep each one's best repetition, so a burst of load from other
+    # jobs on the machine cannot favour any side.
+    runs["baseline"] = baseline
+    outs = {name: fn() for name, fn in runs.items()}  # warm-up (oneDNN primitives, OpenVINO shapes)
+    best = dict.fromkeys(runs, float("inf"))
     for _ in range(reps):
-        for name, fn in fns.items():
+        for name, fn in runs.items():
             t = time.perf_counter()
-            outs[name] = fn(views)
+            outs[name] = fn()
             best[name] = min(best[name], time.perf_counter() - t)
-    ips_ours, ips_ref = batch / best["ours"], batch / best["baseline"]
-    f_ours, f_ref = outs["ours"], outs["baseline"]
-    cos = (f_ours * f_ref).sum(1) / np.linalg.norm(f_ours, axis=1) / np.linalg.norm(f_ref, axis=1)
-    return {
-        "ours": ips_ours,
-        "baseline": ips_ref,
-        "unit": "images/s",
-        "note": f"{ours.precision}, batch {batch}, best of {reps} interleaved; min cosine vs fp32 {cos.min():.4f}",
-    }
+    f_ref = outs["baseline"]
+    rows = []
+    for name in fns:
+        f = outs[name]
+        cos = (f * f_ref).sum(1) / np.linalg.norm(f, axis=1) / np.linalg.norm(f_ref, axis=1)
+        how = "two batches of 16 in flight" if name == "openvino" else f"one batch of {batch}"
+        rows.append(
+            (
+                f"GoogLeNet, {name} (vs plain fp32 eval)",
+                {
+                    "ours": batch / best[name],
+                    "baseline": batch / best["baseline"],
+                    "unit": "images/s",
+                    "note": f"{labels[name]}, {how}, best of {reps} interleaved; min cosine vs fp32 {cos.min():.4f}",
+                },
+            )
+        )
+    return rows
+
+
+def run_cnn_child(root: Path, out: Path, runtime: str) -> dict:
+    """``prepare_sun360`` at the paper's settings with ``runtime``, in a fresh process: seconds
+    in all and seconds spent building the extractor (loading, converting: once per job)."""
+    code = (
+        "import json, time\n"
+        "import lar_cli.data.sun360.job as job\n"
+        "from lar_cli.data.sun360 import Sun360Config, prepare_sun360\n"
+        "setup = {}\n"
+        "def timed(*a, build=job.build_extractor, **k):\n"
+        "    t = time.perf_counter(); ext = build(*a, **k); setup['s'] = time.perf_counter() - t\n"
+        "    setup['label'] = ext.runtime_label; return ext\n"
+        "job.build_extractor = timed\n"
+        f"cfg = Sun360Config(weights='random', runtime={runtime!r})\n"
+        "t = time.perf_counter()\n"
+        f"prepare_sun360({str(root)!r}, {str(out)!r}, cfg, quiet=True)\n"
+        "print(json.dumps({'seconds': time.perf_counter() - t, 'setup': setup['s'], 'label': setup['label']}))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def bench_end_to_end(tmp: Path, n_panos: int) -> list[tuple[str, dict]]:
+    """Panoramas/s of ``prepare sun360`` with lar's torch runtime (the baseline) and OpenVINO."""
+    root = tmp / "fixture_panos" / "all"
+    root.mkdir(parents=True)
+    for path in sorted(FIXTURES.glob("*.jpg"))[:n_panos]:
+        (root / path.name).write_bytes(path.read_bytes())
+    runs = {name: run_cnn_child(root.parent, tmp / f"e2e_{name}.h5", name) for name in ("torch", "openvino")}
+    rate = {name: n_panos / (r["seconds"] - r["setup"]) for name, r in runs.items()}
+    hours = SUN360_PANORAMAS / rate["openvino"] / 3600
+    torch_hours = SUN360_PANORAMAS / rate["torch"] / 3600
+    note = (
+        f"{runs['openvino']['label']}; {n_panos} fixture panoramas x 144 views, GoogLeNet at 224 px, batch 48; "
+        f"setup {runs['openvino']['setup']:.0f} s vs {runs['torch']['setup']:.0f} s (once per job); "
+        f"{SUN360_PANORAMAS} panoramas: {hours:.1f} h vs {torch_hours:.1f} h"
+    )
+    row = {"ours": rate["openvino"], "baseline": rate["torch"], "unit": "panoramas/s", "note": note}
+    return [("prepare sun360 end to end, openvino (vs torch)", row)]
 
 
 def run_child(root: Path, out: Path, workers: int | None) -> dict:
@@ -156,8 +223,9 @@ def main() -> None:
         small = run_child(small_root, tmp / "small.h5", None)
     proj = bench_projection(1 if args.quick else 2)
     rows.append(("projection 12x12 @224 (vs py360convert.e2p)", proj))
-    goog = bench_googlenet(32, 2 if args.quick else 5)
-    rows.append(("GoogLeNet features (vs plain fp32 eval)", goog))
+    rows += bench_googlenet(32, 2 if args.quick else 5)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows += bench_end_to_end(Path(tmp), 2 if args.quick else 4)
     rows.append(
         (
             f"hog path, {n_hog} panos 512x256 (vs --workers 0)",
@@ -173,7 +241,7 @@ def main() -> None:
     print(f"{'benchmark':<48} {'ours':>10} {'baseline':>10} {'ratio':>7}  unit / note")
     for name, r in rows:
         ratio = r["ours"] / r["baseline"]
-        print(f"{name:<48} {r['ours']:>10.1f} {r['baseline']:>10.1f} {ratio:>6.1f}x  {r['unit']}; {r['note']}")
+        print(f"{name:<48} {r['ours']:>10.2f} {r['baseline']:>10.2f} {ratio:>6.1f}x  {r['unit']}; {r['note']}")
     print(f"\npeak memory (hog path, MiB)        {n_hog // 4:>5} panos {n_hog:>5} panos   ratio")
     for key, label in (("main_mib", "main process"), ("worker_mib", "largest worker")):
         print(f"  {label:<32} {small[key]:>10.0f} {e2e[key]:>11.0f}   {e2e[key] / small[key]:.2f}")

@@ -4,6 +4,7 @@ recorded and pinned by a job, and clear answers when OpenVINO is missing or cann
 from __future__ import annotations
 
 import importlib.util
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -75,7 +76,7 @@ def test_openvino_features_match_torch_on_the_fixture_views(tmp_path):
     torch_ext = TorchExtractor("googlenet", weights="random", seed=3)
     ov_ext = build_extractor("googlenet", weights="random", seed=3, runtime="openvino", cache_dir=tmp_path / "cache")
     assert (ov_ext.runtime, ov_ext.dim, ov_ext.weights_label) == ("openvino", 1024, "random (seed 3)")
-    assert ov_ext.runtime_label.startswith("openvino 20")
+    assert re.fullmatch(r"openvino 20\S+ \((bf16|f32), cpu\)", ov_ext.runtime_label)
     feats = ov_ext.submit(views, 16)()
     assert feats.shape == (48, 1024) and feats.dtype == np.float32
     assert _cosine(feats, torch_ext.submit(views, 16)()).min() > 0.999

@@ -86,7 +86,7 @@ class OpenVinoExtractor(BatchedExtractor):
             compiled = core.compile_model(model, "CPU", config)
         except Exception as exc:  # noqa: BLE001 - a plugin failure is reported, not a traceback
             raise ConversionFailed(_one_line(exc)) from None
-        self.precision = str(compiled.get_property("INFERENCE_PRECISION_HINT"))
+        self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").to_string()  # "bf16", "f32"
         self.runtime_label = f"openvino {importlib.metadata.version('openvino')} ({self.precision}, cpu)"
         count = int(compiled.get_property("OPTIMAL_NUMBER_OF_INFER_REQUESTS"))
         self._requests = [compiled.create_infer_request() for _ in range(max(1, count))]

@@ -59,6 +59,11 @@ def merge_shards(shard_paths: list[Path], out_path: Path, quiet: bool = False) -
         skipped.update(grid.meta.extra["skipped"])
     extra = {k: v for k, v in first.extra.items() if k != "shard"}
     extra["skipped"] = dict(sorted(skipped.items()))
+    # Shards may run on different machines (torch on a GPU node, OpenVINO on a CPU one): their
+    # features agree closely, and the merged file names every runtime that computed them.
+    runtimes = sorted({g.meta.extra["runtime"] for g in grids if "runtime" in g.meta.extra})
+    if runtimes:
+        extra["runtime"] = " + ".join(runtimes)
     config = json.loads(first.provenance.get("config", "{}"))
     config["shard"] = None
     inputs = {g.path.name: sha256_file(g.path) for g in grids}

@@ -160,3 +160,17 @@ def test_explicit_openvino_that_cannot_convert_is_a_one_line_error(pano_root, tm
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and "OpenVINO cannot run backbone 'googlenet'" in lines[0]
     assert lines[0].endswith("use --runtime torch")
+
+
+def test_merged_shards_name_every_runtime_that_computed_them(pano_root, tmp_path, monkeypatch):
+    import lar_cli.data.features as features
+
+    fast = ("--backbone", "hog", "--view-size", "16", "--grid", "2x3", "--workers", "0", "--quiet")
+    run_cli("prepare", "sun360", pano_root, tmp_path / "s1.h5", *fast, "--shard", "1/2")
+    # the other shard as if on a GPU node: another runtime, features that agree closely
+    other = lambda: features.HogExtractor(runtime_label="torch 9.9 (bf16, cuda)")  # noqa: E731
+    monkeypatch.setitem(features.WEIGHT_FREE, "hog", other)
+    run_cli("prepare", "sun360", pano_root, tmp_path / "s2.h5", *fast, "--shard", "2/2")
+    run_cli("prepare", "merge", tmp_path / "s1.h5", tmp_path / "s2.h5", tmp_path / "all.h5")
+    runtime = open_viewgrid(tmp_path / "all.h5").meta.extra["runtime"]
+    assert re.fullmatch(r"numpy \S+ \+ torch 9\.9 \(bf16, cuda\)", runtime)

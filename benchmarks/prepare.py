@@ -16,7 +16,7 @@
    grid, 64-px views, 32-px thumbnails, end to end (target well under 60 s for 300);
 5. peak memory (main process and workers) for two numbers of panoramas: it must stay flat.
 
-Run:  PYTHONPATH=. python benchmarks/prepare.py [--quick]
+Run:  PYTHONPATH=. python benchmarks/prepare.py [--quick] [--cnn-only]
 """
 
 from __future__ import annotations
@@ -208,10 +208,29 @@ def run_child(root: Path, out: Path, workers: int | None) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def bench_cnn(quick: bool) -> list[tuple[str, dict]]:
+    rows = bench_googlenet(32, 2 if quick else 5)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows += bench_end_to_end(Path(tmp), 2 if quick else 4)
+    return rows
+
+
+def print_rows(rows: list[tuple[str, dict]]) -> None:
+    print(f"\nmachine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end\n")
+    print(f"{'benchmark':<48} {'ours':>10} {'baseline':>10} {'ratio':>7}  unit / note")
+    for name, r in rows:
+        ratio = r["ours"] / r["baseline"]
+        print(f"{name:<48} {r['ours']:>10.2f} {r['baseline']:>10.2f} {ratio:>6.1f}x  {r['unit']}; {r['note']}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer panoramas and repetitions")
+    parser.add_argument("--cnn-only", action="store_true", help="only the GoogLeNet runtimes (2 and 3)")
     args = parser.parse_args()
+    if args.cnn_only:
+        print_rows(bench_cnn(args.quick))
+        return
     n_hog = 100 if args.quick else 300
     rows = []
     with tempfile.TemporaryDirectory() as tmp:  # first, before torch is loaded here
@@ -223,9 +242,7 @@ def main() -> None:
         small = run_child(small_root, tmp / "small.h5", None)
     proj = bench_projection(1 if args.quick else 2)
     rows.append(("projection 12x12 @224 (vs py360convert.e2p)", proj))
-    rows += bench_googlenet(32, 2 if args.quick else 5)
-    with tempfile.TemporaryDirectory() as tmp:
-        rows += bench_end_to_end(Path(tmp), 2 if args.quick else 4)
+    rows += bench_cnn(args.quick)
     rows.append(
         (
             f"hog path, {n_hog} panos 512x256 (vs --workers 0)",
@@ -237,11 +254,7 @@ def main() -> None:
             },
         )
     )
-    print(f"\nmachine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end\n")
-    print(f"{'benchmark':<48} {'ours':>10} {'baseline':>10} {'ratio':>7}  unit / note")
-    for name, r in rows:
-        ratio = r["ours"] / r["baseline"]
-        print(f"{name:<48} {r['ours']:>10.2f} {r['baseline']:>10.2f} {ratio:>6.1f}x  {r['unit']}; {r['note']}")
+    print_rows(rows)
     print(f"\npeak memory (hog path, MiB)        {n_hog // 4:>5} panos {n_hog:>5} panos   ratio")
     for key, label in (("main_mib", "main process"), ("worker_mib", "largest worker")):
         print(f"  {label:<32} {small[key]:>10.0f} {e2e[key]:>11.0f}   {e2e[key] / small[key]:.2f}")

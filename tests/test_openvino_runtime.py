@@ -4,6 +4,7 @@ recorded and pinned by a job, and clear answers when OpenVINO is missing or cann
 from __future__ import annotations
 
 import importlib.util
+import json
 import re
 import shutil
 import sys
@@ -174,3 +175,13 @@ def test_merged_shards_name_every_runtime_that_computed_them(pano_root, tmp_path
     run_cli("prepare", "merge", tmp_path / "s1.h5", tmp_path / "s2.h5", tmp_path / "all.h5")
     runtime = open_viewgrid(tmp_path / "all.h5").meta.extra["runtime"]
     assert re.fullmatch(r"numpy \S+ \+ torch 9\.9 \(bf16, cuda\)", runtime)
+
+
+def test_a_job_begun_before_runtimes_were_pinned_resumes_with_torch_only(tmp_path):
+    out = tmp_path / "o.h5"
+    job = {"config": {"view_size": 224}, "manifest_sha256": "m", "weights_sha256": ""}
+    (tmp_path / "o.h5.parts").mkdir()
+    (tmp_path / "o.h5.parts" / "job.json").write_text(json.dumps(job))  # as lar wrote it then
+    PartStore(out, {**job, "runtime": "torch"})  # it ran torch: resumes
+    with pytest.raises(LarError, match=r"o\.h5\.parts: holds an unfinished job .*\(runtime: torch, now openvino\)"):
+        PartStore(out, {**job, "runtime": "openvino"})

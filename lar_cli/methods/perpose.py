@@ -42,9 +42,14 @@ def _valid_views(split: SplitData) -> np.ndarray:
 
 
 def _views(split: SplitData, rows: np.ndarray, device: torch.device) -> torch.Tensor:
-    """The float32 features of some instances at every pose, (B, P, F)."""
-    chunk = split.feats[rows]
-    return torch.from_numpy(chunk.reshape(len(rows), -1, chunk.shape[-1])).to(device).float()
+    """The float32 features of some instances at every pose, pose-major (P, B, F).
+
+    Pose-major is the layout the bank's batched matrix product reads; converting from the
+    file's float16 and transposing happen in the same single copy.
+    """
+    chunk = torch.from_numpy(split.feats[rows]).to(device)
+    chunk = chunk.reshape(len(rows), -1, chunk.shape[-1])
+    return torch.empty((chunk.shape[1], len(rows), chunk.shape[2]), device=device).copy_(chunk.transpose(0, 1))
 
 
 @dataclass
@@ -61,9 +66,14 @@ class PerPoseBank:
         return int(self.weight.shape[0])
 
     def logits_all_poses(self, views: torch.Tensor) -> torch.Tensor:
-        """(B, P, F) views of whole instances -> (P, B, C) logits, every pose in one bmm."""
-        x = ((views - self.mean) / self.std).transpose(0, 1)
-        return torch.baddbmm(self.bias[:, None, :], x, self.weight)
+        """(P, B, F) views of whole instances -> (P, B, C) logits: ((x - mean) / std) W + b.
+
+        The standardisation is folded into the weights (W / std, b - (mean / std) W), a (P, F, C)
+        tensor, so the far larger views are read once by one batched product and never rewritten.
+        """
+        scaled = self.weight / self.std[:, None]
+        shift = self.bias - torch.einsum("f,pfc->pc", self.mean, scaled)
+        return torch.baddbmm(shift[:, None, :], views, scaled)
 
     def log_posteriors(self, feats: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """log p(class | view, pose) for single views, (B, F) at (B,) cells -> (B, C).
@@ -168,7 +178,7 @@ def train_bank(
     bank = PerPoseBank.from_state(state, dev)
     bank.weight.requires_grad_(True)
     bank.bias.requires_grad_(True)
-    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=config.lr)
+    optimizer = torch.optim.Adam([bank.weight, bank.bias], lr=config.lr, fused=True)  # one kernel, not ten per step
     if state["optimizer"] is not None:
         optimizer.load_state_dict(state["optimizer"])
     best = PerPoseBank(state["best_weight"].to(dev), state["best_bias"].to(dev), bank.mean, bank.std)

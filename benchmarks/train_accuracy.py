@@ -46,7 +46,10 @@ def test_accuracy(agent, env: ViewGridEnv, T: int, starts_per_instance: int) -> 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path("/tmp/lar-synthetic-400.h5"))
+    parser.add_argument(
+        "--version", type=int, default=1, help="benchmark version of the grid written (its recorded figures used 1)"
+    )
+    parser.add_argument("--data", type=Path, default=None, help="default: /tmp/lar-synthetic-400-vVERSION.h5")
     parser.add_argument("--out", type=Path, default=Path("/tmp/lar-train-accuracy"))
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--T", type=int, default=5)
@@ -55,8 +58,11 @@ def main() -> None:
         "--set", dest="overrides", action="append", default=[], help="key=value for the methods that have the key"
     )
     args = parser.parse_args()
+    args.data = args.data or Path(f"/tmp/lar-synthetic-400-v{args.version}.h5")
     if not args.data.is_file():
-        write_synthetic_viewgrid(args.data, instances=400, classes=10, grid=(12, 12), dim=128, quiet=True)
+        write_synthetic_viewgrid(
+            args.data, instances=400, classes=10, grid=(12, 12), dim=128, quiet=True, version=args.version
+        )
     grid = open_viewgrid(args.data)
     env = ViewGridEnv(grid.load_split("test"), grid.meta)
     acc: dict[str, list[list[float]]] = {row: [] for row in ROWS}

@@ -15,9 +15,11 @@ FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts
 
 
 def tiny_benchmark(folder: Path) -> Path:
-    """60 instances, 3 classes, a 4x6 grid, 16-d features: trains in well under a second."""
+    """60 instances, 3 classes, a 4x6 grid, 16-d features: trains in well under a second.
+
+    Benchmark version 1: the training tests' expectations were measured on it."""
     return write_synthetic_viewgrid(
-        folder / "tiny.h5", instances=60, classes=3, grid=(4, 6), dim=16, seed=0, quiet=True
+        folder / "tiny.h5", instances=60, classes=3, grid=(4, 6), dim=16, seed=0, quiet=True, version=1
     )
 
 

@@ -24,10 +24,11 @@ def builtin(tmp_path_factory):
 
     24 panoramas per category is about the fewest that generalise: with 12 or 16 per category
     (27 or 36 training scenes) the test accuracy stayed at 24-43 % (chance 33 %) with 3 to 15
-    epochs, so no test could tell a learner that learns from one that does not.
+    epochs, so no test could tell a learner that learns from one that does not. Benchmark
+    version 1: every bound below was measured on it.
     """
     out = tmp_path_factory.mktemp("builtin")
-    sun360, _ = prepare_builtin_benchmark(out, categories=3, per_category=24, objects=4, quiet=True)
+    sun360, _ = prepare_builtin_benchmark(out, categories=3, per_category=24, objects=4, quiet=True, version=1)
     return sun360
 
 

@@ -132,7 +132,7 @@ def test_builtin_benchmark_runs_the_real_preparation_pipeline(tmp_path):
 
     files = rep.prepare_builtin_benchmark(tmp_path, categories=3, per_category=5, objects=4, quiet=True)
     sun360, germs = (open_viewgrid(f) for f in files)
-    assert sun360.meta.dataset == rep.BUILTIN_SUN360 and germs.meta.dataset == rep.BUILTIN_GERMS
+    assert (sun360.meta.dataset, germs.meta.dataset) == ("synthetic-sun360-v2", "synthetic-germs-v2")
     assert sun360.meta.backbone == "hog" and sun360.has_views and sun360.meta.grid.shape == (12, 12)
     assert sum(sun360.sizes.values()) == 15 and len(sun360.meta.classes) == 3
     assert germs.meta.grid.shape[0] == 1 and len(germs.meta.classes) == 4

@@ -1,6 +1,14 @@
-"""The built-in benchmark: deterministic, valid, and shaped so that looking well matters."""
+"""The built-in benchmark: deterministic, valid, and shaped so that looking well matters.
+
+Version 2's properties are measured the way the issue that asked for them put them: with one
+simple classifier (ridge regression to one-hot labels on the mean of the views an episode saw),
+trained on the training split's episodes of a policy and scored on the test split's.
+"""
 
 from __future__ import annotations
+
+import json
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -11,72 +19,227 @@ from lar_cli.core.errors import LarError
 from lar_cli.data.projection import sun360_grid
 from lar_cli.data.synthetic import (
     class_signatures,
+    oracle_tours,
+    synthetic_scenes,
+    synthetic_turntable,
+    write_synthetic_germs,
     write_synthetic_panoramas,
     write_synthetic_viewgrid,
 )
+from lar_cli.data.synthetic.oracle import landing_cells
+from lar_cli.data.synthetic.panoramas import DISTRACTOR_BGR
+from lar_cli.data.synthetic.v2 import DIRECTIONS_DEG, CueDesign, CueLayout
 from lar_cli.data.viewgrid import open_viewgrid
 from tests.conftest import run_cli
 
 N_CLASSES = 10
+# One start per elevation row, at azimuths spread over the circle (scenes have no preferred azimuth).
+STARTS = np.arange(12) * 12 + (np.arange(12) * 5) % 12
+
+
+@dataclass
+class Bench:
+    """A features-only file loaded for measuring: (N, cells, F) views and labels per split."""
+
+    meta: object
+    views: dict[str, np.ndarray]
+    labels: dict[str, np.ndarray]
+
+    def score(self, tours: dict[str, np.ndarray]) -> float:
+        """Test accuracy of the ridge classifier on pooled views, trained on the train tours;
+        ``tours[split]`` is (N, S, T) cells: S episodes of T views per instance."""
+        train = self.pooled("train", tours["train"])
+        weights = _ridge(train.reshape(-1, train.shape[-1]), np.repeat(self.labels["train"], train.shape[1]))
+        return float((self.predict(weights, "test", tours["test"]) == self.labels["test"][:, None]).mean())
+
+    def pooled(self, split: str, cells: np.ndarray) -> np.ndarray:
+        return self.views[split][np.arange(len(cells))[:, None, None], cells].mean(axis=2)
+
+    def predict(self, weights: np.ndarray, split: str, cells: np.ndarray) -> np.ndarray:
+        x = self.pooled(split, cells)
+        return (
+            (np.c_[x.reshape(-1, x.shape[-1]), np.ones(x.shape[0] * x.shape[1])] @ weights)
+            .argmax(1)
+            .reshape(x.shape[:2])
+        )
+
+    def fixed(self, cells: np.ndarray) -> dict[str, np.ndarray]:
+        """The same (S, T) cells for every instance of every split."""
+        return {s: np.broadcast_to(cells, (len(y), *cells.shape)) for s, y in self.labels.items()}
+
+
+def _ridge(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    x = np.c_[x, np.ones(len(x))]
+    return np.linalg.solve(x.T @ x + np.eye(x.shape[1]), x.T @ np.eye(int(y.max()) + 1)[y])
+
+
+def _load(path) -> Bench:
+    grid = open_viewgrid(path)
+    splits = {s: grid.load_split(s) for s in ("train", "val", "test")}
+    views = {s: d.feats.reshape(len(d.labs), -1, d.feats.shape[-1]).astype(np.float32) for s, d in splits.items()}
+    return Bench(grid.meta, views, {s: d.labs for s, d in splits.items()})
 
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     path = tmp_path_factory.mktemp("syn") / "bench.h5"
     write_synthetic_viewgrid(path, instances=1300, classes=N_CLASSES, dim=64, seed=0, quiet=True)
-    grid = open_viewgrid(path)
-    return grid, grid.load_split("train"), grid.load_split("test")
+    return _load(path)
 
 
-def _ridge(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    x = np.c_[x, np.ones(len(x))]
-    return np.linalg.solve(x.T @ x + np.eye(x.shape[1]), x.T @ np.eye(N_CLASSES)[y])
+@pytest.fixture(scope="module")
+def bench_v1(tmp_path_factory):
+    path = tmp_path_factory.mktemp("syn1") / "bench.h5"
+    write_synthetic_viewgrid(path, instances=1300, classes=N_CLASSES, dim=64, seed=0, quiet=True, version=1)
+    return _load(path)
 
 
-def _accuracy(weights: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
-    return float(((np.c_[x, np.ones(len(x))] @ weights).argmax(1) == y).mean())
+def _all_views(bench: Bench) -> float:
+    return bench.score(bench.fixed(np.arange(144)[None, :]))
 
 
-def _views(feats: np.ndarray, elev: np.ndarray, azim: np.ndarray) -> np.ndarray:
-    return feats[np.arange(len(feats)), elev, azim].astype(np.float32)
+def _random_views(bench: Bench, rng: np.random.Generator, episodes: int) -> float:
+    return bench.score({s: rng.integers(0, 144, size=(len(y), episodes, 1)) for s, y in bench.labels.items()})
 
 
-def test_every_view_together_identifies_the_class_but_one_random_view_does_not(bench):
-    _, train, test = bench
-    rng = np.random.default_rng(0)
-    everything = _ridge(train.feats.astype(np.float32).mean((1, 2)), train.labs)
-    acc_all = _accuracy(everything, test.feats.astype(np.float32).mean((1, 2)), test.labs)
+# ------------------------------------------------------------------------------ what views tell
 
-    def random_views(split, reps):
-        n = len(split) * reps
-        idx = np.tile(np.arange(len(split)), reps)
-        return split.feats[idx, rng.integers(0, 12, n), rng.integers(0, 12, n)].astype(np.float32), split.labs[idx]
 
-    one_view = _ridge(*random_views(train, 10))
-    acc_one = _accuracy(one_view, *random_views(test, 1))
+@pytest.mark.parametrize("version", [1, 2])
+def test_every_view_together_identifies_the_class_but_one_random_view_does_not(bench, bench_v1, version):
+    chosen = bench if version == 2 else bench_v1
+    acc_all = _all_views(chosen)
+    acc_one = _random_views(chosen, np.random.default_rng(0), 10)
     assert acc_all > 0.9
     assert acc_one < 0.5
     assert acc_all > acc_one + 0.4
 
 
-def test_informative_content_sits_at_the_horizon(bench):
-    grid, train, test = bench
-    rng = np.random.default_rng(1)
-    horizon = grid.meta.grid.elevations_deg.index(0.0)
-    pole = grid.meta.grid.elevations_deg.index(90.0)
-    n = len(train)
-    per_row = {}
-    for row in (horizon, pole):
-        model = _ridge(_views(train.feats, np.full(n, row), rng.integers(0, 12, n)), train.labs)
-        per_row[row] = _accuracy(
-            model, _views(test.feats, np.full(len(test), row), rng.integers(0, 12, len(test))), test.labs
-        )
-    assert per_row[horizon] > 0.35
-    assert per_row[pole] < 0.25
-    assert per_row[horizon] > 2 * per_row[pole]
+def test_no_single_view_or_elevation_row_gives_the_class(bench, bench_v1):
+    """Version 1 put every object on the horizon, so one sweep of that row was as good as every
+    view; in version 2 no row is, and no single view comes near."""
+    acc_all = _all_views(bench)
+    for row in range(12):
+        row_cells = row * 12 + np.arange(12)
+        one_view = bench.score(bench.fixed(row_cells[:, None]))  # each cell of the row, one at a time
+        assert one_view < acc_all - 0.5, f"row {row}: one view {one_view:.2f}, all views {acc_all:.2f}"
+        whole_row = bench.score(bench.fixed(row_cells[None, :]))
+        assert whole_row < acc_all - 0.1, f"row {row}: its 12 views {whole_row:.2f}, all views {acc_all:.2f}"
+    horizon = bench_v1.meta.grid.elevations_deg.index(0.0)
+    v1_row = bench_v1.score(bench_v1.fixed(horizon * 12 + np.arange(12)[None, :]))
+    assert v1_row > _all_views(bench_v1) - 0.05  # the shortcut this test is there to catch
 
 
-def test_one_object_is_shared_by_several_categories():
+def test_a_policy_that_reads_its_views_beats_every_fixed_sweep(bench):
+    """The oracle follows what it sees (where the partners of a seen object are); the best
+    open-loop policy is the best fixed move per step and start elevation, chosen on validation.
+    Both are scored with the same classifier, on the same test episodes."""
+    design, layouts = synthetic_scenes(bench.meta)
+    for steps in (3, 5):
+        oracle = {
+            split: oracle_tours(
+                layouts[split],
+                bench.meta.grid,
+                bench.meta.motions,
+                np.repeat(np.arange(len(y)), len(STARTS)),
+                np.tile(STARTS, len(y)),
+                steps,
+            ).reshape(len(y), len(STARTS), steps)
+            for split, y in bench.labels.items()
+        }
+        acc_oracle = bench.score(oracle)
+        plan = _best_open_loop(bench, steps)
+        acc_open_loop = bench.score({s: _open_loop_tours(bench, plan, len(y)) for s, y in bench.labels.items()})
+        assert acc_oracle > acc_open_loop + 0.10, f"T={steps}: oracle {acc_oracle:.3f}, open loop {acc_open_loop:.3f}"
+
+
+def _open_loop_tours(bench: Bench, plan: np.ndarray, n: int) -> np.ndarray:
+    """(n, S, T) cells of every start of :data:`STARTS` under ``plan`` (start row, step) -> move."""
+    landing = landing_cells(bench.meta.grid, bench.meta.motions)
+    cells = [np.tile(STARTS, (n, 1))]
+    for step in range(plan.shape[1]):
+        cells.append(landing[cells[-1], plan[STARTS // 12, step][None, :]])
+    return np.stack(cells, axis=2)
+
+
+def _best_open_loop(bench: Bench, steps: int) -> np.ndarray:
+    """(rows, steps - 1) moves chosen greedily step by step: at each step, for each start row,
+    the move whose episodes the classifier (trained on the train split's) gets most often right
+    on validation."""
+    landing = landing_cells(bench.meta.grid, bench.meta.motions)
+    rows = STARTS // 12
+    plan = np.zeros((12, steps - 1), dtype=np.int64)
+    at = {s: np.tile(STARTS, (len(bench.labels[s]), 1)) for s in ("train", "val")}
+    seen = {s: bench.views[s][np.arange(len(c))[:, None], c] for s, c in at.items()}  # sums of views so far
+    for step in range(steps - 1):
+        right = np.zeros((len(bench.meta.motions), 12))
+        for move in range(len(bench.meta.motions)):
+            pooled = {s: seen[s] + bench.views[s][np.arange(len(c))[:, None], landing[c, move]] for s, c in at.items()}
+            flat = {s: x.reshape(-1, x.shape[-1]) for s, x in pooled.items()}
+            weights = _ridge(flat["train"], np.repeat(bench.labels["train"], len(STARTS)))
+            guess = (np.c_[flat["val"], np.ones(len(flat["val"]))] @ weights).argmax(1).reshape(-1, len(STARTS))
+            ok = (guess == bench.labels["val"][:, None]).mean(axis=0)
+            right[move] = np.bincount(rows, ok, 12) / np.bincount(rows, minlength=12)
+        plan[:, step] = right.argmax(axis=0)
+        for s, c in at.items():
+            at[s] = landing[c, plan[rows, step][None, :]]
+            seen[s] = seen[s] + bench.views[s][np.arange(len(c))[:, None], at[s]]
+    return plan
+
+
+# ------------------------------------------------------------------------------ how scenes are made
+
+
+def test_every_object_points_to_its_partner_and_is_shared_by_several_categories():
+    design = CueDesign.draw(26, np.random.default_rng(0))
+    assert len({tuple(sorted(c)) for c in design.classes.tolist()}) == 26  # kind sets all distinct
+    usage = np.bincount(design.classes.ravel(), minlength=design.class_kinds)
+    assert usage.min() >= 2  # no object gives the category away on its own
+    assert np.bincount(design.direction_of(design.classes).ravel()).min() >= 2  # nor does a direction
+    from lar_cli.data.synthetic.v2 import cue_layouts
+
+    layout = cue_layouts(design, np.arange(26).repeat(20), np.random.default_rng(1))
+    mine = layout.partner >= 0
+    rows, cols = np.nonzero(mine)
+    to = layout.partner[rows, cols]
+    step = np.stack(
+        [layout.lat_deg[rows, to] - layout.lat_deg[rows, cols], layout.lon_deg[rows, to] - layout.lon_deg[rows, cols]],
+        1,
+    )
+    step[:, 1] = (step[:, 1] + 180) % 360 - 180
+    expected = DIRECTIONS_DEG[design.direction_of(layout.kinds[rows, cols])]
+    assert np.abs(step - expected).max() < 30  # the kind tells the way, up to the per-scene jitter
+    assert (np.abs(layout.lat_deg) <= 60).all()
+    assert np.isin(layout.kinds[~mine], np.arange(design.class_kinds, design.n_kinds)).all()
+
+
+def test_the_oracle_goes_to_the_partner_of_what_it_saw():
+    grid, motions = sun360_grid(), np.array([[e, a] for e in range(-2, 3) for a in range(-3, 4)])
+    layout = CueLayout(
+        labels=np.zeros(1, dtype=np.int64),
+        kinds=np.array([[0, 3, 6]]),
+        lon_deg=np.array([[0.0, 90.0, 60.0]]),
+        lat_deg=np.array([[0.0, 0.0, 60.0]]),
+        partner=np.array([[1, 2, 0]]),
+    )
+    horizon = grid.elevations_deg.index(0.0)
+    tour = oracle_tours(layout, grid, motions, np.array([0]), np.array([horizon * 12]), 3)[0]
+    assert [divmod(int(c), 12) for c in tour] == [(horizon, 0), (horizon, 3), (horizon + 2, 2)]
+
+
+def test_a_files_scenes_are_redrawn_from_its_provenance(bench):
+    design, layouts = synthetic_scenes(bench.meta)
+    for split, labels in bench.labels.items():
+        np.testing.assert_array_equal(layouts[split].labels, labels)
+    assert design.classes.tolist() == bench.meta.extra["classes_kinds"]
+
+
+def test_only_version_2_files_have_scenes_to_redraw(bench_v1):
+    with pytest.raises(LarError, match="version 2"):
+        synthetic_scenes(bench_v1.meta)
+
+
+def test_one_object_is_shared_by_several_categories_in_version_1():
     sig = class_signatures(26, 14, np.random.default_rng(0))
     assert len({tuple(s) for s in sig}) == 26  # every category distinct
     usage = np.bincount(sig.ravel(), minlength=14)
@@ -100,13 +263,19 @@ def test_grid_follows_the_paper():
     assert 0.0 in grid.elevations_deg and grid.wrap_elev and grid.wrap_azim
 
 
-def test_cli_features_only_writes_a_valid_file_with_provenance(tmp_path):
+# ------------------------------------------------------------------------------ through the CLI
+
+
+@pytest.mark.parametrize("version, dataset", [(None, "synthetic-sun360-v2"), (1, "synthetic-sun360")])
+def test_cli_features_only_writes_a_valid_file_that_records_its_version(tmp_path, version, dataset):
     out = tmp_path / "f.h5"
+    chosen = [] if version is None else ["--version", version]
     run_cli(
         "prepare",
         "synthetic",
         out,
         "--features-only",
+        *chosen,
         "--instances",
         40,
         "--classes",
@@ -122,12 +291,14 @@ def test_cli_features_only_writes_a_valid_file_with_provenance(tmp_path):
     grid = open_viewgrid(out)
     assert grid.meta.grid.shape == (4, 6) and grid.meta.feature_dim == 8
     assert sum(grid.sizes.values()) == 40
-    assert '"seed": 3' in grid.meta.provenance["config"]
+    config = json.loads(grid.meta.provenance["config"])
+    assert config["seed"] == 3 and config["version"] == (version or 2)
+    assert grid.meta.dataset == dataset
     info = run_cli("info", out).output
     assert "4 elevations x 6 azimuths" in info
 
 
-def test_cli_raw_mode_writes_panoramas_and_turntable(tmp_path):
+def test_cli_raw_mode_writes_panoramas_with_their_layouts_and_turntable(tmp_path):
     run_cli(
         "prepare",
         "synthetic",
@@ -146,6 +317,9 @@ def test_cli_raw_mode_writes_panoramas_and_turntable(tmp_path):
     assert len(jpgs) == 6 and len({p.parent.name for p in jpgs}) == 3
     image = cv2.imread(str(jpgs[0]))
     assert image.shape == (64, 128, 3)
+    recipe = json.loads((tmp_path / "panoramas" / "recipe.json").read_text())
+    assert recipe["version"] == 2 and '"version": 2' in recipe["config"]
+    assert sorted(recipe["layouts"]) == sorted(p.relative_to(tmp_path / "panoramas").as_posix() for p in jpgs)
     train = scipy.io.loadmat(tmp_path / "germs" / "train.mat")
     test = scipy.io.loadmat(tmp_path / "germs" / "test.mat")
     for mat in (train, test):
@@ -155,13 +329,55 @@ def test_cli_raw_mode_writes_panoramas_and_turntable(tmp_path):
     assert not set(train["track"].ravel()) & set(test["track"].ravel())
 
 
-def test_panoramas_put_objects_at_the_horizon(tmp_path):
-    root = write_synthetic_panoramas(tmp_path, categories=2, per_category=3, pano_size=(256, 128), seed=0, quiet=True)
-    images = np.stack([cv2.imread(str(p)).astype(np.float32) for p in sorted(root.glob("*/*.jpg"))])
-    saturation = images.max(-1) - images.min(-1)  # objects are saturated colours, backgrounds are not
-    band = saturation[:, 48:80].mean()
-    caps = np.concatenate([saturation[:, :20], saturation[:, -20:]], 1).mean()
-    assert band > caps
+def _median_colours(root) -> tuple[np.ndarray, np.ndarray]:
+    """Each panorama's median colour around the horizon (its wall) and its category index."""
+    files = sorted(root.glob("*/*.jpg"))
+    names = sorted({p.parent.name for p in files})
+    walls = [cv2.imread(str(p)) for p in files]
+    colours = np.stack([np.median(w[w.shape[0] * 3 // 8 : w.shape[0] * 5 // 8].reshape(-1, 3), axis=0) for w in walls])
+    return colours, np.array([names.index(p.parent.name) for p in files])
+
+
+def _leave_one_out_nearest_mean(x: np.ndarray, y: np.ndarray) -> float:
+    right = 0
+    for i in range(len(x)):
+        keep = np.arange(len(x)) != i
+        means = np.stack([x[keep & (y == c)].mean(0) for c in np.unique(y)])
+        right += int(np.argmin(((means - x[i]) ** 2).sum(1)) == y[i])
+    return right / len(x)
+
+
+def test_no_colour_gives_the_category_in_version_2(tmp_path):
+    """Version 1 painted every category's walls its own colour; version 2's walls are random
+    greys, and each object's colour (its kind) is shared by several categories."""
+    accuracy = {}
+    for version in (1, 2):
+        root = write_synthetic_panoramas(
+            tmp_path / f"v{version}", categories=10, per_category=5, pano_size=(64, 32), quiet=True, version=version
+        )
+        accuracy[version] = _leave_one_out_nearest_mean(*_median_colours(root))
+    chance = 1 / 10
+    assert accuracy[2] < chance + 0.15, accuracy
+    assert accuracy[1] > accuracy[2] + 0.3, accuracy  # the cue this test is there to catch
+    recipe = json.loads((tmp_path / "v2" / "panoramas" / "recipe.json").read_text())
+    assert np.bincount(np.ravel(recipe["classes_kinds"])).min() >= 2  # a kind's colour: several categories
+
+
+def test_panoramas_draw_every_object_where_the_recipe_says_in_its_own_colour(tmp_path):
+    from lar_cli.data.synthetic.panoramas import Version2Panoramas
+
+    root = write_synthetic_panoramas(tmp_path, categories=4, per_category=3, pano_size=(256, 128), seed=0, quiet=True)
+    recipe = json.loads((root / "recipe.json").read_text())
+    palette = Version2Panoramas(4, 3, seed=0).colours  # one per kind
+    assert len(np.unique(palette[: -len(DISTRACTOR_BGR)], axis=0)) == len(palette) - len(DISTRACTOR_BGR)
+    drawn = []
+    for name, layout in recipe["layouts"].items():
+        image = cv2.imread(str(root / name)).astype(np.float32)
+        for kind, lon, lat in zip(layout["kinds"], layout["lon_deg"], layout["lat_deg"]):
+            row, col = int((90 - lat) / 180 * 128), int((lon + 180) / 360 * 256) % 256
+            window = image[max(row - 12, 0) : row + 13, np.arange(col - 12, col + 13) % 256].reshape(-1, 3)
+            drawn.append((np.abs(window - palette[kind]).max(1) < 30).sum() > 5)
+    assert np.mean(drawn) > 0.9  # all but the few objects another one covers
 
 
 @pytest.mark.parametrize(
@@ -170,12 +386,48 @@ def test_panoramas_put_objects_at_the_horizon(tmp_path):
         (["--features-only", "--grid", "12"], "--grid"),
         (["--pano-size", "300x300"], "2:1"),
         (["--features-only", "--instances", "5", "--classes", "26"], "too few"),
+        (["--features-only", "--version", "3"], "--version"),
     ],
 )
 def test_bad_arguments_are_one_line_errors(tmp_path, args, message):
     out = tmp_path / ("x.h5" if "--features-only" in args else "raw")
     result = run_cli("prepare", "synthetic", out, *args, expect=2)
     assert message in result.output and "Traceback" not in result.output
+
+
+# ------------------------------------------------------------------------------ the turntable
+
+
+def test_the_turntable_is_germs_sized(tmp_path):
+    root = write_synthetic_germs(tmp_path, dim=8)
+    train = scipy.io.loadmat(root / "train.mat")
+    test = scipy.io.loadmat(root / "test.mat")
+    assert train["names"].size == 136  # GERMS's objects
+    for mat in (train, test):
+        assert len(np.unique(mat["track"])) == 136 * 3  # 3 videos per object and split
+
+
+def test_in_version_2_a_turntable_view_tells_which_way_to_turn():
+    """Away from its facet an object shows which side the facet is on; version 1's did not."""
+    accuracy = {}
+    for version in (1, 2):
+        frames = synthetic_turntable(objects=12, seed=0, version=version)
+        facet = _facet_angles(frames["train"])
+        side = {s: (facet[f["labels"][:, 0] - 1] > f["joints"][:, 0]).astype(int) for s, f in frames.items()}
+        weights = _ridge(frames["train"]["data"], side["train"])
+        test = frames["test"]["data"]
+        accuracy[version] = float(((np.c_[test, np.ones(len(test))] @ weights).argmax(1) == side["test"]).mean())
+    assert accuracy[2] > 0.8 and accuracy[2] > accuracy[1] + 0.1, accuracy
+
+
+def _facet_angles(frames: dict[str, np.ndarray]) -> np.ndarray:
+    """Each object's facet angle as its frames show it: where they stand out most from its mean look."""
+    obj, angle, x = frames["labels"][:, 0] - 1, frames["joints"][:, 0], frames["data"]
+    found = []
+    for o in range(obj.max() + 1):
+        mine = obj == o
+        found.append(angle[mine][np.argmax(np.linalg.norm(x[mine] - x[mine].mean(0), axis=1))])
+    return np.asarray(found)
 
 
 def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
@@ -203,10 +455,6 @@ def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
     train, test = grid.load_split("train"), grid.load_split("test")
     assert train.valid is not None and not train.valid.all() and train.valid.mean() > 0.5
 
-    def fit(x, y):
-        x = np.c_[x, np.ones(len(x))]
-        return np.linalg.solve(x.T @ x + np.eye(x.shape[1]), x.T @ np.eye(12)[y])
-
     def acc(w, x, y):
         return float(((np.c_[x, np.ones(len(x))] @ w).argmax(1) == y).mean())
 
@@ -219,8 +467,8 @@ def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
         return split.feats[np.arange(len(split)), 0, idx].astype(np.float32)
 
     rng = np.random.default_rng(0)
-    acc_all = acc(fit(masked_mean(train), train.labs), masked_mean(test), test.labs)
-    single = fit(np.concatenate([one_valid_view(train, rng) for _ in range(10)]), np.tile(train.labs, 10))
+    acc_all = acc(_ridge(masked_mean(train), train.labs), masked_mean(test), test.labs)
+    single = _ridge(np.concatenate([one_valid_view(train, rng) for _ in range(10)]), np.tile(train.labs, 10))
     acc_one = acc(single, one_valid_view(test, rng), test.labs)
     assert acc_all > acc_one + 0.15
 

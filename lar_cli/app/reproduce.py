@@ -26,6 +26,7 @@ from lar_cli.core.processes import worker_pool
 from lar_cli.core.progress import note, progress
 from lar_cli.core.provenance import utc_now, write_json_atomic, write_text_atomic
 from lar_cli.core.runs import RunDir
+from lar_cli.data.synthetic import LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation import build_table, evaluate_runs, render
 from lar_cli.evaluation.evaluate import data_sha256
@@ -247,40 +248,41 @@ def write_results(
     return paths
 
 
-BUILTIN_SUN360 = "synthetic-sun360"
-BUILTIN_GERMS = "synthetic-germs"
-
-
 def prepare_builtin_benchmark(
     out_dir: Path,
     seed: int = 0,
     quiet: bool = False,
     categories: int = 10,
     per_category: int = 30,
-    objects: int = 24,
+    objects: int | None = None,
+    version: int = LATEST,
 ) -> list[Path]:
     """The built-in benchmark's two view-grid files, made under ``out_dir`` (reused when present).
 
     It runs the real pipeline on synthetic raw data: panoramas -> ``prepare_sun360`` (HOG and
     colour features, 64-pixel views, thumbnails for ``lar show``) and turntable videos ->
     ``prepare_germs``. Each step is skipped when its output exists, and ``prepare_sun360``
-    itself resumes, so an interrupted reproduction picks up here too.
+    itself resumes, so an interrupted reproduction picks up here too. Each ``version`` has its
+    own raw folder and dataset names (:func:`builtin_datasets`), so versions live side by side.
     """
     from lar_cli.data.germs import GermsConfig, prepare_germs
     from lar_cli.data.sun360 import Sun360Config, prepare_sun360
     from lar_cli.data.synthetic import write_synthetic_germs, write_synthetic_panoramas
 
+    sun360_name, germs_name = builtin_datasets(version)
     out_dir = Path(out_dir)
-    raw = out_dir / "raw"
-    sun360, germs = out_dir / f"{BUILTIN_SUN360}.h5", out_dir / f"{BUILTIN_GERMS}.h5"
+    raw = out_dir / ("raw" if version == 1 else f"raw-v{version}")
+    sun360, germs = out_dir / f"{sun360_name}.h5", out_dir / f"{germs_name}.h5"
     if not sun360.is_file():
         if not (raw / "panoramas" / "recipe.json").is_file():  # the recipe is written last
-            write_synthetic_panoramas(raw, categories=categories, per_category=per_category, seed=seed, quiet=quiet)
-        config = Sun360Config(backbone="hog", view_size=64, thumbnails=32, seed=seed, dataset=BUILTIN_SUN360)
+            write_synthetic_panoramas(
+                raw, categories=categories, per_category=per_category, seed=seed, quiet=quiet, version=version
+            )
+        config = Sun360Config(backbone="hog", view_size=64, thumbnails=32, seed=seed, dataset=sun360_name)
         prepare_sun360(raw / "panoramas", sun360, config, quiet=quiet)
     if not germs.is_file():
-        write_synthetic_germs(raw, objects=objects, seed=seed)
-        prepare_germs([raw / "germs"], germs, GermsConfig(seed=seed, dataset=BUILTIN_GERMS), quiet=quiet)
+        write_synthetic_germs(raw, objects=objects, seed=seed, version=version)
+        prepare_germs([raw / "germs"], germs, GermsConfig(seed=seed, dataset=germs_name), quiet=quiet)
     return [sun360, germs]
 
 
@@ -297,13 +299,17 @@ def reproduce(
     trainer: Trainer | None = None,
     quiet: bool = False,
     tuned: str | Path | None = None,
+    benchmark_version: int = LATEST,
 ) -> tuple[Outcome, list[Path]]:
     """Train what is missing, evaluate every run and write the results into ``out_dir``.
 
-    With ``tuned``, every method trains with its config chosen on validation by ``lar tune``
-    (defaults where it has no study: the table marks those rows)."""
+    Without ``data_files``, on the built-in benchmark of ``benchmark_version``. With ``tuned``,
+    every method trains with its config chosen on validation by ``lar tune`` (defaults where it
+    has no study: the table marks those rows)."""
     out = Path(out_dir)
-    files = [Path(f) for f in data_files] or prepare_builtin_benchmark(out / "data", quiet=quiet)
+    files = [Path(f) for f in data_files] or prepare_builtin_benchmark(
+        out / "data", quiet=quiet, version=benchmark_version
+    )
     jobs = plan(files, methods, seeds, out, tuned)
     outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)
     if outcome.failed:
@@ -324,6 +330,8 @@ def reproduce(
         "steps": list(steps),
         "starts": starts,
     }
+    if not data_files:
+        settings["benchmark_version"] = benchmark_version
     if tuned is not None:
         from lar_cli.app.tune import config_provenance, mark_untuned
 

@@ -6,6 +6,7 @@ import click
 
 from lar_cli.cli.common import quiet_option
 from lar_cli.cli.eval import parse_steps
+from lar_cli.data.synthetic import LATEST, VERSIONS
 
 
 @click.command("reproduce")
@@ -23,6 +24,13 @@ from lar_cli.cli.eval import parse_steps
     show_default=True,
     type=click.Path(file_okay=False),
     help="Runs go to OUT/runs, tables and plot to OUT.",
+)
+@click.option(
+    "--benchmark-version",
+    type=click.Choice([str(v) for v in VERSIONS]),
+    default=str(LATEST),
+    show_default=True,
+    help="Without DATA: the built-in benchmark's version (1 reruns tables made before version 2).",
 )
 @click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs trained at once (local launcher).")
 @click.option("--launcher", type=click.Choice(["local", "slurm"]), default="local", show_default=True)
@@ -43,6 +51,7 @@ def command(
     seeds: int,
     methods: str,
     out: str,
+    benchmark_version: str,
     n_jobs: int,
     launcher: str,
     slurm_partition: str | None,
@@ -60,6 +69,7 @@ def command(
     \b
     Examples:
       lar reproduce --jobs 2                           # the built-in benchmark, into lar-out/
+      lar reproduce --jobs 2 --benchmark-version 1     # its first version, as earlier tables
       lar reproduce sun360.h5 germs.h5 --out table1     # your prepared files
       lar reproduce sun360.h5 --launcher slurm --slurm-partition gpu
       lar reproduce sun360.h5 --tuned tune             # configs chosen by lar tune
@@ -80,6 +90,7 @@ def command(
         parse_starts(starts),
         quiet=quiet,
         tuned=tuned,
+        benchmark_version=int(benchmark_version),
     )
     if not quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)

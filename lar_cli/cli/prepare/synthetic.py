@@ -15,6 +15,14 @@ from lar_cli.data import synthetic
 @click.option("--features-only", is_flag=True, help="Write OUT as a view-grid .h5 of features directly.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Fixes every random choice.")
 @click.option(
+    "--version",
+    "version",
+    type=click.Choice([str(v) for v in synthetic.VERSIONS]),
+    default=str(synthetic.LATEST),
+    show_default=True,
+    help="Benchmark version: 2 (objects point to their partners) or 1 (objects along the horizon).",
+)
+@click.option(
     "--categories",
     type=click.IntRange(2, 200),
     default=10,
@@ -26,9 +34,8 @@ from lar_cli.data import synthetic
 @click.option(
     "--objects",
     type=click.IntRange(2),
-    default=24,
-    show_default=True,
-    help="Turntable objects (6 videos each, 3 train / 3 test).",
+    default=None,
+    help="Turntable objects, 6 videos each (3 train / 3 test) [default: 136 as GERMS; 24 in version 1].",
 )
 @click.option(
     "--instances",
@@ -53,10 +60,11 @@ def command(
     out: str,
     features_only: bool,
     seed: int,
+    version: str,
     categories: int,
     per_category: int,
     pano_size: str,
-    objects: int,
+    objects: int | None,
     instances: int,
     classes: int,
     grid: str,
@@ -68,7 +76,9 @@ def command(
     By default OUT is a folder that receives SUN360-like panoramas in OUT/panoramas/<category>/
     (read by `lar prepare sun360`) and a GERMS-like turntable set in OUT/germs/ (read by
     `lar prepare germs`). With --features-only, OUT is a view-grid file written directly.
+    See docs/benchmark.md for what the two versions are made of.
     """
+    number = int(version)
     if features_only:
         path = synthetic.write_synthetic_viewgrid(
             out,
@@ -78,6 +88,7 @@ def command(
             dim=dim,
             seed=seed,
             quiet=quiet,
+            version=number,
         )
         click.echo(f"wrote {path}")
         return
@@ -90,6 +101,7 @@ def command(
         pano_size=parse_size(pano_size, "--pano-size"),
         seed=seed,
         quiet=quiet,
+        version=number,
     )
-    germs = synthetic.write_synthetic_germs(out, objects=objects, seed=seed)
+    germs = synthetic.write_synthetic_germs(out, objects=objects, seed=seed, version=number)
     click.echo(f"wrote {categories * per_category} panoramas to {panoramas}\nwrote turntable to {germs}")

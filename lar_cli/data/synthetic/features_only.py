@@ -1,0 +1,123 @@
+"""The built-in benchmark written directly as a view grid of features, at any scale."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from lar_cli.core.errors import LarError
+from lar_cli.core.progress import progress
+from lar_cli.core.provenance import atomic_path, provenance
+from lar_cli.data.motions import block_motions
+from lar_cli.data.projection import sun360_grid
+from lar_cli.data.synthetic import v1, v2
+from lar_cli.data.synthetic.common import category_names, split_sizes
+from lar_cli.data.viewgrid import SPLITS, ViewGridMeta, create_viewgrid
+
+VERSIONS = (1, 2)
+LATEST = 2
+BENCHMARKS = {1: v1.FeatureBenchmark, 2: v2.FeatureBenchmark}
+
+
+def check_version(version: int) -> int:
+    """``version`` if the benchmark has it; else one line naming the versions there are."""
+    if version not in VERSIONS:
+        raise LarError(f"benchmark version {version} does not exist (choose {' or '.join(map(str, VERSIONS))})")
+    return version
+
+
+def builtin_datasets(version: int) -> tuple[str, str]:
+    """The dataset names of the SUN360-like and the GERMS-like set: version 1 keeps the names
+    its tables were made with, later versions carry theirs, so runs of two versions never share
+    a folder or a table column."""
+    suffix = "" if check_version(version) == 1 else f"-v{version}"
+    return f"synthetic-sun360{suffix}", f"synthetic-germs{suffix}"
+
+
+def write_synthetic_viewgrid(
+    path: str | Path,
+    instances: int = 8992,
+    classes: int = 26,
+    grid: tuple[int, int] = (12, 12),
+    dim: int = 1024,
+    seed: int = 0,
+    noise: float = 0.35,
+    chunk: int = 256,
+    quiet: bool = False,
+    version: int = LATEST,
+) -> Path:
+    """Write a SUN360-like view grid directly as features, chunk by chunk (memory stays flat).
+
+    The resolved settings, ``version`` included, are the file's provenance ``config``, from
+    which :func:`synthetic_scenes` redraws its scenes.
+    """
+    check_version(version)
+    if instances < 3 * classes:
+        raise LarError(f"--instances {instances} is too few for {classes} classes (need 3 per class)")
+    if dim < 8:
+        raise LarError(f"--dim {dim} is too small (at least 8)")
+    spec = sun360_grid(*grid)
+    bench = BENCHMARKS[version](instances, classes, dim, spec, noise, seed)
+    sizes = split_sizes(instances)
+    config = dict(
+        mode="features-only",
+        version=version,
+        instances=instances,
+        classes=classes,
+        grid=list(grid),
+        dim=dim,
+        seed=seed,
+        noise=noise,
+    )
+    meta = ViewGridMeta(
+        dataset=builtin_datasets(version)[0],
+        grid=spec,
+        classes=category_names(classes),
+        feature_dim=dim,
+        motions=block_motions(2, 3),
+        default_T=5,
+        proprio_axis="elevation",
+        backbone="synthetic",
+        provenance=provenance(config),
+        extra={"benchmark_version": version, **bench.extra},
+    )
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with create_viewgrid(tmp, meta, sizes) as handle:
+            start = 0
+            for split in SPLITS:
+                _fill_split(handle[split], bench, start, start + sizes[split], chunk, quiet)
+                start += sizes[split]
+    return path
+
+
+def _fill_split(
+    group: h5py.Group, bench: v1.FeatureBenchmark | v2.FeatureBenchmark, lo: int, hi: int, chunk: int, quiet: bool
+) -> None:
+    """Generate and write instances ``lo:hi`` of the benchmark as one split, in chunks."""
+    group["labs"][...] = bench.labels[lo:hi]
+    group["ids"][...] = np.asarray([f"synthetic/{i:06d}" for i in range(lo, hi)], dtype=object)
+    starts = range(lo, hi, chunk)
+    for start in progress(starts, total=len(starts), desc=f"synthetic {group.name}", quiet=quiet):
+        stop = min(start + chunk, hi)
+        group["feats"][start - lo : stop - lo] = bench.features(start, stop)
+
+
+def synthetic_scenes(meta: ViewGridMeta) -> tuple[v2.CueDesign, dict[str, v2.CueLayout]]:
+    """The design and each split's scene layouts of a features-only file of version 2 or later,
+    redrawn from the settings its provenance records."""
+    try:
+        config = json.loads(meta.provenance.get("config") or "{}")
+    except json.JSONDecodeError:
+        config = {}
+    if config.get("mode") != "features-only" or config.get("version", 1) < 2:
+        raise LarError(f"'{meta.dataset}' is not a features-only synthetic view grid of version 2 or later")
+    design, layout = v2.draw_scenes(config["instances"], config["classes"], config["seed"])
+    layouts, start = {}, 0
+    for split, size in split_sizes(config["instances"]).items():
+        layouts[split] = layout[start : start + size]
+        start += size
+    return design, layouts

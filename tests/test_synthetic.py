@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+import torch
 
 from lar_cli.core.errors import LarError
 from lar_cli.data.projection import sun360_grid
@@ -69,8 +70,12 @@ class Bench:
 
 
 def _ridge(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    x = np.c_[x, np.ones(len(x))]
-    return np.linalg.solve(x.T @ x + np.eye(x.shape[1]), x.T @ np.eye(int(y.max()) + 1)[y])
+    """Ridge regression (lambda 1, with a bias) to one-hot labels. The products go through
+    torch: numpy's OpenBLAS threads, fighting over a busy machine's cores, were 25x slower."""
+    x = torch.from_numpy(np.c_[x.astype(np.float32), np.ones(len(x), dtype=np.float32)])
+    one_hot = torch.nn.functional.one_hot(torch.from_numpy(y), int(y.max()) + 1).float()
+    gram = (x.T @ x).double() + torch.eye(x.shape[1], dtype=torch.float64)
+    return torch.linalg.solve(gram, (x.T @ one_hot).double()).numpy()
 
 
 def _load(path) -> Bench:

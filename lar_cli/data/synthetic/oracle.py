@@ -23,7 +23,7 @@ from lar_cli.data.synthetic.v2 import VISIBILITY_DEG, CueLayout
 from lar_cli.data.viewgrid import GridSpec
 
 SEARCH_BAND_DEG = 30.0  # where the search looks: the rows around the horizon
-SEEN_WITHIN_DEG = 1.5 * VISIBILITY_DEG  # the object shows at 0.32 of its full strength there
+SEEN_WITHIN_DEG = 2.0 * VISIBILITY_DEG  # the object still shows at 0.14 of its full strength there
 
 
 def landing_cells(grid: GridSpec, motions: np.ndarray) -> np.ndarray:

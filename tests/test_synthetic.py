@@ -23,7 +23,6 @@ from lar_cli.data.synthetic import (
     oracle_tours,
     synthetic_scenes,
     synthetic_turntable,
-    write_synthetic_germs,
     write_synthetic_panoramas,
     write_synthetic_viewgrid,
 )
@@ -401,15 +400,6 @@ def test_bad_arguments_are_one_line_errors(tmp_path, args, message):
 
 
 # ------------------------------------------------------------------------------ the turntable
-
-
-def test_the_turntable_is_germs_sized(tmp_path):
-    root = write_synthetic_germs(tmp_path, dim=8)
-    train = scipy.io.loadmat(root / "train.mat")
-    test = scipy.io.loadmat(root / "test.mat")
-    assert train["names"].size == 136  # GERMS's objects
-    for mat in (train, test):
-        assert len(np.unique(mat["track"])) == 136 * 3  # 3 videos per object and split
 
 
 def test_in_version_2_a_turntable_view_tells_which_way_to_turn():

@@ -254,7 +254,7 @@ def prepare_builtin_benchmark(
     quiet: bool = False,
     categories: int = 10,
     per_category: int = 30,
-    objects: int | None = None,
+    objects: int = 24,
     version: int = LATEST,
 ) -> list[Path]:
     """The built-in benchmark's two view-grid files, made under ``out_dir`` (reused when present).

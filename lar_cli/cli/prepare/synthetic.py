@@ -34,8 +34,9 @@ from lar_cli.data import synthetic
 @click.option(
     "--objects",
     type=click.IntRange(2),
-    default=None,
-    help="Turntable objects, 6 videos each (3 train / 3 test) [default: 136 as GERMS; 24 in version 1].",
+    default=24,
+    show_default=True,
+    help="Turntable objects, 6 videos each (3 train / 3 test); GERMS has 136.",
 )
 @click.option(
     "--instances",
@@ -64,7 +65,7 @@ def command(
     categories: int,
     per_category: int,
     pano_size: str,
-    objects: int | None,
+    objects: int,
     instances: int,
     classes: int,
     grid: str,

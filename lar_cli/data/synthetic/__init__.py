@@ -28,12 +28,11 @@ from lar_cli.data.synthetic.features_only import (
 )
 from lar_cli.data.synthetic.oracle import oracle_tours
 from lar_cli.data.synthetic.panoramas import write_synthetic_panoramas
-from lar_cli.data.synthetic.turntable import OBJECTS, synthetic_turntable, write_synthetic_germs
+from lar_cli.data.synthetic.turntable import synthetic_turntable, write_synthetic_germs
 from lar_cli.data.synthetic.v1 import class_signatures
 
 __all__ = [
     "LATEST",
-    "OBJECTS",
     "VERSIONS",
     "builtin_datasets",
     "category_names",

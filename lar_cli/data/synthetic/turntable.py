@@ -10,12 +10,14 @@ import scipy.io
 from lar_cli.core.provenance import atomic_path
 from lar_cli.data.synthetic.features_only import LATEST, check_version
 
-# GERMS itself has 136 objects; version 1 had 24 (its tables were made with that many).
-OBJECTS = {1: 24, 2: 136}
+# GERMS has 136 objects. The built-in set keeps 24: at 136, validating 136 videos every epoch and
+# training about twice as many epochs made each neural run 2-3x longer, which would take
+# `lar reproduce` past its 10 minutes on a 2-core machine (docs/benchmark.md).
+OBJECTS = 24
 
 
 def synthetic_turntable(
-    objects: int = OBJECTS[LATEST],
+    objects: int = OBJECTS,
     videos: int = 6,
     dim: int = 128,
     seed: int = 0,
@@ -64,11 +66,9 @@ def synthetic_turntable(
 
 
 def write_synthetic_germs(
-    out_dir: str | Path, objects: int | None = None, dim: int = 128, seed: int = 0, version: int = LATEST
+    out_dir: str | Path, objects: int = OBJECTS, dim: int = 128, seed: int = 0, version: int = LATEST
 ) -> Path:
-    """Write ``OUT/germs/{train,test}.mat`` (MATLAB v5) in the layout ``lar prepare germs`` reads;
-    ``objects`` defaults to the version's (:data:`OBJECTS`)."""
-    objects = OBJECTS[check_version(version)] if objects is None else objects
+    """Write ``OUT/germs/{train,test}.mat`` (MATLAB v5) in the layout ``lar prepare germs`` reads."""
     root = Path(out_dir) / "germs"
     root.mkdir(parents=True, exist_ok=True)
     names = np.array([f"toy_{i:03d}" for i in range(objects)], dtype=object)

@@ -8,7 +8,8 @@ Its rule, step by step:
 * if a seen category object points to a partner not seen yet, take the move whose view looks
   closest to that partner (the nearest one, when there are several);
 * otherwise search: take the move whose view looks farthest from every view so far, among
-  those looking into the band of latitudes where objects lie (any move, if none does).
+  those looking within ``SEARCH_BAND_DEG`` of the horizon (any move, if none does): measured,
+  that finds first objects sooner than searching the whole +-60 deg band they lie in.
 
 So it finds a category's first object as a systematic search would and then follows the
 pointers: the three objects of a category in three views once one is met.

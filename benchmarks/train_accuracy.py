@@ -53,7 +53,10 @@ def split_accuracy(agent, env: ViewGridEnv, T: int, starts_per_instance: int) ->
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path("/tmp/lar-synthetic-400.h5"))
+    parser.add_argument(
+        "--version", type=int, default=1, help="benchmark version of the grid written (its recorded figures used 1)"
+    )
+    parser.add_argument("--data", type=Path, default=None, help="default: /tmp/lar-synthetic-400-vVERSION.h5")
     parser.add_argument("--out", type=Path, default=Path("/tmp/lar-train-accuracy"))
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--T", type=int, default=5)
@@ -67,8 +70,11 @@ def main() -> None:
         help="also the test split's table, for settings already fixed on validation",
     )
     args = parser.parse_args()
+    args.data = args.data or Path(f"/tmp/lar-synthetic-400-v{args.version}.h5")
     if not args.data.is_file():
-        write_synthetic_viewgrid(args.data, instances=400, classes=10, grid=(12, 12), dim=128, quiet=True)
+        write_synthetic_viewgrid(
+            args.data, instances=400, classes=10, grid=(12, 12), dim=128, quiet=True, version=args.version
+        )
     splits = ("val", "test") if args.final_test else ("val",)
     grid = open_viewgrid(args.data, SPLITS if args.final_test else TRAINING_SPLITS)  # the test split unopened
     envs = {split: ViewGridEnv(grid.load_split(split), grid.meta) for split in splits}

@@ -168,13 +168,28 @@ def test_builtin_benchmark_runs_the_real_preparation_pipeline(tmp_path):
 
     files = rep.prepare_builtin_benchmark(tmp_path, categories=3, per_category=5, objects=4, quiet=True)
     sun360, germs = (open_viewgrid(f) for f in files)
-    assert sun360.meta.dataset == rep.BUILTIN_SUN360 and germs.meta.dataset == rep.BUILTIN_GERMS
+    assert (sun360.meta.dataset, germs.meta.dataset) == ("synthetic-sun360-v2", "synthetic-germs-v2")
     assert sun360.meta.backbone == "hog" and sun360.has_views and sun360.meta.grid.shape == (12, 12)
     assert sum(sun360.sizes.values()) == 15 and len(sun360.meta.classes) == 3
     assert germs.meta.grid.shape[0] == 1 and len(germs.meta.classes) == 4
     stamp = [f.stat().st_mtime_ns for f in files]
     assert rep.prepare_builtin_benchmark(tmp_path, categories=3, per_category=5, objects=4, quiet=True) == files
     assert [f.stat().st_mtime_ns for f in files] == stamp  # reused, not rebuilt
+
+
+def test_both_benchmark_versions_live_side_by_side_in_one_folder(tmp_path):
+    """Version 1 keeps the names earlier tables were made with; version 2 has its own."""
+    from lar_cli.data.viewgrid import open_viewgrid
+
+    small = dict(categories=3, per_category=3, objects=4, quiet=True)
+    old = rep.prepare_builtin_benchmark(tmp_path, version=1, **small)
+    new = rep.prepare_builtin_benchmark(tmp_path, **small)
+    assert [open_viewgrid(f).meta.dataset for f in old] == ["synthetic-sun360", "synthetic-germs"]
+    assert [open_viewgrid(f).meta.dataset for f in new] == ["synthetic-sun360-v2", "synthetic-germs-v2"]
+    recipes = [json.loads((tmp_path / raw / "panoramas" / "recipe.json").read_text()) for raw in ("raw", "raw-v2")]
+    assert [r["version"] for r in recipes] == [1, 2]
+    bad = run_cli("reproduce", "--benchmark-version", "3", "--out", tmp_path / "x", expect=2)
+    assert "--benchmark-version" in bad.output and "Traceback" not in bad.output
 
 
 # ------------------------------------------------------------ interrupted, as real processes

@@ -27,12 +27,11 @@ from lar_cli.app.train import train_run
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.processes import worker_pool
 from lar_cli.core.progress import note, progress
-from lar_cli.core.provenance import utc_now, write_json_atomic, write_text_atomic
+from lar_cli.core.provenance import sha256_file_cached, utc_now, write_json_atomic, write_text_atomic
 from lar_cli.core.runs import RunDir
 from lar_cli.data.synthetic import LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation import build_table, evaluate_runs, render
-from lar_cli.evaluation.evaluate import data_sha256
 from lar_cli.methods import get_method, method_names
 
 
@@ -126,7 +125,7 @@ def plan(
         if dataset in datasets:
             raise file_error(data, f"is dataset '{dataset}' again (also {datasets[dataset]}); give each once")
         datasets[dataset] = data
-        data_sha = data_sha256(data)
+        data_sha = sha256_file_cached(data)
         for method in names:
             config_file = None
             if tuned is not None:

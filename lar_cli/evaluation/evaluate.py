@@ -29,11 +29,6 @@ EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
 
 
-def data_sha256(path: Path) -> str:
-    """sha256 of a data file, hashed once while it stays unchanged (:func:`sha256_file_cached`)."""
-    return sha256_file_cached(path)
-
-
 @functools.lru_cache(maxsize=1)
 def _test_split(path: str, size: int, mtime_ns: int) -> tuple[ViewGridMeta, SplitData]:
     grid = open_viewgrid(path)
@@ -97,7 +92,7 @@ def run_data_path(run: RunDir, config: dict[str, Any]) -> Path:
     path = Path(config["data"])
     if not path.is_file():
         raise file_error(path, f"data file of run {run.path} not found (moved or deleted?)")
-    if data_sha256(path) != config["data_sha256"]:
+    if sha256_file_cached(path) != config["data_sha256"]:
         raise file_error(path, f"changed since run {run.path} was trained (sha256 differs); retrain the run")
     return path
 

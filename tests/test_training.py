@@ -158,6 +158,20 @@ def test_views_are_standardised_with_the_training_statistics_of_existing_views()
         torch.testing.assert_close(view_statistics(split, rows=rows), (mean, std))
 
 
+def test_view_statistics_keep_a_small_spread_on_a_large_offset():
+    """Sums about a reference: a std of 1e-2 on a mean of 1e4 survives float32 blocks."""
+    from lar_cli.data.statistics import view_statistics
+    from lar_cli.data.viewgrid import SplitData
+
+    rng = np.random.default_rng(1)
+    feats = (1e4 + rng.normal(0.0, 1e-2, size=(50, 2, 3, 4))).astype(np.float32)
+    before = feats.copy()
+    mean, std = view_statistics(SplitData(feats, np.zeros(50, dtype=np.int64), [""] * 50), rows=16)
+    np.testing.assert_array_equal(feats, before)  # the split is read, never shifted in place
+    np.testing.assert_allclose(mean.numpy(), feats.astype(np.float64).reshape(-1, 4).mean(0), rtol=1e-7)
+    np.testing.assert_allclose(std.numpy(), feats.astype(np.float64).reshape(-1, 4).std(0), rtol=1e-3)
+
+
 def test_training_does_not_depend_on_the_scale_of_the_features(data, tmp_path):
     """HOG cells (~0.1) and CNN pools (~1) train alike: the sensor standardises its input."""
     from lar_cli.data.viewgrid import open_viewgrid, write_viewgrid

@@ -253,3 +253,58 @@ def test_a_pose_without_training_views_answers_with_the_prior(tmp_path):
     posterior = bank.log_posteriors(torch.randn((5, FEAT)), torch.full((5,), 3)).exp()
     expected = torch.tensor([41.0, 11.0, 11.0]) / 63.0  # Laplace-smoothed training frequencies
     torch.testing.assert_close(posterior, expected.expand(5, 3), atol=1e-4, rtol=1e-4)
+
+
+def test_runs_sharing_a_folder_train_one_bank_and_copy_it(tmp_path, monkeypatch):
+    """The three prior rows train identical banks: with a shared folder the second run copies
+    the first's bank and epoch records instead of training; other settings train anew."""
+    from lar_cli.methods import perpose
+
+    train, val, shared = _split(60, 5), _split(30, 6), tmp_path / "shared"
+    config = replace(FAST, epochs=4, patience=100)
+    first_run = RunDir(tmp_path / "first")
+    first = perpose.shared_bank(shared, "sha", first_run, train, val, N_CLASSES, config, seed=0)
+    alone = train_bank(RunDir(tmp_path / "alone"), train, val, N_CLASSES, config, seed=0)
+    torch.testing.assert_close(first.weight, alone.weight, rtol=0, atol=0)  # sharing changes nothing
+
+    trained = []
+    real_train = perpose.train_bank
+    monkeypatch.setattr(perpose, "train_bank", lambda *a, **k: (trained.append(1), real_train(*a, **k))[1])
+    second_run = RunDir(tmp_path / "second")
+    second = perpose.shared_bank(shared, "sha", second_run, train, val, N_CLASSES, config, seed=0)
+    assert not trained
+    torch.testing.assert_close(second.weight, first.weight, rtol=0, atol=0)
+    copied = second_run.read_metrics()
+    assert [r["epoch"] for r in copied] == [r["epoch"] for r in first_run.read_metrics()] == [1, 2, 3, 4]
+    assert all(r["shared_bank"].startswith("perpose-") for r in copied)
+
+    for other_data, other_config, other_seed in (
+        ("sha2", config, 0),
+        ("sha", replace(config, l2=0.1), 0),
+        ("sha", config, 1),
+    ):
+        perpose.shared_bank(
+            shared, other_data, RunDir(tmp_path / f"o{len(trained)}"), train, val, N_CLASSES, other_config, other_seed
+        )
+    assert len(trained) == 3  # another data file, bank setting or seed is another bank
+    perpose.shared_bank(shared, "sha", RunDir(tmp_path / "mc"), train, val, N_CLASSES, replace(config, mc_samples=8), 0)
+    assert len(trained) == 3  # the Monte Carlo settings are not the bank's
+
+
+def test_reproduce_trains_the_prior_rows_bank_once_per_seed(tmp_path):
+    """End to end: lar reproduce of the three prior rows trains one bank; every run holds it,
+    bit for bit the bank a lone lar train of the row gets."""
+    from tests.conftest import run_cli
+    from tests.evalkit import toy_grid
+
+    data = toy_grid(tmp_path / "toy.h5")
+    out = tmp_path / "out"
+    rows = "transinformation,seqdp,transinformation-seqdp"
+    run_cli("reproduce", data, "--methods", rows, "--seeds", "1", "--out", out, "--quiet")
+    runs = [RunDir(out / "runs" / "toy" / name / "seed0") for name in rows.split(",")]
+    assert len(list((out / "runs" / "toy" / "shared").glob("perpose-*.pt"))) == 1
+    assert sum("shared_bank" in run.read_metrics()[0] for run in runs) == 2
+    run_cli("train", data, "--method", "seqdp", "--out", tmp_path / "alone", "--quiet")
+    alone = RunDir(tmp_path / "alone").load_checkpoint("best")["bank"]
+    for run in runs:
+        torch.testing.assert_close(run.load_checkpoint("best")["bank"], alone, rtol=0, atol=0)

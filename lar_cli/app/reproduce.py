@@ -46,6 +46,7 @@ class Job:
     run_dir: Path
     config_file: Path | None = None  # the method's tuned best.json (lar reproduce --tuned); None: defaults
     T: int | None = None  # the episode length of a --per-T run; None: the data file's default_T
+    shared_dir: Path | None = None  # where the dataset's runs share identical work (per-pose banks)
 
     @property
     def name(self) -> str:
@@ -58,7 +59,15 @@ Trainer = Callable[[Job], None]
 def train_job(job: Job) -> None:
     """The real trainer: :func:`lar_cli.app.train.train_run`, resuming an interrupted run."""
     train_run(
-        job.data, job.method, job.run_dir, seed=job.seed, T=job.T, config_file=job.config_file, resume=True, quiet=True
+        job.data,
+        job.method,
+        job.run_dir,
+        seed=job.seed,
+        T=job.T,
+        config_file=job.config_file,
+        resume=True,
+        quiet=True,
+        shared_dir=job.shared_dir,
     )
 
 
@@ -114,7 +123,8 @@ def plan(
     """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN (and
     OUT/runs/DATASET/METHOD-T<t>/seedN for the ``per_T`` runs of the ``steps`` below the file's T);
     with ``tuned`` (a ``lar tune`` TUNE_DIR), each method's chosen config where it has one: the
-    one chosen at the file's T, for the per-T runs as well."""
+    one chosen at the file's T, for the per-T runs as well. The runs of a dataset share
+    OUT/runs/DATASET/shared, where work that is the same for several of them is done once."""
     if seeds < 1:
         raise LarError(f"--seeds must be at least 1, not {seeds}")
     names = training_methods(methods)
@@ -126,6 +136,7 @@ def plan(
             raise file_error(data, f"is dataset '{dataset}' again (also {datasets[dataset]}); give each once")
         datasets[dataset] = data
         data_sha = sha256_file_cached(data)
+        shared = Path(out_dir) / "runs" / dataset / "shared"
         for method in names:
             config_file = None
             if tuned is not None:
@@ -135,7 +146,7 @@ def plan(
             for T in run_lengths(method, meta.default_T, steps, per_T):
                 folder = Path(out_dir) / "runs" / dataset / (method if T is None else f"{method}-T{T}")
                 for seed in range(seeds):
-                    job = Job(data.resolve(), dataset, method, seed, folder / f"seed{seed}", config_file, T)
+                    job = Job(data.resolve(), dataset, method, seed, folder / f"seed{seed}", config_file, T, shared)
                     _check_resumable(job, data_sha, meta.default_T if T is None else T)
                     jobs.append(job)
     return jobs

@@ -125,10 +125,12 @@ def train_run(
     device: str = "cpu",
     quiet: bool = False,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
+    shared_dir: str | Path | None = None,
 ) -> RunDir:
     """Train ``method`` on the view grid ``data_path`` into a run directory and return it.
 
-    ``on_epoch`` hears every epoch's metrics record of a method trained by epochs.
+    ``on_epoch`` hears every epoch's metrics record of a method trained by epochs;
+    ``shared_dir`` is where runs of one reproduction share identical work (see TrainContext).
     """
     impl = get_method(method)
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -174,6 +176,8 @@ def train_run(
         device=device,
         quiet=quiet,
         on_epoch=on_epoch,
+        data_sha256=run_config["data_sha256"],
+        shared_dir=None if shared_dir is None else Path(shared_dir),
     )
     impl.train(context)
     run.mark_finished(_summary(run))

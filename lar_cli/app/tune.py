@@ -17,7 +17,6 @@ workers are local processes (``--jobs``) or SLURM jobs through submitit (``--lau
 from __future__ import annotations
 
 import csv
-import fcntl
 import io
 import json
 import math
@@ -26,8 +25,8 @@ import shutil
 import socket
 import time
 import zlib
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -45,6 +44,7 @@ from lar_cli import __version__
 from lar_cli.app.slurm import SlurmOptions, slurm_executor
 from lar_cli.app.train import TRAINING_SPLITS, check_T, read_config_file
 from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.locks import exclusive_lock
 from lar_cli.core.progress import progress_enabled
 from lar_cli.core.provenance import (
     atomic_path,
@@ -433,17 +433,10 @@ def train_trial(
     return validation_accuracy(run_dir, target, seed)
 
 
-@contextmanager
-def _asking(folder: Path) -> Iterator[None]:
+def _asking(folder: Path) -> AbstractContextManager[None]:
     """Serialise "count the trials, then ask for one" between the workers on this machine, so
     that workers sharing a study start no more trials between them than were asked for."""
-    folder.mkdir(parents=True, exist_ok=True)
-    with open(folder / "ask.lock", "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    return exclusive_lock(folder / "ask.lock")
 
 
 def _counts(study: Any) -> tuple[int, int]:

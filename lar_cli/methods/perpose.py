@@ -16,15 +16,21 @@ posteriors, so the pool replaces the training features at test time (a few MB in
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from lar_cli import __version__
+from lar_cli.core.locks import exclusive_lock
 from lar_cli.core.progress import progress
+from lar_cli.core.provenance import atomic_path
 from lar_cli.core.runs import RunDir
 from lar_cli.data.statistics import view_statistics
 from lar_cli.data.viewgrid import SplitData
@@ -240,6 +246,62 @@ def train_bank(
             }
         )
     return PerPoseBank(best.weight.detach(), best.bias.detach(), best.mean, best.std)
+
+
+BANK_SETTINGS = ("lr", "l2", "epochs", "patience", "batch_size")  # the PriorConfig fields train_bank reads
+
+
+def bank_key(data_sha256: str, n_classes: int, config: PriorConfig, seed: int, device: str) -> str:
+    """What a trained bank depends on, as a file name: the data, the settings :func:`train_bank`
+    reads, the seed and the device (and lar's and torch's versions, whose code trains it)."""
+    identity = {
+        "data_sha256": data_sha256,
+        "n_classes": n_classes,
+        "seed": seed,
+        "device": device,
+        "settings": {name: getattr(config, name) for name in BANK_SETTINGS},
+        "lar": __version__,
+        "torch": torch.__version__,
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def shared_bank(
+    shared_dir: Path | None,
+    data_sha256: str,
+    run: RunDir,
+    train: SplitData,
+    val: SplitData,
+    n_classes: int,
+    config: PriorConfig,
+    seed: int,
+    device: str = "cpu",
+    quiet: bool = False,
+) -> PerPoseBank:
+    """:func:`train_bank`, once for every run that shares ``shared_dir`` and the bank's key.
+
+    Transinformation, SeqDP and the two together train the very same per-pose classifiers (only
+    their agents differ), so within one reproduction the first run of a seed trains them and the
+    others copy them and the epochs' metrics from ``shared_dir``: identical banks, a third of
+    the training. A lock makes a second run with the same key wait for the first instead of
+    training in parallel. Without ``shared_dir`` (a lone ``lar train``) it is plain
+    :func:`train_bank`.
+    """
+    if shared_dir is None:
+        return train_bank(run, train, val, n_classes, config, seed, device, quiet)
+    key = bank_key(data_sha256, n_classes, config, seed, device)
+    entry = Path(shared_dir) / f"perpose-{key}.pt"
+    with exclusive_lock(entry.with_suffix(".lock")):
+        if entry.is_file():
+            state = torch.load(entry, map_location=device, weights_only=True)
+            run.truncate_metrics(0)  # a partial bank of this run's own is superseded
+            for record in state["metrics"]:
+                run.append_metrics({**record, "shared_bank": entry.name})
+            return PerPoseBank.from_state(state["bank"], device)
+        bank = train_bank(run, train, val, n_classes, config, seed, device, quiet)
+        with atomic_path(entry) as tmp:
+            torch.save({"bank": {k: v.cpu() for k, v in bank.state().items()}, "metrics": run.read_metrics()}, tmp)
+    return bank
 
 
 # --------------------------------------------------------------------------------- evidence pool

@@ -34,7 +34,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout
 from lar_cli.methods.chance import class_prior
-from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, train_bank
+from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, shared_bank
 from lar_cli.training.configs import PriorConfig
 from lar_cli.training.context import TrainContext
 
@@ -195,7 +195,9 @@ class PriorActiveMethod(Method):
     def train(self, context: TrainContext) -> None:
         config = cast(PriorConfig, context.config)  # the driver built it from config_class
         n_classes = len(context.meta.classes)
-        bank = train_bank(
+        bank = shared_bank(
+            context.shared_dir,
+            context.data_sha256,
             context.run,
             context.train,
             context.val,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from lar_cli.core.runs import RunDir
@@ -27,3 +28,7 @@ class TrainContext:
     # called with each epoch's metrics record once it is saved (lar tune's pruning listens);
     # an exception it raises stops training, the epoch's checkpoint kept
     on_epoch: Callable[[dict[str, Any]], None] | None = None
+    # the sha256 of the data file, and a folder where the runs of one reproduction share work
+    # that is the same for several of them (the prior rows' per-pose banks); None: no sharing
+    data_sha256: str = ""
+    shared_dir: Path | None = None

@@ -62,6 +62,9 @@ def main() -> None:
     parser.add_argument("--T", type=int, default=5)
     parser.add_argument("--starts", type=int, default=8, help="random starts per instance")
     parser.add_argument(
+        "--methods", default=",".join(TRAINED), help="comma-separated subset of the trained methods (default: all)"
+    )
+    parser.add_argument(
         "--set", dest="overrides", action="append", default=[], help="key=value for the methods that have the key"
     )
     parser.add_argument(
@@ -70,6 +73,8 @@ def main() -> None:
         help="also the test split's table, for settings already fixed on validation",
     )
     args = parser.parse_args()
+    trained = [m for m in TRAINED if m in args.methods.split(",")]
+    rows = [r for r in ROWS if r in trained or get_method(r).readout_of in trained]
     args.data = args.data or Path(f"/tmp/lar-synthetic-400-v{args.version}.h5")
     if not args.data.is_file():
         write_synthetic_viewgrid(
@@ -78,10 +83,10 @@ def main() -> None:
     splits = ("val", "test") if args.final_test else ("val",)
     grid = open_viewgrid(args.data, SPLITS if args.final_test else TRAINING_SPLITS)  # the test split unopened
     envs = {split: ViewGridEnv(grid.load_split(split), grid.meta) for split in splits}
-    acc: dict[str, dict[str, list[list[float]]]] = {split: {row: [] for row in ROWS} for split in splits}
-    seconds: dict[str, list[float]] = {m: [] for m in TRAINED}
+    acc: dict[str, dict[str, list[list[float]]]] = {split: {row: [] for row in rows} for split in splits}
+    seconds: dict[str, list[float]] = {m: [] for m in trained}
     for seed in range(args.seeds):
-        for method in TRAINED:
+        for method in trained:
             impl = get_method(method)
             keys = impl.config_class.keys()
             sets = [s for s in args.overrides if s.split("=")[0] in keys]
@@ -97,7 +102,7 @@ def main() -> None:
                 quiet=True,
             )
             seconds[method].append(time.perf_counter() - began)
-            for row in ROWS:
+            for row in rows:
                 if row == method or get_method(row).readout_of == method:
                     agent = get_method(row).load_agent(run)
                     for split, env in envs.items():
@@ -116,7 +121,7 @@ def print_table(title: str, acc: dict[str, list[list[float]]], T: int, seeds: in
     print(f"\n{title}, mean +- s.e. over {seeds} seeds\n")
     print("| method | " + " | ".join(f"t={t + 1}" for t in range(T)) + " |")
     print("|---" * (T + 1) + "|")
-    for row in ROWS:
+    for row in acc:
         cells = []
         for t in range(T):
             values = [100 * a[t] for a in acc[row]]

@@ -267,13 +267,14 @@ def prepare_builtin_benchmark(
 
     It runs the real pipeline on synthetic raw data: panoramas -> ``prepare_sun360`` (HOG and
     colour features, 64-pixel views, thumbnails for ``lar show``) and turntable videos ->
-    ``prepare_germs``. Each step is skipped when its output exists, and ``prepare_sun360``
+    ``prepare_germs``. The SUN360-like file records its scenes' layouts (``/scenes``, from the
+    panoramas' recipe), for the oracle row. Each step is skipped when its output exists, and ``prepare_sun360``
     itself resumes, so an interrupted reproduction picks up here too. Each ``version`` has its
     own raw folder and dataset names (:func:`builtin_datasets`), so versions live side by side.
     """
     from lar_cli.data.germs import GermsConfig, prepare_germs
     from lar_cli.data.sun360 import Sun360Config, prepare_sun360
-    from lar_cli.data.synthetic import write_synthetic_germs, write_synthetic_panoramas
+    from lar_cli.data.synthetic import recipe_scenes, write_synthetic_germs, write_synthetic_panoramas
 
     sun360_name, germs_name = builtin_datasets(version)
     out_dir = Path(out_dir)
@@ -285,7 +286,7 @@ def prepare_builtin_benchmark(
                 raw, categories=categories, per_category=per_category, seed=seed, quiet=quiet, version=version
             )
         config = Sun360Config(backbone="hog", view_size=64, thumbnails=32, seed=seed, dataset=sun360_name)
-        prepare_sun360(raw / "panoramas", sun360, config, quiet=quiet)
+        prepare_sun360(raw / "panoramas", sun360, config, quiet=quiet, scenes=recipe_scenes(raw / "panoramas"))
     if not germs.is_file():
         write_synthetic_germs(raw, objects=objects, seed=seed, version=version)
         prepare_germs([raw / "germs"], germs, GermsConfig(seed=seed, dataset=germs_name), quiet=quiet)

@@ -13,17 +13,27 @@ import click
     "--out", default="views.png", show_default=True, type=click.Path(dir_okay=False), help="The PNG to write."
 )
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
-def command(run_dir: str, instances: int, seed: int, out: str, device: str) -> None:
+@click.option(
+    "--method",
+    default=None,
+    help="A readout of the run's method to draw instead (e.g. oracle-moves on a random-recurrent run).",
+)
+def command(run_dir: str, instances: int, seed: int, out: str, device: str, method: str | None) -> None:
     """Draw, for a few test instances, the view chosen at each step, its place on the pose grid
     and the label believed after it (green when right, red when wrong).
 
     The views are drawn from the thumbnails stored in the run's view-grid file (`lar prepare
     sun360 --thumbnails SIZE`; the built-in benchmark has them).
 
+    Every method can be drawn from its run: the learned policies, the heuristic rows and, on the
+    built-in benchmark v2, the oracle that knows where the objects are (--method oracle-moves on
+    a random-recurrent run), which shows where looking well would go.
+
     \b
-    Example:
+    Examples:
       lar show runs/la0 --instances 4 --out views.png
+      lar show runs/rr0 --method oracle-moves --out oracle.png
     """
     from lar_cli.evaluation.pictures import show_run  # torch: only when run
 
-    click.echo(f"wrote {show_run(run_dir, out, instances, seed, device)}")
+    click.echo(f"wrote {show_run(run_dir, out, instances, seed, device, method)}")

@@ -60,6 +60,9 @@ class ViewGridMeta:
     view_size: tuple[int, int] = (0, 0)
     provenance: dict[str, str] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    # what the built-in benchmark's scenes hold, by instance id (for its oracle and pictures);
+    # empty for real data. Stored as /scenes, a JSON string: it can outgrow an attribute's 64 KB
+    scenes: dict[str, Any] = field(default_factory=dict)
 
     def root_attrs(self) -> dict[str, Any]:
         """The root attributes this metadata is stored as."""
@@ -119,6 +122,8 @@ def create_viewgrid(
     for key, value in meta.root_attrs().items():
         handle.attrs[key] = value
     handle.create_dataset("classes", data=np.asarray(meta.classes, dtype=object), dtype=_STR)
+    if meta.scenes:
+        handle.create_dataset("scenes", data=json.dumps(meta.scenes, sort_keys=True), dtype=_STR)
     for split in SPLITS:
         n = int(sizes.get(split, 0))
         group = handle.create_group(split)
@@ -265,6 +270,7 @@ class ViewGrid:
             view_size=tuple(int(x) for x in self._attr(handle, "view_size")),
             provenance={k: str(decode_bytes(handle.attrs[k])) for k in prov_keys if k in handle.attrs},
             extra=json.loads(decode_bytes(handle.attrs.get("extra", "{}"))),
+            scenes=json.loads(decode_bytes(handle["scenes"][()])) if "scenes" in handle else {},
         )
 
     def _validate_splits(self, handle: h5py.File) -> dict[str, int]:
@@ -361,4 +367,8 @@ def describe(grid: ViewGrid) -> str:
             lines.append(f"{key + ':':<12} {meta.provenance[key]}")
     for key, value in sorted(meta.extra.items()):
         lines.append(f"{key + ':':<12} {value}")
+    if meta.scenes.get("layouts"):
+        lines.append(
+            f"{'scenes:':<12} {len(meta.scenes['layouts'])} layouts recorded (the built-in benchmark's oracle reads them)"
+        )
     return "\n".join(lines)

@@ -35,6 +35,7 @@ class ViewGridEnv:
         self.feats = torch.from_numpy(split.feats).to(self.device)  # (N, E, A, F) float16
         self._views = self.feats.view(-1, self.feats.shape[-1])  # the same memory, one row a view
         self.labels = torch.from_numpy(split.labs).to(self.device)
+        self.ids = list(split.ids)  # where each instance came from (what a yardstick may look up)
         self.valid = None if split.valid is None else torch.from_numpy(split.valid).to(self.device)
         self.n_elev, self.n_azim = meta.grid.shape
         self.wrap_elev, self.wrap_azim = wrap if wrap is not None else (meta.grid.wrap_elev, meta.grid.wrap_azim)

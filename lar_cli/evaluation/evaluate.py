@@ -60,9 +60,14 @@ def run_config(run: RunDir) -> dict[str, Any]:
     return config
 
 
-def readouts_of(method: str) -> list[str]:
-    """Registered readout methods that read a trained run of ``method`` (table order)."""
-    return [name for name in method_names() if get_method(name).readout_of == method]
+def readouts_of(method: str, meta: ViewGridMeta | None = None) -> list[str]:
+    """Registered readout methods that read a trained run of ``method`` (table order); with
+    ``meta``, only those that apply to data like it (the oracle row needs recorded scenes)."""
+    return [
+        name
+        for name in method_names()
+        if get_method(name).readout_of == method and (meta is None or get_method(name).applies_to(meta))
+    ]
 
 
 def cache_path(run: RunDir, method: str, config: dict[str, Any]) -> Path:
@@ -136,7 +141,10 @@ def _evaluate(
     run: RunDir, config: dict[str, Any], method: Any, protocol: Protocol, key: dict[str, Any], device: str, quiet: bool
 ) -> dict[str, Any]:
     began = time.perf_counter()
-    meta, test = load_test(run_data_path(run, config))
+    data = run_data_path(run, config)
+    meta, test = load_test(data)
+    if not method.applies_to(meta):
+        raise file_error(data, f"lacks {method.requires}, which method '{method.name}' needs")
     env = ViewGridEnv(test, meta, device=device)
     agent = method.load_agent(run, device=device)
     per_step, n_episodes = accuracy_per_step(agent, env, int(config["T"]), protocol, method.name, quiet)
@@ -189,7 +197,8 @@ def evaluate_runs(
     runs = find_runs(run_dirs)
     records = []
     for path in progress(runs, total=len(runs), desc="runs", quiet=quiet):
-        own = run_config(RunDir(path))["method"]
-        for name in [own, *readouts_of(own)]:
+        config = run_config(RunDir(path))
+        own, meta = config["method"], load_test(run_data_path(RunDir(path), config))[0]
+        for name in [own, *readouts_of(own, meta)]:
             records.append(evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True))
     return records

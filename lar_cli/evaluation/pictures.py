@@ -63,12 +63,20 @@ class Episodes:
     valid: np.ndarray | None  # (N, n_elev, n_azim) or None
 
 
-def chosen_views(run_dir: str | Path, instances: int = 4, seed: int = 0, device: str = "cpu") -> Episodes:
-    """Greedy episodes of a few seeded test instances from seeded random valid starts."""
+def chosen_views(
+    run_dir: str | Path, instances: int = 4, seed: int = 0, device: str = "cpu", method: str | None = None
+) -> Episodes:
+    """Greedy episodes of a few seeded test instances from seeded random valid starts, of the
+    run's method or of ``method``, a readout of it (e.g. the oracle's moves on a random-recurrent run)."""
     run = RunDir(run_dir)
     config = run_config(run)
+    name = method or config["method"]
+    if name != config["method"] and get_method(name).readout_of != config["method"]:
+        raise LarError(f"method '{name}' cannot read run {run.path} (a '{config['method']}' run)")
     data = run_data_path(run, config)
     grid = open_viewgrid(data)
+    if not get_method(name).applies_to(grid.meta):
+        raise file_error(data, f"lacks {get_method(name).requires}, which method '{name}' needs")
     if not grid.has_views:
         raise file_error(data, "stores no view thumbnails (/test/views); prepare it with thumbnails to use lar show")
     meta, test = load_test(data)
@@ -78,7 +86,7 @@ def chosen_views(run_dir: str | Path, instances: int = 4, seed: int = 0, device:
     inst = torch.as_tensor(chosen, dtype=torch.long, device=env.device)
     with torch.no_grad():
         rollout = (
-            get_method(config["method"])
+            get_method(name)
             .load_agent(run, device=device)
             .rollout(env, inst, env.random_starts(inst, generator), int(config["T"]), greedy=True, generator=generator)
         )
@@ -86,7 +94,7 @@ def chosen_views(run_dir: str | Path, instances: int = 4, seed: int = 0, device:
     thumbs = grid.load_views("test", chosen)
     rows = np.arange(len(chosen))[:, None]
     return Episodes(
-        title=f"{config['method']} on {config['dataset']} (seed {config['seed']})",
+        title=f"{name} on {config['dataset']} (seed {config['seed']})",
         instances=chosen,
         ids=[test.ids[i] for i in chosen],
         truths=[meta.classes[int(test.labs[i])] for i in chosen],
@@ -135,7 +143,14 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
     return out
 
 
-def show_run(run_dir: str | Path, out: str | Path, instances: int = 4, seed: int = 0, device: str = "cpu") -> Path:
-    """The picture of ``chosen_views`` as a PNG that records the run and seed it shows."""
-    episodes = chosen_views(run_dir, instances, seed, device)
-    return draw(episodes, out, {"run": str(Path(run_dir)), "seed": seed})
+def show_run(
+    run_dir: str | Path,
+    out: str | Path,
+    instances: int = 4,
+    seed: int = 0,
+    device: str = "cpu",
+    method: str | None = None,
+) -> Path:
+    """The picture of ``chosen_views`` as a PNG that records the run, method and seed it shows."""
+    episodes = chosen_views(run_dir, instances, seed, device, method)
+    return draw(episodes, out, {"run": str(Path(run_dir)), "method": method, "seed": seed})

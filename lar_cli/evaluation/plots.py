@@ -34,6 +34,7 @@ _STYLE = {
     "heuristic": ("v", (0, (6, 2))),  # long dashes
     "prior": ("D", "-."),
     "ours": ("o", "-"),
+    "reference": ("*", (0, (1, 3))),  # sparse dots
 }
 
 

@@ -32,7 +32,9 @@ GROUPS = {
     "heuristic": "Heuristic",
     "prior": "Prior active",
     "ours": "Ours",
+    "reference": "Reference (not a method: knows the scene)",
 }
+UNRANKED = {"reference"}  # rows shown for comparison, never the column's best
 
 
 @dataclass(frozen=True)
@@ -156,7 +158,9 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
         rows.append((group, label, cells))
     best = set()
     for j in range(len(columns)):
-        shown = {i: row[2][j].text()[0] for i, row in enumerate(rows) if row[2][j] is not None}
+        shown = {
+            i: row[2][j].text()[0] for i, row in enumerate(rows) if row[2][j] is not None and row[0] not in UNRANKED
+        }
         if shown:
             top = max(float(v) for v in shown.values())
             best |= {(i, j) for i, v in shown.items() if float(v) == top}

@@ -42,4 +42,6 @@ from lar_cli.methods import lookahead_active_rnn  # noqa: E402, F401
 from lar_cli.methods import lookahead_active_rnn_average  # noqa: E402, F401
 # isort: on
 
+from lar_cli.methods import oracle_moves  # noqa: E402, F401
+
 __all__ = ["Agent", "Method", "Rollout", "get_method", "method_names", "register"]

@@ -15,6 +15,7 @@ from typing import ClassVar, Protocol
 import torch
 
 from lar_cli.core.runs import RunDir
+from lar_cli.data.viewgrid import ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
@@ -49,7 +50,9 @@ class Method:
 
     name: ClassVar[str]
     label: ClassVar[str]  # the row name in the results table
-    group: ClassVar[str]  # "passive", "random", "heuristic", "prior" or "ours": the table's row groups
+    # the table's row groups: "passive", "random", "heuristic", "prior", "ours", or "reference"
+    # (a yardstick that is no method, such as the built-in benchmark's oracle)
+    group: ClassVar[str]
     readout_of: ClassVar[str | None] = None  # evaluated from another method's trained run
     # Whether training uses the episode length T (a reward at T, a memory of T steps). False: one
     # run serves every column, so ``lar reproduce --per-T`` does not train it again for each T.
@@ -61,6 +64,13 @@ class Method:
     def train(self, context: TrainContext) -> None:
         """Train into ``context.run``, resumable from its last checkpoint."""
         raise NotImplementedError
+
+    requires: ClassVar[str] = ""  # what a file must record for applies_to, in words (errors say it)
+
+    def applies_to(self, meta: ViewGridMeta) -> bool:
+        """Whether this method can be evaluated on data like ``meta`` (all methods but a few
+        yardsticks that need what only some files record)."""
+        return True
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> Agent:
         """The trained agent of ``run`` (checkpoints are loaded with ``weights_only=True``)."""

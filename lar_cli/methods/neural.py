@@ -16,6 +16,7 @@ from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods.base import Method, Rollout
 from lar_cli.models import ActiveRecognizer, answer
+from lar_cli.models.walks import Walk
 from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import Recipe, fit, load_model
@@ -24,7 +25,7 @@ from lar_cli.training.loop import Recipe, fit, load_model
 class RecognizerAgent:
     """The :class:`~lar_cli.methods.base.Agent` of a trained network, read out one way."""
 
-    def __init__(self, model: ActiveRecognizer, readout: str = "step", policy: str | None = None):
+    def __init__(self, model: ActiveRecognizer, readout: str = "step", policy: str | Walk | None = None):
         self.model = model
         self.readout = readout
         self.policy = policy

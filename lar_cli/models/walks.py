@@ -21,7 +21,11 @@ from lar_cli.env import ViewGridEnv
 
 
 class Walk(Protocol):
-    """A content-blind policy: the (B, T-1) moves of episodes from their start cells."""
+    """A policy that needs no view: the (B, T-1) moves of episodes from their start cells.
+
+    The walks here are content-blind; the built-in benchmark's oracle is a walk too, one that
+    reads the scene's layout instead of the views (``lar_cli.methods.oracle_moves``).
+    """
 
     def __call__(
         self, env: ViewGridEnv, instances: torch.Tensor, cells: torch.Tensor, T: int, generator: torch.Generator

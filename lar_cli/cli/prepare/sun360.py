@@ -16,6 +16,7 @@ from lar_cli.data.sun360 import (
     parse_shard,
     prepare_sun360,
 )
+from lar_cli.data.synthetic import recipe_scenes
 
 _DEFAULT = Sun360Config()
 
@@ -187,5 +188,6 @@ def command(
         categories=parse_categories(categories) if categories is not None else None,
         **options,
     )
-    summary = prepare_sun360(Path(pano_root), Path(out), config, quiet=quiet)
+    scenes = recipe_scenes(pano_root)  # the built-in benchmark's panoramas record their layouts
+    summary = prepare_sun360(Path(pano_root), Path(out), config, quiet=quiet, scenes=scenes)
     click.echo(report(summary))

@@ -122,9 +122,17 @@ def _inventory(pano_root: Path, config: Sun360Config, quiet: bool) -> Inventory:
 
 
 def prepare_sun360(
-    pano_root: str | Path, out_path: str | Path, config: Sun360Config, quiet: bool = False
+    pano_root: str | Path,
+    out_path: str | Path,
+    config: Sun360Config,
+    quiet: bool = False,
+    scenes: dict[str, Any] | None = None,
 ) -> PrepareSummary:
-    """Build (or resume building) the view-grid file ``out_path`` from a panorama folder."""
+    """Build (or resume building) the view-grid file ``out_path`` from a panorama folder.
+
+    ``scenes``: what the scenes hold, by panorama path, stored as the file's ``/scenes`` (the
+    built-in benchmark passes its recipe's layouts, for its oracle); real panoramas have none.
+    """
     start = time.monotonic()
     pano_root, out_path = Path(pano_root), Path(out_path)
     inventory = _inventory(pano_root, config, quiet)
@@ -166,6 +174,7 @@ def prepare_sun360(
     kept = {s: [r for r in rows if entries[r].split == s and entries[r].path not in skipped] for s in SPLITS}
     classes = sorted({e.category for e in entries})
     meta = _meta(config, grid, classes, extractor, manifest_sha, skipped)
+    meta.scenes = dict(scenes or {})
     if config.shard is not None:
         meta.extra["shard"] = {"index": config.shard[0], "count": config.shard[1], "rows": kept}
     labels = {s: [classes.index(entries[r].category) for r in kept[s]] for s in SPLITS}

@@ -23,11 +23,13 @@ from lar_cli.data.synthetic.features_only import (
     VERSIONS,
     builtin_datasets,
     check_version,
+    has_scene_layouts,
+    scene_layouts,
     synthetic_scenes,
     write_synthetic_viewgrid,
 )
 from lar_cli.data.synthetic.oracle import oracle_tours
-from lar_cli.data.synthetic.panoramas import write_synthetic_panoramas
+from lar_cli.data.synthetic.panoramas import recipe_scenes, write_synthetic_panoramas
 from lar_cli.data.synthetic.turntable import synthetic_turntable, write_synthetic_germs
 from lar_cli.data.synthetic.v1 import class_signatures
 
@@ -38,7 +40,10 @@ __all__ = [
     "category_names",
     "check_version",
     "class_signatures",
+    "has_scene_layouts",
     "oracle_tours",
+    "recipe_scenes",
+    "scene_layouts",
     "split_sizes",
     "synthetic_scenes",
     "synthetic_turntable",

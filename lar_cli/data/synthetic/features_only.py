@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import h5py
@@ -106,14 +107,22 @@ def _fill_split(
         group["feats"][start - lo : stop - lo] = bench.features(start, stop)
 
 
-def synthetic_scenes(meta: ViewGridMeta) -> tuple[v2.CueDesign, dict[str, v2.CueLayout]]:
-    """The design and each split's scene layouts of a features-only file of version 2 or later,
-    redrawn from the settings its provenance records."""
+def _features_only_settings(meta: ViewGridMeta) -> dict | None:
+    """The settings a features-only file of version 2 or later was written with; else None."""
     try:
         config = json.loads(meta.provenance.get("config") or "{}")
     except json.JSONDecodeError:
-        config = {}
+        return None
     if config.get("mode") != "features-only" or config.get("version", 1) < 2:
+        return None
+    return config
+
+
+def synthetic_scenes(meta: ViewGridMeta) -> tuple[v2.CueDesign, dict[str, v2.CueLayout]]:
+    """The design and each split's scene layouts of a features-only file of version 2 or later,
+    redrawn from the settings its provenance records."""
+    config = _features_only_settings(meta)
+    if config is None:
         raise LarError(f"'{meta.dataset}' is not a features-only synthetic view grid of version 2 or later")
     design, layout = v2.draw_scenes(config["instances"], config["classes"], config["seed"])
     layouts, start = {}, 0
@@ -121,3 +130,29 @@ def synthetic_scenes(meta: ViewGridMeta) -> tuple[v2.CueDesign, dict[str, v2.Cue
         layouts[split] = layout[start : start + size]
         start += size
     return design, layouts
+
+
+def has_scene_layouts(meta: ViewGridMeta) -> bool:
+    """Whether :func:`scene_layouts` can tell where the objects of this file's scenes are."""
+    return bool(meta.scenes.get("layouts")) or _features_only_settings(meta) is not None
+
+
+def scene_layouts(meta: ViewGridMeta, ids: Sequence[str]) -> v2.CueLayout:
+    """The layouts of the scenes ``ids`` of a built-in benchmark file of version 2 or later:
+    read from the ``/scenes`` of a file prepared from its panoramas, or redrawn from the
+    settings of a features-only file (whose ids are ``synthetic/<index>``)."""
+    table = meta.scenes.get("layouts")
+    if table:
+        missing = [i for i in ids if i not in table]
+        if missing:
+            raise LarError(f"'{meta.dataset}' records no scene layout for instance '{missing[0]}'")
+        rows = [table[i] for i in ids]
+        return v2.CueLayout(
+            labels=np.full(len(rows), -1),  # not recorded: the layout is what the oracle needs
+            **{key: np.asarray([row[key] for row in rows]) for key in ("kinds", "lon_deg", "lat_deg", "partner")},
+        )
+    config = _features_only_settings(meta)
+    if config is None:
+        raise LarError(f"'{meta.dataset}' records no scene layouts: only the built-in benchmark (version 2) has them")
+    _, layout = v2.draw_scenes(config["instances"], config["classes"], config["seed"])
+    return layout[np.asarray([int(i.rsplit("/", 1)[-1]) for i in ids], dtype=np.int64)]

@@ -7,6 +7,7 @@ the object is (in version 2 the colour is the direction its partner lies in).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -216,3 +217,18 @@ def write_synthetic_panoramas(
     )
     write_json_atomic(root / "recipe.json", recipe)
     return root
+
+
+def recipe_scenes(pano_root: str | Path) -> dict[str, Any] | None:
+    """The scene layouts a panorama folder's ``recipe.json`` records, as ``prepare_sun360``'s
+    ``scenes`` (``{"layouts": {path: layout}}``); None for a folder of real panoramas or of
+    version 1, whose recipe has none. A recipe that cannot be read is one line naming it."""
+    path = Path(pano_root) / "recipe.json"
+    if not path.is_file():
+        return None
+    try:
+        recipe = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise file_error(path, f"cannot be read as the built-in benchmark's recipe ({exc})") from None
+    layouts = recipe.get("layouts") if isinstance(recipe, dict) else None
+    return {"layouts": layouts} if isinstance(layouts, dict) and layouts else None

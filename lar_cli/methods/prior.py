@@ -112,6 +112,19 @@ class InformationGainAgent:
         self.valid = pool.valid.flatten().to(self.terms.dtype)  # (N * P,)
         self.fuse_views, self.early_stop = fuse_views, early_stop
         self.mc_samples, self.chunk, self.seed = mc_samples, chunk, seed
+        self._gathered = self.terms.new_empty((0, self.terms.shape[1]))  # reused by every chunk
+
+    def _gather_terms(self, pool_rows: torch.Tensor) -> torch.Tensor:
+        """The evidence terms of ``pool_rows`` (R, 2C), into one buffer reused from chunk to chunk.
+
+        A chunk's terms are tens of MB (chunk x moves x draws x 2C floats): allocating them
+        anew for every chunk of every step cost as much as the gathering itself (fresh pages
+        each time), so the buffer grows once and is overwritten; its contents are consumed
+        before the next chunk.
+        """
+        if len(self._gathered) < len(pool_rows):
+            self._gathered = self.terms.new_empty((len(pool_rows), self.terms.shape[1]))
+        return torch.index_select(self.terms, 0, pool_rows, out=self._gathered[: len(pool_rows)])
 
     def information_gains(
         self, log_belief: torch.Tensor, target_cells: torch.Tensor, generator: torch.Generator
@@ -122,7 +135,7 @@ class InformationGainAgent:
             belief, targets = log_belief[lo : lo + self.chunk], target_cells[lo : lo + self.chunk]
             rows = self.pool.sample(belief.exp(), self.mc_samples, generator)[:, None, :]  # (b, 1, S)
             pool_rows = (rows * self.bank.n_poses + targets[:, :, None]).reshape(-1)  # (b * M * S,)
-            terms = self.terms.index_select(0, pool_rows).reshape(*targets.shape, self.mc_samples, -1)
+            terms = self._gather_terms(pool_rows).reshape(*targets.shape, self.mc_samples, -1)
             weight = self.valid.index_select(0, pool_rows).reshape(terms.shape[:-1])  # (b, M, S)
             gains.append(expected_information_gain(belief, terms, weight))
         return torch.cat(gains)

@@ -262,32 +262,33 @@ def test_runs_sharing_a_folder_train_one_bank_and_copy_it(tmp_path, monkeypatch)
 
     train, val, shared = _split(60, 5), _split(30, 6), tmp_path / "shared"
     config = replace(FAST, epochs=4, patience=100)
-    first_run = RunDir(tmp_path / "first")
-    first = perpose.shared_bank(shared, "sha", first_run, train, val, N_CLASSES, config, seed=0)
+
+    def context(name: str, data: str = "sha", settings: PriorConfig = config, seed: int = 0) -> TrainContext:
+        run = RunDir(tmp_path / name)
+        return TrainContext(run, _meta(), train, val, settings, seed, 3, data_sha256=data, shared_dir=shared)
+
+    first_context = context("first")
+    first = perpose.shared_bank(first_context, config)
     alone = train_bank(RunDir(tmp_path / "alone"), train, val, N_CLASSES, config, seed=0)
     torch.testing.assert_close(first.weight, alone.weight, rtol=0, atol=0)  # sharing changes nothing
 
     trained = []
     real_train = perpose.train_bank
     monkeypatch.setattr(perpose, "train_bank", lambda *a, **k: (trained.append(1), real_train(*a, **k))[1])
-    second_run = RunDir(tmp_path / "second")
-    second = perpose.shared_bank(shared, "sha", second_run, train, val, N_CLASSES, config, seed=0)
+    second_context = context("second")
+    second = perpose.shared_bank(second_context, config)
     assert not trained
     torch.testing.assert_close(second.weight, first.weight, rtol=0, atol=0)
-    copied = second_run.read_metrics()
-    assert [r["epoch"] for r in copied] == [r["epoch"] for r in first_run.read_metrics()] == [1, 2, 3, 4]
+    copied = second_context.run.read_metrics()
+    assert [r["epoch"] for r in copied] == [r["epoch"] for r in first_context.run.read_metrics()] == [1, 2, 3, 4]
     assert all(r["shared_bank"].startswith("perpose-") for r in copied)
 
-    for other_data, other_config, other_seed in (
-        ("sha2", config, 0),
-        ("sha", replace(config, l2=0.1), 0),
-        ("sha", config, 1),
-    ):
-        perpose.shared_bank(
-            shared, other_data, RunDir(tmp_path / f"o{len(trained)}"), train, val, N_CLASSES, other_config, other_seed
-        )
+    others = [("o1", "sha2", config, 0), ("o2", "sha", replace(config, l2=0.1), 0), ("o3", "sha", config, 1)]
+    for name, data, settings, seed in others:
+        perpose.shared_bank(context(name, data, settings, seed), settings)
     assert len(trained) == 3  # another data file, bank setting or seed is another bank
-    perpose.shared_bank(shared, "sha", RunDir(tmp_path / "mc"), train, val, N_CLASSES, replace(config, mc_samples=8), 0)
+    monte_carlo = replace(config, mc_samples=8)
+    perpose.shared_bank(context("mc", settings=monte_carlo), monte_carlo)
     assert len(trained) == 3  # the Monte Carlo settings are not the bank's
 
 

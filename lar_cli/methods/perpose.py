@@ -16,12 +16,12 @@ posteriors, so the pool replaces the training features at test time (a few MB in
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ from lar_cli.core.runs import RunDir
 from lar_cli.data.statistics import view_statistics
 from lar_cli.data.viewgrid import SplitData
 from lar_cli.training.configs import PriorConfig
+from lar_cli.training.context import TrainContext
 
 _INSTANCE_CHUNK = 64  # instances per batched forward pass when only inference is needed
 
@@ -266,19 +267,8 @@ def bank_key(data_sha256: str, n_classes: int, config: PriorConfig, seed: int, d
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def shared_bank(
-    shared_dir: Path | None,
-    data_sha256: str,
-    run: RunDir,
-    train: SplitData,
-    val: SplitData,
-    n_classes: int,
-    config: PriorConfig,
-    seed: int,
-    device: str = "cpu",
-    quiet: bool = False,
-) -> PerPoseBank:
-    """:func:`train_bank`, once for every run that shares ``shared_dir`` and the bank's key.
+def shared_bank(context: TrainContext, config: PriorConfig) -> PerPoseBank:
+    """:func:`train_bank` of a run, once for every run that shares its ``shared_dir`` and key.
 
     Transinformation, SeqDP and the two together train the very same per-pose classifiers (only
     their agents differ), so within one reproduction the first run of a seed trains them and the
@@ -287,10 +277,14 @@ def shared_bank(
     training in parallel. Without ``shared_dir`` (a lone ``lar train``) it is plain
     :func:`train_bank`.
     """
-    if shared_dir is None:
-        return train_bank(run, train, val, n_classes, config, seed, device, quiet)
-    key = bank_key(data_sha256, n_classes, config, seed, device)
-    entry = Path(shared_dir) / f"perpose-{key}.pt"
+    run, device, n_classes = context.run, context.device, len(context.meta.classes)
+    train = functools.partial(
+        train_bank, run, context.train, context.val, n_classes, config, context.seed, device, context.quiet
+    )
+    if context.shared_dir is None:
+        return train()
+    key = bank_key(context.data_sha256, n_classes, config, context.seed, device)
+    entry = context.shared_dir / f"perpose-{key}.pt"
     with exclusive_lock(entry.with_suffix(".lock")):
         if entry.is_file():
             state = torch.load(entry, map_location=device, weights_only=True)
@@ -298,7 +292,7 @@ def shared_bank(
             for record in state["metrics"]:
                 run.append_metrics({**record, "shared_bank": entry.name})
             return PerPoseBank.from_state(state["bank"], device)
-        bank = train_bank(run, train, val, n_classes, config, seed, device, quiet)
+        bank = train()
         with atomic_path(entry) as tmp:
             torch.save({"bank": {k: v.cpu() for k, v in bank.state().items()}, "metrics": run.read_metrics()}, tmp)
     return bank

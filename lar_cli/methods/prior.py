@@ -208,18 +208,7 @@ class PriorActiveMethod(Method):
     def train(self, context: TrainContext) -> None:
         config = cast(PriorConfig, context.config)  # the driver built it from config_class
         n_classes = len(context.meta.classes)
-        bank = shared_bank(
-            context.shared_dir,
-            context.data_sha256,
-            context.run,
-            context.train,
-            context.val,
-            n_classes,
-            config,
-            context.seed,
-            context.device,
-            context.quiet,
-        )
+        bank = shared_bank(context, config)
         rows = choose_pool(context.train.labs, config.mc_pool_per_class, context.seed)
         pool = build_pool(bank, context.train, rows, n_classes)
         prior = class_prior(torch.from_numpy(context.train.labs), n_classes).clamp(min=1e-6)

@@ -42,11 +42,11 @@ BASE = {
 }
 POLICY = {
     "actor_head": "softmax",
-    "actor_norm": True,
+    "actor_norm": False,
     "proprio": True,
     "policy_clip": 10.0,
     "reward_scale": 1.0,
-    "baseline": "batch",
+    "baseline": "majority",
 }
 
 
@@ -243,7 +243,7 @@ def test_list_options_prints_the_methods_keys_and_defaults(data):
     keys = [line.split()[0] for line in lines[1:]]
     assert keys == PolicyConfig.keys()
     baseline = next(line for line in lines if line.startswith("baseline "))
-    assert baseline.split()[1:5] == ["majority", "or", "batch", "batch"]  # type, then the default
+    assert baseline.split()[1:5] == ["majority", "or", "batch", "majority"]  # type, then the default
     assert run_cli("train", data, "--method", "chance", "--list-options").output == "chance has no options\n"
 
 

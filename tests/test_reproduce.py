@@ -47,7 +47,7 @@ def test_plan_lays_out_runs_and_refuses_clashes(tmp_path, two_datasets, toy_meth
     with pytest.raises(LarError, match="is dataset 'toy-a' again"):
         rep.plan([two_datasets[0], two_datasets[0]], "all", 1, tmp_path / "out")
     make_run(tmp_path / "out" / "runs" / "toy-a" / "chance" / "seed0", two_datasets[1], "chance")
-    with pytest.raises(LarError, match="holds a different run"):  # a run from other data is in the way
+    with pytest.raises(LarError, match="holds a run of other settings"):  # a run from other data is in the way
         rep.plan(two_datasets, "all", 1, tmp_path / "out")
     with pytest.raises(LarError, match="--seeds"):
         rep.plan(two_datasets, "all", 0, tmp_path / "x")
@@ -60,6 +60,20 @@ def test_finished_runs_are_skipped(tmp_path, two_datasets, toy_methods):
     outcome = rep.run_jobs(jobs, trainer=lambda job: (calls.append(job), stand_in_trainer(job)))
     assert outcome.skipped == [jobs[0]] and calls == jobs[1:]
     assert rep.run_jobs(jobs, trainer=calls.append).skipped == jobs and len(calls) == 3  # nothing left
+
+
+def test_a_finished_run_of_other_defaults_is_not_reused(tmp_path, two_datasets):
+    """Defaults change between versions: a finished run trained with others is refused in one
+    line that names the setting, instead of landing in the new table."""
+    job = next(j for j in rep.plan(two_datasets[:1], "active-rnn", 1, tmp_path / "out"))
+    make_run(job.run_dir, job.data, job.method, job.seed)
+    rep.plan(two_datasets[:1], "active-rnn", 1, tmp_path / "out")  # the same settings: reusable
+    run = RunDir(job.run_dir)
+    config = run.read_config()
+    config["hparams"]["baseline"] = "batch" if config["hparams"]["baseline"] == "majority" else "majority"
+    run.config_path.write_text(json.dumps(config))
+    with pytest.raises(LarError, match=r"holds a run of other settings \(baseline='(batch|majority)' \(now"):
+        rep.plan(two_datasets[:1], "active-rnn", 1, tmp_path / "out")
 
 
 def test_parallel_jobs_run_in_worker_processes_with_shared_threads(tmp_path, two_datasets, toy_methods):

@@ -23,7 +23,7 @@ from typing import Any
 
 from lar_cli import __version__
 from lar_cli.app.slurm import SlurmOptions, slurm_executor
-from lar_cli.app.train import train_run
+from lar_cli.app.train import resolve_config, train_run
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.processes import worker_pool
 from lar_cli.core.progress import note, progress
@@ -33,6 +33,7 @@ from lar_cli.data.synthetic import LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation import build_table, evaluate_runs, render
 from lar_cli.methods import get_method, method_names
+from lar_cli.training.configs import dataset_kind
 
 
 @dataclass(frozen=True)
@@ -85,21 +86,30 @@ def training_methods(methods: str | Sequence[str]) -> list[str]:
     return [n for n in method_names() if n in wanted]
 
 
-def _check_resumable(job: Job, data_sha: str, T: int) -> None:
-    """A finished run in the way must be this very job's, never one from other data, seed, T or
-    (for a tuned job) other hyper-parameters."""
+def _check_resumable(job: Job, data_sha: str, T: int, kind: str) -> None:
+    """A run in the way must be this very job's, never one from other data, seed or T, nor one
+    trained with other hyper-parameters: another tuned config, or the defaults of another lar
+    version (a finished run would otherwise be reused silently after the defaults changed)."""
     run = RunDir(job.run_dir)
     if not run.config_path.is_file():
         return
     config = run.read_config()
-    mine = {"method": job.method, "seed": job.seed, "data_sha256": data_sha, "T": T}
-    if job.config_file is not None:
-        from lar_cli.app.train import read_config_file
-
-        mine["hparams"] = read_config_file(job.config_file)
+    defaults = get_method(job.method).config_class.for_kind(kind)
+    mine = {
+        "method": job.method,
+        "seed": job.seed,
+        "data_sha256": data_sha,
+        "T": T,
+        "hparams": resolve_config(defaults, job.config_file, ()).to_dict(),
+    }
     other = {k: config.get(k) for k in mine}
     if other != mine:
-        raise file_error(run.path, f"holds a different run ({other}); use another --out or remove it")
+        theirs = other.get("hparams") if isinstance(other.get("hparams"), dict) else {}
+        differ = [f"{k}={other[k]!r} (now {v!r})" for k, v in mine.items() if k != "hparams" and other[k] != v]
+        differ += [f"{k}={theirs.get(k)!r} (now {v!r})" for k, v in mine["hparams"].items() if theirs.get(k) != v]
+        raise file_error(
+            run.path, f"holds a run of other settings ({', '.join(differ)}); use another --out or remove it"
+        )
 
 
 def run_lengths(method: str, default_T: int, steps: Sequence[int], per_T: bool) -> list[int | None]:
@@ -135,7 +145,7 @@ def plan(
         if dataset in datasets:
             raise file_error(data, f"is dataset '{dataset}' again (also {datasets[dataset]}); give each once")
         datasets[dataset] = data
-        data_sha = sha256_file_cached(data)
+        data_sha, kind = sha256_file_cached(data), dataset_kind(meta)
         shared = Path(out_dir) / "runs" / dataset / "shared"
         for method in names:
             config_file = None
@@ -147,7 +157,7 @@ def plan(
                 folder = Path(out_dir) / "runs" / dataset / (method if T is None else f"{method}-T{T}")
                 for seed in range(seeds):
                     job = Job(data.resolve(), dataset, method, seed, folder / f"seed{seed}", config_file, T, shared)
-                    _check_resumable(job, data_sha, meta.default_T if T is None else T)
+                    _check_resumable(job, data_sha, meta.default_T if T is None else T, kind)
                     jobs.append(job)
     return jobs
 

@@ -236,13 +236,13 @@ class PolicyConfig(MemoryConfig):
         choices=ACTOR_HEADS,
         space=Choice(ACTOR_HEADS),
     )
-    actor_norm: bool = option(True, "LayerNorm on the actor's input; false is the paper's plain linear actor")
+    actor_norm: bool = option(False, "LayerNorm on the actor's input (false: the paper's plain linear actor)")
     proprio: bool = option(True, "append proprioception (elevation / arm position) to ACTOR's and LOOKAHEAD's input")
     policy_clip: float = option(10.0, "gradient-norm clip on the actor's weights", bound=POSITIVE)
     reward_scale: float = option(1.0, "multiplies the REINFORCE reward R = correct(y_T) - baseline")
     baseline: str = option(
-        "batch",
-        "REINFORCE baseline: batch (leave-one-out batch mean) or majority (the paper's)",
+        "majority",
+        "REINFORCE baseline: majority (the paper's) or batch (leave-one-out batch mean)",
         choices=BASELINES,
         space=Choice(BASELINES),
     )

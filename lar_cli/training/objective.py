@@ -3,9 +3,9 @@
 Three pitfalls of public REINFORCE-attention code are avoided here on purpose: the REINFORCE
 term sums log pi over the steps of an episode (not a mean that shrinks it by T-1); the log
 probability is that of the distribution actually sampled (the actor returns it after masking
-and normalisation); and the baseline is made of rewards alone (by default the leave-one-out mean
-reward of the batch; the paper's fixed majority-class reward on request), so no gradient can
-reach it.
+and normalisation); and the baseline is made of rewards alone (by default the paper's fixed
+majority-class reward; the leave-one-out mean reward of the batch on request), so no gradient
+can reach it.
 """
 
 from __future__ import annotations

@@ -368,9 +368,11 @@ def reproduce(
     files = [Path(f) for f in data_files] or prepare_builtin_benchmark(
         out / "data", quiet=quiet, version=benchmark_version
     )
-    jobs = plan(files, methods, seeds, out, tuned, per_T, steps)  # refuses bad input before any tuning
     if tune_trials is not None:
         tuned = Path(tune_dir) if tune_dir is not None else out / "tune"
+    # refuses bad input before any tuning (with --tune, against the configs its studies chose so far)
+    jobs = plan(files, methods, seeds, out, tuned, per_T, steps)
+    if tune_trials is not None:
         tune_methods(files, methods, tune_trials, tuned, n_jobs, launcher, slurm, quiet)
         jobs = plan(files, methods, seeds, out, tuned, per_T, steps)
     outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)

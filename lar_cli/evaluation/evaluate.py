@@ -23,7 +23,7 @@ from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
-from lar_cli.methods import get_method, method_names
+from lar_cli.methods import Method, get_method, method_names
 
 EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
@@ -102,6 +102,21 @@ def run_data_path(run: RunDir, config: dict[str, Any]) -> Path:
     return path
 
 
+def method_reading(run: RunDir, config: dict[str, Any], method: str | None) -> Method:
+    """The method to read ``run`` as: its own (None), or a readout of its method; else one line."""
+    name = method or config["method"]
+    reader = get_method(name)
+    if name != config["method"] and reader.readout_of != config["method"]:
+        raise LarError(f"method '{name}' cannot read run {run.path} (a '{config['method']}' run)")
+    return reader
+
+
+def check_applies(method: Method, data: Path, meta: ViewGridMeta) -> None:
+    """One line naming the data file when ``method`` cannot be evaluated on it (Method.applies_to)."""
+    if not method.applies_to(meta):
+        raise file_error(data, f"lacks {method.requires}, which method '{method.name}' needs")
+
+
 def evaluate_run(
     run_dir: str | Path,
     steps: Sequence[int] = (2, 3, 5),
@@ -120,10 +135,8 @@ def evaluate_run(
     """
     run = RunDir(run_dir)
     config = run_config(run)
-    name = method or config["method"]
-    evaluated = get_method(name)
-    if name != config["method"] and evaluated.readout_of != config["method"]:
-        raise LarError(f"method '{name}' cannot read run {run.path} (a '{config['method']}' run)")
+    evaluated = method_reading(run, config, method)
+    name = evaluated.name
     protocol = Protocol(starts=starts, greedy=greedy, seed=seed)
     key = _cache_key(config, name, protocol, checkpoint_fingerprint(run))
     path = cache_path(run, name, config)
@@ -143,8 +156,7 @@ def _evaluate(
     began = time.perf_counter()
     data = run_data_path(run, config)
     meta, test = load_test(data)
-    if not method.applies_to(meta):
-        raise file_error(data, f"lacks {method.requires}, which method '{method.name}' needs")
+    check_applies(method, data, meta)
     env = ViewGridEnv(test, meta, device=device)
     agent = method.load_agent(run, device=device)
     per_step, n_episodes = accuracy_per_step(agent, env, int(config["T"]), protocol, method.name, quiet)

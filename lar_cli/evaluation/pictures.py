@@ -18,9 +18,8 @@ from lar_cli.core.provenance import atomic_path, utc_now
 from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.evaluation.evaluate import load_test, run_config, run_data_path
+from lar_cli.evaluation.evaluate import check_applies, load_test, method_reading, run_config, run_data_path
 from lar_cli.evaluation.plots import pyplot
-from lar_cli.methods import get_method
 
 
 def pick_instances(n_total: int, n: int, seed: int) -> np.ndarray:
@@ -70,13 +69,10 @@ def chosen_views(
     run's method or of ``method``, a readout of it (e.g. the oracle's moves on a random-recurrent run)."""
     run = RunDir(run_dir)
     config = run_config(run)
-    name = method or config["method"]
-    if name != config["method"] and get_method(name).readout_of != config["method"]:
-        raise LarError(f"method '{name}' cannot read run {run.path} (a '{config['method']}' run)")
+    reader = method_reading(run, config, method)
     data = run_data_path(run, config)
     grid = open_viewgrid(data)
-    if not get_method(name).applies_to(grid.meta):
-        raise file_error(data, f"lacks {get_method(name).requires}, which method '{name}' needs")
+    check_applies(reader, data, grid.meta)
     if not grid.has_views:
         raise file_error(data, "stores no view thumbnails (/test/views); prepare it with thumbnails to use lar show")
     meta, test = load_test(data)
@@ -85,16 +81,14 @@ def chosen_views(
     generator = torch.Generator(device=env.device).manual_seed(seed)
     inst = torch.as_tensor(chosen, dtype=torch.long, device=env.device)
     with torch.no_grad():
-        rollout = (
-            get_method(name)
-            .load_agent(run, device=device)
-            .rollout(env, inst, env.random_starts(inst, generator), int(config["T"]), greedy=True, generator=generator)
+        rollout = reader.load_agent(run, device=device).rollout(
+            env, inst, env.random_starts(inst, generator), int(config["T"]), greedy=True, generator=generator
         )
     poses = rollout.poses.cpu().numpy()
     thumbs = grid.load_views("test", chosen)
     rows = np.arange(len(chosen))[:, None]
     return Episodes(
-        title=f"{name} on {config['dataset']} (seed {config['seed']})",
+        title=f"{reader.name} on {config['dataset']} (seed {config['seed']})",
         instances=chosen,
         ids=[test.ids[i] for i in chosen],
         truths=[meta.classes[int(test.labs[i])] for i in chosen],

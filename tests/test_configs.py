@@ -38,6 +38,7 @@ BASE = {
     "standardise": True,
     "patience": 12,
     "val_starts": 16,
+    "val_episodes": 4096,
     "threads": 1,
 }
 POLICY = {

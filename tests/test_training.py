@@ -140,6 +140,23 @@ def test_a_small_dataset_gets_several_shuffled_passes_per_epoch():
     assert len(epoch_order(500, 100, torch.Generator().manual_seed(0), "cpu")) == 500
 
 
+def test_a_large_validation_split_gets_fewer_starts_per_instance():
+    from lar_cli.training.loop import starts_per_instance
+
+    assert starts_per_instance(20, 16, 4096) == 16  # the built-in benchmark: every start asked for
+    assert starts_per_instance(899, 16, 4096) == 4  # SUN360's validation split: 3596 episodes
+    assert starts_per_instance(9000, 16, 4096) == 1  # never none
+
+
+def test_the_validation_budget_sets_the_episodes_each_epoch_is_judged_on(data, tmp_path):
+    # 6 validation instances: a budget of 7 episodes leaves one start each, of 1000 the 2 asked for
+    for budget, starts in ((7, 1), (1000, 2)):
+        run = train_run(
+            data, "random-recurrent", tmp_path / str(budget), T=3, quiet=True, overrides=[*FAST, f"val_episodes={budget}"]
+        )
+        assert all(sum(r["val_move_hist"]) == 6 * starts * 2 for r in run.read_metrics())
+
+
 def test_views_are_standardised_with_the_training_statistics_of_existing_views():
     from lar_cli.data.statistics import view_statistics
     from lar_cli.data.viewgrid import SplitData

@@ -210,7 +210,14 @@ class NeuralConfig(Config):
     patience: int = option(
         12, "stop after this many epochs without a better validation accuracy at step T", bound=NON_NEGATIVE
     )
-    val_starts: int = option(16, "random start poses per validation instance, drawn once per run", bound=POSITIVE)
+    val_starts: int = option(
+        16, "random start poses per validation instance, drawn once per run (at most: see val_episodes)", bound=POSITIVE
+    )
+    val_episodes: int = option(
+        4096,
+        "a large validation split gets fewer starts per instance (at least one), about this many episodes in all",
+        bound=POSITIVE,
+    )
     threads: int = option(1, "torch intra-op threads (0: torch's default)", bound=NON_NEGATIVE)
 
 

@@ -77,6 +77,16 @@ def loss_options(config: NeuralConfig) -> dict[str, Any]:
     return options
 
 
+def starts_per_instance(n_instances: int, most: int, budget: int) -> int:
+    """Validation starts per instance: ``most``, or fewer (at least one) to stay near ``budget``.
+
+    Early stopping compares epochs on these episodes. Past a few thousand of them, more starts
+    of the same scenes hardly sharpen that comparison (the scenes, not the starts, are the
+    sample), while validation cost a third of a SUN360-scale epoch at 16 starts of ~900 scenes.
+    """
+    return max(1, min(most, budget // max(n_instances, 1)))
+
+
 def fixed_episodes(env: ViewGridEnv, per_instance: int, seed: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Validation episodes drawn once per run, so epochs are compared on the same episodes."""
     generator = torch.Generator(device).manual_seed(seed + 7919)
@@ -239,7 +249,8 @@ def fit(context: TrainContext, recipe: Recipe) -> None:
     state = _restore(run, model, optimizer, generator, device)
     run.truncate_metrics(int(state["epoch"]))  # drop epochs logged after the checkpoint
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())
-    val_instances, val_starts = fixed_episodes(val_env, config.val_starts, context.seed, device)
+    per_instance = starts_per_instance(val_env.n_instances, config.val_starts, config.val_episodes)
+    val_instances, val_starts = fixed_episodes(val_env, per_instance, context.seed, device)
     epochs = range(int(state["epoch"]), config.max_epochs)
     for epoch in progress(epochs, total=len(epochs), desc="train", quiet=context.quiet):
         if state["bad_epochs"] >= config.patience:

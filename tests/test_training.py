@@ -152,7 +152,12 @@ def test_the_validation_budget_sets_the_episodes_each_epoch_is_judged_on(data, t
     # 6 validation instances: a budget of 7 episodes leaves one start each, of 1000 the 2 asked for
     for budget, starts in ((7, 1), (1000, 2)):
         run = train_run(
-            data, "random-recurrent", tmp_path / str(budget), T=3, quiet=True, overrides=[*FAST, f"val_episodes={budget}"]
+            data,
+            "random-recurrent",
+            tmp_path / str(budget),
+            T=3,
+            quiet=True,
+            overrides=[*FAST, f"val_episodes={budget}"],
         )
         assert all(sum(r["val_move_hist"]) == 6 * starts * 2 for r in run.read_metrics())
 

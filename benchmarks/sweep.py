@@ -21,7 +21,7 @@ from pathlib import Path
 
 from lar_cli.app.reproduce import plan, run_jobs, write_results
 from lar_cli.data.synthetic import write_synthetic_viewgrid
-from lar_cli.evaluation import evaluate_run, readouts_of
+from lar_cli.evaluation import evaluate_runs
 
 
 def make_data(path: Path, instances: int) -> float:
@@ -33,15 +33,13 @@ def make_data(path: Path, instances: int) -> float:
     return time.perf_counter() - began
 
 
-def evaluate_all(run_dirs: list[Path], steps: tuple[int, ...]) -> tuple[list[dict], dict[str, float]]:
-    """Every run as its own method and as each readout of it; seconds per method."""
-    records, seconds = [], collections.Counter()
-    for run_dir in run_dirs:
-        own = run_dir.parent.name
-        for name in [own, *readouts_of(own)]:
-            began = time.perf_counter()
-            records.append(evaluate_run(run_dir, steps, "all", True, name, 0, "cpu", quiet=True))
-            seconds[name] += time.perf_counter() - began
+def evaluate_all(run_dirs: list[Path], steps: tuple[int, ...], jobs: int) -> tuple[list[dict], dict[str, float]]:
+    """Every run as its own method and as each readout of it, ``jobs`` runs at a time as ``lar
+    reproduce`` does; the seconds each method's runs took, summed over runs."""
+    seconds: collections.Counter = collections.Counter()
+    records = evaluate_runs(run_dirs, steps, "all", quiet=True, jobs=jobs)
+    for record in records:
+        seconds[record["method"]] += float(record.get("seconds", 0.0))
     return records, dict(seconds)
 
 
@@ -66,7 +64,7 @@ def main() -> None:
     if outcome.failed:
         raise SystemExit(f"runs failed: {outcome.failed}")
     eval_began = time.perf_counter()
-    records, eval_s = evaluate_all([j.run_dir for j in jobs], steps)
+    records, eval_s = evaluate_all([j.run_dir for j in jobs], steps, args.jobs)
     write_results(records, args.out, steps, {"benchmark": "sweep", "seeds": args.seeds, "jobs": args.jobs})
     eval_wall = time.perf_counter() - eval_began
     total = time.perf_counter() - began
@@ -83,8 +81,10 @@ def main() -> None:
         f"| train | all (--jobs {args.jobs}) | {len(outcome.done)} | {sum(outcome.done.values()):.0f} | {train_wall:.0f} |"
     )
     for method, seconds in eval_s.items():
-        print(f"| eval | {method} | | {seconds:.0f} | {seconds:.0f} |")
-    print(f"| eval | all + tables | {len(records)} | | {eval_wall:.0f} |")
+        print(f"| eval | {method} | | {seconds:.0f} | |")
+    print(
+        f"| eval | all + tables (--jobs {args.jobs}) | {len(records)} | {sum(eval_s.values()):.0f} | {eval_wall:.0f} |"
+    )
     print(
         f"| total | | | | {total:.0f} ({total / 60:.1f} min, {total / 60 / args.target_min:.2f}x the "
         f"{args.target_min:g}-minute target) |"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -77,6 +78,14 @@ def test_train_eval_show_on_prepared_panoramas(builtin, tmp_path):
     assert (tmp_path / "views.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cached = runs / "active-rnn" / "eval.json"
     assert cached.is_file()
+    # two runs evaluated at once, in worker processes, fill the same caches with the same table
+    again = tmp_path / "again"
+    shutil.copytree(runs, again, ignore=shutil.ignore_patterns("eval*.json"))
+    parallel = run_cli("eval", again, "--steps", "1,3", "--table", "md", "--jobs", 2, "--quiet").output
+    assert table_rows(parallel) == rows
+    assert (again / "active-rnn" / "eval.json").is_file() and (
+        again / "single-view" / "eval-random-average.json"
+    ).is_file()
 
 
 def test_the_papers_literal_recipe_trains_and_beats_chance(builtin, tmp_path):

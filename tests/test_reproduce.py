@@ -12,6 +12,7 @@ import pytest
 from lar_cli import methods as registry
 from lar_cli.app import reproduce as rep
 from lar_cli.core.errors import LarError
+from lar_cli.core.processes import job_threads
 from lar_cli.core.runs import RunDir
 from tests.conftest import (
     needs_proc,
@@ -82,7 +83,7 @@ def test_parallel_jobs_run_in_worker_processes_with_shared_threads(tmp_path, two
     assert sorted(outcome.done) == sorted(j.name for j in jobs) and not outcome.failed
     for job in jobs:
         note = _trained_by(job)
-        assert note["pid"] != os.getpid() and note["threads"] == rep.job_threads(2)
+        assert note["pid"] != os.getpid() and note["threads"] == job_threads(2)
         assert RunDir(job.run_dir).is_finished()
 
 

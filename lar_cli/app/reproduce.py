@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import concurrent.futures as futures
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from lar_cli import __version__
 from lar_cli.app.slurm import SlurmOptions, slurm_executor
 from lar_cli.app.train import resolve_config, train_run
 from lar_cli.core.errors import LarError, file_error
-from lar_cli.core.processes import worker_pool
+from lar_cli.core.processes import job_threads, worker_pool
 from lar_cli.core.progress import note, progress
 from lar_cli.core.provenance import sha256_file_cached, utc_now, write_json_atomic, write_text_atomic
 from lar_cli.core.runs import RunDir
@@ -160,12 +159,6 @@ def plan(
                     _check_resumable(job, data_sha, meta.default_T if T is None else T, kind)
                     jobs.append(job)
     return jobs
-
-
-def job_threads(jobs: int) -> int:
-    """Torch threads per job: the cores this process may use, shared between parallel jobs."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // max(jobs, 1))
 
 
 def _run_one(job: Job, trainer: Trainer, threads: int) -> float:
@@ -384,7 +377,7 @@ def reproduce(
             f" are kept, rerun to resume; to see the failure: lar train {job.data} --method {job.method}"
             f" --seed {job.seed}{'' if job.T is None else f' --T {job.T}'} --out {job.run_dir} --resume"
         )
-    records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet)
+    records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet, jobs=n_jobs)
     settings = {
         "data": [str(f) for f in files],
         "seeds": seeds,

@@ -35,6 +35,7 @@ def parse_steps(text: str) -> tuple[int, ...]:
 @click.option("--plot", type=click.Path(dir_okay=False), help="Also write accuracy against step to this PNG.")
 @click.option("--out", type=click.Path(dir_okay=False), help="Write the table to this file instead of printing it.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the rollouts.")
+@click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs evaluated at once, each in its own process.")
 @quiet_option
 def command(
     run_dirs: tuple[str, ...],
@@ -46,6 +47,7 @@ def command(
     plot: str | None,
     out: str | None,
     device: str,
+    n_jobs: int,
     quiet: bool,
 ) -> None:
     """Evaluate RUN_DIRS (run directories, or folders holding them) and print the results table.
@@ -58,11 +60,14 @@ def command(
       lar eval runs/la0                                  # one run
       lar eval runs/ --table latex --out table1.tex      # every run under runs/, as LaTeX
       lar eval runs/ --steps 1,2,3,4,5 --plot acc.png    # and accuracy against step
+      lar eval runs/ --jobs 2                            # two runs at a time
     """
     from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render  # torch: only when run
 
     columns = parse_steps(steps)
-    records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet)
+    if n_jobs < 1:
+        raise LarError(f"--jobs must be at least 1, not {n_jobs}")
+    records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet, n_jobs)
     text = render(build_table(records, columns), fmt)
     if out:
         write_text_atomic(out, text)

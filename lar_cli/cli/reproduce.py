@@ -32,7 +32,13 @@ from lar_cli.data.synthetic import LATEST, VERSIONS
     show_default=True,
     help="Without DATA: the built-in benchmark's version (1 reruns tables made before version 2).",
 )
-@click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs trained at once (local launcher).")
+@click.option(
+    "--jobs",
+    "n_jobs",
+    default=1,
+    show_default=True,
+    help="Runs trained at once (local launcher), and runs evaluated at once.",
+)
 @slurm_options
 @click.option("--steps", default="2,3,5", show_default=True, help="Table columns: accuracy after these steps.")
 @click.option("--starts", default="all", show_default=True, help="Evaluation start poses: all, spread or K.")

@@ -156,3 +156,9 @@ def worker_pool(
         _stop_workers(pool)
         raise
     pool.shutdown(wait=True)
+
+
+def job_threads(jobs: int) -> int:
+    """Torch threads per job: the cores this process may use, shared between parallel jobs."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(jobs, 1))

@@ -12,11 +12,15 @@ import functools
 import json
 import time
 from collections.abc import Iterable, Sequence
+from concurrent import futures
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from lar_cli import __version__
 from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.processes import job_threads, worker_pool
 from lar_cli.core.progress import progress
 from lar_cli.core.provenance import sha256_file, sha256_file_cached, utc_now, write_json_atomic
 from lar_cli.core.runs import RunDir
@@ -196,6 +200,20 @@ def find_runs(paths: Iterable[str | Path]) -> list[Path]:
     return list(dict.fromkeys(found))
 
 
+def rows_of_run(
+    path: Path, steps: Sequence[int], starts: str | int, greedy: bool, seed: int, device: str, threads: int = 0
+) -> list[dict[str, Any]]:
+    """A run's rows of the table: its own method and each readout of it (``threads``: torch's, in a worker)."""
+    if threads:
+        torch.set_num_threads(threads)
+    config = run_config(RunDir(path))
+    own, meta = config["method"], load_test(run_data_path(RunDir(path), config))[0]
+    return [
+        evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True)
+        for name in [own, *readouts_of(own, meta)]
+    ]
+
+
 def evaluate_runs(
     run_dirs: Iterable[str | Path],
     steps: Sequence[int] = (2, 3, 5),
@@ -204,13 +222,23 @@ def evaluate_runs(
     seed: int = 0,
     device: str = "cpu",
     quiet: bool = False,
+    jobs: int = 1,
 ) -> list[dict[str, Any]]:
-    """Evaluate every run as its own method and as each readout of it: one record per row and run."""
+    """Evaluate every run as its own method and as each readout of it: one record per row and run.
+
+    ``jobs`` > 1 evaluates that many runs at a time in worker processes, each writing its run's
+    cache; the records come back in the runs' order either way. A SUN360-scale table spends
+    most of its evaluation in a few prior-method runs of minutes each, which one process would
+    evaluate one after the other.
+    """
     runs = find_runs(run_dirs)
-    records = []
-    for path in progress(runs, total=len(runs), desc="runs", quiet=quiet):
-        config = run_config(RunDir(path))
-        own, meta = config["method"], load_test(run_data_path(RunDir(path), config))[0]
-        for name in [own, *readouts_of(own, meta)]:
-            records.append(evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True))
-    return records
+    args = (steps, starts, greedy, seed, device)
+    if jobs <= 1 or len(runs) <= 1:
+        rows = [rows_of_run(path, *args) for path in progress(runs, total=len(runs), desc="runs", quiet=quiet)]
+    else:
+        with worker_pool(min(jobs, len(runs))) as pool:
+            pending = [pool.submit(rows_of_run, path, *args, job_threads(jobs)) for path in runs]
+            for _ in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
+                pass
+        rows = [future.result() for future in pending]
+    return [record for run_rows in rows for record in run_rows]

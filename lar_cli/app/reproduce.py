@@ -28,7 +28,7 @@ from lar_cli.core.processes import job_threads, worker_pool
 from lar_cli.core.progress import note, progress
 from lar_cli.core.provenance import sha256_file_cached, utc_now, write_json_atomic, write_text_atomic
 from lar_cli.core.runs import RunDir
-from lar_cli.data.synthetic import LATEST, builtin_datasets
+from lar_cli.data.synthetic import BUILTIN_SCALES, LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation import build_table, evaluate_runs, render
 from lar_cli.methods import get_method, method_names
@@ -261,12 +261,15 @@ def prepare_builtin_benchmark(
     out_dir: Path,
     seed: int = 0,
     quiet: bool = False,
-    categories: int = 10,
-    per_category: int = 30,
-    objects: int = 24,
+    categories: int | None = None,
+    per_category: int | None = None,
+    objects: int | None = None,
     version: int = LATEST,
 ) -> list[Path]:
     """The built-in benchmark's two view-grid files, made under ``out_dir`` (reused when present).
+
+    Its size is the version's :data:`~lar_cli.data.synthetic.BUILTIN_SCALES` entry, where the
+    arguments do not set it (tests make smaller ones).
 
     It runs the real pipeline on synthetic raw data: panoramas -> ``prepare_sun360`` (HOG and
     colour features, 64-pixel views, thumbnails for ``lar show``) and turntable videos ->
@@ -280,6 +283,8 @@ def prepare_builtin_benchmark(
     from lar_cli.data.synthetic import recipe_scenes, write_synthetic_germs, write_synthetic_panoramas
 
     sun360_name, germs_name = builtin_datasets(version)
+    scale = BUILTIN_SCALES[version]
+    categories, per_category = categories or scale.categories, per_category or scale.per_category
     out_dir = Path(out_dir)
     raw = out_dir / ("raw" if version == 1 else f"raw-v{version}")
     sun360, germs = out_dir / f"{sun360_name}.h5", out_dir / f"{germs_name}.h5"
@@ -288,10 +293,17 @@ def prepare_builtin_benchmark(
             write_synthetic_panoramas(
                 raw, categories=categories, per_category=per_category, seed=seed, quiet=quiet, version=version
             )
-        config = Sun360Config(backbone="hog", view_size=64, thumbnails=32, seed=seed, dataset=sun360_name)
+        config = Sun360Config(
+            backbone="hog",
+            view_size=64,
+            thumbnails=32,
+            val_fraction=scale.val_fraction,
+            seed=seed,
+            dataset=sun360_name,
+        )
         prepare_sun360(raw / "panoramas", sun360, config, quiet=quiet, scenes=recipe_scenes(raw / "panoramas"))
     if not germs.is_file():
-        write_synthetic_germs(raw, objects=objects, seed=seed, version=version)
+        write_synthetic_germs(raw, objects=objects or scale.objects, seed=seed, version=version)
         prepare_germs([raw / "germs"], germs, GermsConfig(seed=seed, dataset=germs_name), quiet=quiet)
     return [sun360, germs]
 

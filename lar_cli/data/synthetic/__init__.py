@@ -19,6 +19,7 @@ GERMS-like turntable set (:mod:`.turntable`) is written in the MATLAB layout tha
 
 from lar_cli.data.synthetic.common import category_names, split_sizes
 from lar_cli.data.synthetic.features_only import (
+    BUILTIN_SCALES,
     LATEST,
     VERSIONS,
     builtin_datasets,
@@ -34,6 +35,7 @@ from lar_cli.data.synthetic.turntable import synthetic_turntable, write_syntheti
 from lar_cli.data.synthetic.v1 import class_signatures
 
 __all__ = [
+    "BUILTIN_SCALES",
     "LATEST",
     "VERSIONS",
     "builtin_datasets",

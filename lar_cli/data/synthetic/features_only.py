@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -36,6 +37,22 @@ def builtin_datasets(version: int) -> tuple[str, str]:
     a folder or a table column."""
     suffix = "" if check_version(version) == 1 else f"-v{version}"
     return f"synthetic-sun360{suffix}", f"synthetic-germs{suffix}"
+
+
+@dataclass(frozen=True)
+class BuiltinScale:
+    """The size of the built-in benchmark that ``lar reproduce`` prepares, per version."""
+
+    categories: int = 10  # scene categories of the panoramas
+    per_category: int = 30  # panoramas per category
+    val_fraction: float = 0.1  # of each category's non-test panoramas (a fifth is test)
+    objects: int = 24  # turntable objects of the GERMS-like set
+
+
+# Version 1 keeps the size its tables were made at. Version 2 has 100 validation scenes instead
+# of 20: with 20, the best of 10 tuning trials scored 29-74 % on validation against far less on
+# test (docs/tune.md), and early stopping chose among epochs on a handful of scenes.
+BUILTIN_SCALES = {1: BuiltinScale(), 2: BuiltinScale(per_category=50, val_fraction=0.25)}
 
 
 def write_synthetic_viewgrid(

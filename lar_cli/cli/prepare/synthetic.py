@@ -29,7 +29,12 @@ from lar_cli.data import synthetic
     show_default=True,
     help="Scene categories of the panoramas.",
 )
-@click.option("--per-category", type=click.IntRange(1), default=30, show_default=True, help="Panoramas per category.")
+@click.option(
+    "--per-category",
+    type=click.IntRange(1),
+    default=None,
+    help="Panoramas per category  [default: the size lar reproduce prepares: 50 (version 1: 30)]",
+)
 @click.option("--pano-size", default="512x256", show_default=True, help="Panorama WIDTHxHEIGHT (2:1).")
 @click.option(
     "--objects",
@@ -63,7 +68,7 @@ def command(
     seed: int,
     version: str,
     categories: int,
-    per_category: int,
+    per_category: int | None,
     pano_size: str,
     objects: int,
     instances: int,
@@ -95,6 +100,7 @@ def command(
         return
     if Path(out).suffix in {".h5", ".hdf5"}:
         raise click.BadParameter("OUT is a folder here; add --features-only to write a .h5", param_hint="OUT")
+    per_category = per_category or synthetic.BUILTIN_SCALES[number].per_category
     panoramas = synthetic.write_synthetic_panoramas(
         out,
         categories=categories,

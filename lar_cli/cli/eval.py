@@ -35,7 +35,14 @@ def parse_steps(text: str) -> tuple[int, ...]:
 @click.option("--plot", type=click.Path(dir_okay=False), help="Also write accuracy against step to this PNG.")
 @click.option("--out", type=click.Path(dir_okay=False), help="Write the table to this file instead of printing it.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device for the rollouts.")
-@click.option("--jobs", "n_jobs", default=1, show_default=True, help="Runs evaluated at once, each in its own process.")
+@click.option(
+    "--jobs",
+    "n_jobs",
+    type=click.IntRange(1),
+    default=1,
+    show_default=True,
+    help="Runs evaluated at once, each in its own process.",
+)
 @quiet_option
 def command(
     run_dirs: tuple[str, ...],
@@ -65,8 +72,6 @@ def command(
     from lar_cli.evaluation import build_table, evaluate_runs, parse_starts, render  # torch: only when run
 
     columns = parse_steps(steps)
-    if n_jobs < 1:
-        raise LarError(f"--jobs must be at least 1, not {n_jobs}")
     records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet, n_jobs)
     text = render(build_table(records, columns), fmt)
     if out:

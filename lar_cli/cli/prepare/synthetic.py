@@ -33,7 +33,9 @@ from lar_cli.data import synthetic
     "--per-category",
     type=click.IntRange(1),
     default=None,
-    help="Panoramas per category  [default: the size lar reproduce prepares: 50 (version 1: 30)]",
+    help="Panoramas per category  [default: the size lar reproduce prepares: "
+    + ", ".join(f"version {v}: {scale.per_category}" for v, scale in synthetic.BUILTIN_SCALES.items())
+    + "]",
 )
 @click.option("--pano-size", default="512x256", show_default=True, help="Panorama WIDTHxHEIGHT (2:1).")
 @click.option(

@@ -320,6 +320,30 @@ def test_detached_lookahead_target_gets_no_lookahead_gradient(detach):
     assert (la_part.abs().max() == 0) == detach
 
 
+def test_the_entropy_bonus_adds_the_summed_entropy_and_flattens_the_policy():
+    env = toy_env()
+    model = toy_model(env)
+    inst, starts = torch.arange(6), torch.zeros(6, 2, dtype=torch.long)
+
+    def rollout():
+        return model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
+
+    plain, bonus = (
+        hybrid_loss(model, rollout(), env.labels, 0),
+        hybrid_loss(model, rollout(), env.labels, 0, entropy=0.5),
+    )
+    traj = rollout()
+    torch.testing.assert_close(bonus.total, plain.total - 0.5 * traj.entropy.sum(dim=1).mean())
+    # a step down the bonus alone raises the entropy of the same choices
+    before = traj.entropy.sum()
+    model.zero_grad()
+    (-traj.entropy.sum()).backward()
+    with torch.no_grad():
+        for p in model.actor.parameters():
+            p -= 0.5 * p.grad
+    assert rollout().entropy.sum() > before
+
+
 def test_batch_baseline_is_the_mean_of_the_other_episodes():
     from lar_cli.training.objective import reward_baseline
 

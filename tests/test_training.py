@@ -109,6 +109,24 @@ def test_the_optimizer_keeps_momentum_across_epochs(data, tmp_path):
     assert state and all("momentum_buffer" in s for s in state.values())
 
 
+def test_actor_lr_scales_only_the_actors_step(data, tmp_path):
+    # One SGD step (a batch holds all 42 training instances) from the same initial weights and
+    # episodes: the actor's weights move actor_lr times as far as with the single rate, and
+    # every other weight exactly as far.
+    def one_step(name: str, *options: str) -> dict[str, torch.Tensor]:
+        overrides = [*FAST, "max_epochs=1", "batch_size=64", *options]
+        return weights(train_run(data, "active-rnn", tmp_path / name, T=3, quiet=True, overrides=overrides))
+
+    init, one, tenth = one_step("init", "lr=0"), one_step("one"), one_step("tenth", "actor_lr=0.1")
+    actor = [n for n in init if n.startswith("actor.")]
+    assert actor and all(not torch.equal(one[n], init[n]) for n in actor)
+    for name in init:
+        if name in actor:
+            torch.testing.assert_close(tenth[name] - init[name], 0.1 * (one[name] - init[name]), rtol=1e-4, atol=1e-7)
+        else:
+            torch.testing.assert_close(tenth[name], one[name])
+
+
 def test_readout_methods_are_not_trained(data, tmp_path):
     with pytest.raises(LarError, match="train 'single-view'"):
         train_run(data, "random-average", tmp_path / "r")

@@ -93,7 +93,7 @@ class Trajectory:
     move_vectors: torch.Tensor  # (B, T, 2): the (d_elev, d_azim) that led to each view (zeros for the first)
     proprio: torch.Tensor  # (B, T, P): proprioception at each view's pose
     move_log_probs: torch.Tensor | None  # (B, T-1): log pi of the moves taken (learned policy, with grad)
-    entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice, for monitoring (idem)
+    entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice (idem; the entropy bonus)
 
 
 @dataclass
@@ -265,9 +265,7 @@ class ActiveRecognizer(nn.Module):
         once over all B x (T-1) choices: the very distributions the moves were drawn from.
         """
         policy = self.actor(trajectory.aggregates[:, :-1], trajectory.proprio[:, :-1], allowed)
-        with torch.no_grad():  # for monitoring only
-            entropy = policy.entropy()
-        return policy.log_prob(trajectory.moves), entropy
+        return policy.log_prob(trajectory.moves), policy.entropy()
 
     def classify(self, trajectory: Trajectory) -> torch.Tensor:
         """Class scores after every step, (B, T, C), each from its own classifier."""

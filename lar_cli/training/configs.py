@@ -244,9 +244,21 @@ class PolicyConfig(MemoryConfig):
         space=Choice(ACTOR_HEADS),
     )
     actor_norm: bool = option(False, "LayerNorm on the actor's input (false: the paper's plain linear actor)")
+    actor_lr: float = option(
+        1.0,
+        "the actor's learning rate as a multiple of lr (1: the paper's single rate)",
+        bound=POSITIVE,
+        space=LogUniform(0.01, 1.0),
+    )
     proprio: bool = option(True, "append proprioception (elevation / arm position) to ACTOR's and LOOKAHEAD's input")
     policy_clip: float = option(10.0, "gradient-norm clip on the actor's weights", bound=POSITIVE)
     reward_scale: float = option(1.0, "multiplies the REINFORCE reward R = correct(y_T) - baseline")
+    entropy: float = option(
+        0.0,
+        "weight of the policy-entropy bonus added to the reward (0: the paper's objective)",
+        bound=NON_NEGATIVE,
+        space=Uniform(0.0, 0.3),
+    )
     baseline: str = option(
         "majority",
         "REINFORCE baseline: majority (the paper's) or batch (leave-one-out batch mean)",

@@ -71,7 +71,7 @@ def loss_options(config: NeuralConfig) -> dict[str, Any]:
     LOOKAHEAD has no REINFORCE or look-ahead term, so the loss's own defaults are never used."""
     options: dict[str, Any] = {}
     if isinstance(config, PolicyConfig):
-        options.update(reward_scale=config.reward_scale, baseline=config.baseline)
+        options.update(reward_scale=config.reward_scale, baseline=config.baseline, entropy=config.entropy)
     if isinstance(config, LookaheadConfig):
         options.update(lam=config.lam, detach_target=config.detach_target)
     return options
@@ -163,7 +163,7 @@ def train_epoch(
             sums[key] += getattr(losses, key)
         correct += losses.correct.float().mean(dim=0)
         if traj.entropy is not None:
-            entropy += traj.entropy.mean(dim=0)
+            entropy += traj.entropy.detach().mean(dim=0)
         moves += torch.bincount(traj.moves.reshape(-1), minlength=env.n_moves)
     n = max(n_batches, 1)
     record: dict[str, Any] = {key: value / n for key, value in sums.items()}
@@ -220,11 +220,20 @@ def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRe
 def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim.SGD:
     """SGD with momentum and weight decay, created once per run (its momentum is checkpointed).
 
-    ``fused``: one kernel over all parameters, where ``foreach`` falls back to one op per
-    parameter tensor on CPU (the timings: benchmarks/README_train.md).
+    The actor gets its own parameter group when ``actor_lr`` scales its learning rate (see
+    PolicyConfig). ``fused``: one kernel over all parameters, where ``foreach`` falls back to
+    one op per parameter tensor on CPU (the timings: benchmarks/README_train.md).
     """
+    groups: list[dict[str, Any]] = [{"params": list(model.parameters())}]
+    scale = config.actor_lr if isinstance(config, PolicyConfig) else 1.0
+    if model.actor is not None and scale != 1.0:
+        actor = {id(p) for p in model.actor.parameters()}
+        groups = [
+            {"params": [p for p in model.parameters() if id(p) not in actor]},
+            {"params": list(model.actor.parameters()), "lr": config.lr * scale},
+        ]
     return torch.optim.SGD(
-        model.parameters(),
+        groups,
         lr=config.lr,
         momentum=config.momentum,
         weight_decay=config.weight_decay,

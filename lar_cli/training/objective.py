@@ -60,6 +60,7 @@ def hybrid_loss(
     reward_scale: float = 1.0,
     baseline: str = "majority",
     detach_target: bool = True,
+    entropy: float = 0.0,
 ) -> Losses:
     """SM + RL + lambda * LA for one batch of training episodes.
 
@@ -70,6 +71,10 @@ def hybrid_loss(
       reward of the *other* episodes of the batch (leave-one-out, so still unbiased), which
       keeps R centred once the agent is far better than the majority class (see
       docs/training.md: with the fixed baseline nearly every sampled move is reinforced).
+      ``entropy`` > 0 adds -entropy * sum_t H(pi_t), the usual entropy bonus of policy-gradient
+      methods: with a 0/1 reward REINFORCE only ever pushes up the moves it happened to take,
+      and the policy turned deterministic before the recogniser could tell good views from bad
+      (docs/training.md).
     - LA (look-ahead only): cosine distance between LOOKAHEAD's forecast of a_{t+1} and the
       actual a_{t+1}, t = 1..T-1, summed. LOOKAHEAD learns from it at full weight, while
       AGGREGATOR and SENSOR receive it scaled by lambda (the paper's Delta W = ... + lambda
@@ -91,6 +96,8 @@ def hybrid_loss(
         reward = (correct[:, -1].float() - reward_baseline(correct[:, -1], labels, majority, baseline)) * reward_scale
         rl = -(traj.move_log_probs.sum(dim=1) * reward).mean()
         total = total + rl
+        if entropy:
+            total = total - entropy * traj.entropy.sum(dim=1).mean()
         reinforce, reward_mean = float(rl.detach()), float(reward.mean())
     if model.lookahead is not None and steps > 1:
         trunk = scale_grad(traj.aggregates, lam)

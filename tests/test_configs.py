@@ -44,9 +44,11 @@ BASE = {
 POLICY = {
     "actor_head": "softmax",
     "actor_norm": False,
+    "actor_lr": 1.0,
     "proprio": True,
     "policy_clip": 10.0,
     "reward_scale": 1.0,
+    "entropy": 0.0,
     "baseline": "majority",
 }
 

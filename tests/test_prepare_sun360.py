@@ -417,7 +417,7 @@ def _interrupt_mid_run(pano_root: Path, out: Path, sig: int, attempts: int = 3):
     the process tree must end with it.
 
     The whole job takes about a second, so a stall of this test process between seeing five
-    panoramas and signalling can let the job finish first (it did once, in a CI run). That
+    panoramas and signalling can let the job finish first (it did in CI runs). That
     misses the point of the test rather than failing it, so the job is then run again from
     scratch, up to ``attempts`` times."""
     parts = out.with_name(out.name + ".parts")
@@ -426,9 +426,9 @@ def _interrupt_mid_run(pano_root: Path, out: Path, sig: int, attempts: int = 3):
         tree, returncode, stderr = signal_main_process_when(
             args, lambda: len(list(parts.glob("*.npz"))) >= 5, "five finished panoramas", sig
         )
-        if returncode != 0:
+        if not out.exists() and parts.is_dir():
             break
-        out.unlink(missing_ok=True)  # finished before the signal came: try again
+        out.unlink(missing_ok=True)  # the job got to its end before the signal came: again
         shutil.rmtree(parts, ignore_errors=True)
     assert len(tree) >= 2, "the two workers were running"
     done = len(list(parts.glob("*.npz")))

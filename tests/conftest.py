@@ -12,6 +12,13 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner, Result
 
+# A shell that starts this suite in the background (`cmd &` without job control) leaves SIGINT
+# ignored, and every child inherits that: the Ctrl-C tests would then see no Ctrl-C at all.
+# A handled signal is reset to the default in a child at exec, so handle it here.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE_PANORAMAS = REPO / "tests" / "fixtures" / "panoramas"
 # The evaluation tests' stand-in methods and their registry fixture (toy_methods) live there.

@@ -411,25 +411,15 @@ def test_a_manifest_refuses_category_options(nested_root, tmp_path):
 # ------------------------------------------------------------------- resume, shards, merge
 
 
-def _interrupt_mid_run(pano_root: Path, out: Path, sig: int, attempts: int = 3):
+def _interrupt_mid_run(pano_root: Path, out: Path, sig: int):
     """Start the job as a real process with two workers and send ``sig`` to its main process
     alone (as a job manager might) once a few panoramas are done; the workers and the rest of
-    the process tree must end with it.
-
-    The whole job takes about a second, so a stall of this test process between seeing five
-    panoramas and signalling can let the job finish first (it did in CI runs). That
-    misses the point of the test rather than failing it, so the job is then run again from
-    scratch, up to ``attempts`` times."""
+    the process tree must end with it."""
     parts = out.with_name(out.name + ".parts")
     args = ["prepare", "sun360", pano_root, out, *FAST, "--workers", "2"]
-    for _ in range(attempts):
-        tree, returncode, stderr = signal_main_process_when(
-            args, lambda: len(list(parts.glob("*.npz"))) >= 5, "five finished panoramas", sig
-        )
-        if not out.exists() and parts.is_dir():
-            break
-        out.unlink(missing_ok=True)  # the job got to its end before the signal came: again
-        shutil.rmtree(parts, ignore_errors=True)
+    tree, returncode, stderr = signal_main_process_when(
+        args, lambda: len(list(parts.glob("*.npz"))) >= 5, "five finished panoramas", sig
+    )
     assert len(tree) >= 2, "the two workers were running"
     done = len(list(parts.glob("*.npz")))
     assert 5 <= done < 2 * N_PER_CLASS and not out.exists(), "the interruption must land mid-run"

@@ -224,9 +224,10 @@ def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim
     PolicyConfig). ``fused``: one kernel over all parameters, where ``foreach`` falls back to
     one op per parameter tensor on CPU (the timings: benchmarks/README_train.md).
     """
-    groups: list[dict[str, Any]] = [{"params": list(model.parameters())}]
     scale = config.actor_lr if isinstance(config, PolicyConfig) else 1.0
-    if model.actor is not None and scale != 1.0:
+    if model.actor is None or scale == 1.0:
+        groups: list[dict[str, Any]] = [{"params": list(model.parameters())}]
+    else:
         actor = {id(p) for p in model.actor.parameters()}
         groups = [
             {"params": [p for p in model.parameters() if id(p) not in actor]},

@@ -255,7 +255,7 @@ class PolicyConfig(MemoryConfig):
     reward_scale: float = option(1.0, "multiplies the REINFORCE reward R = correct(y_T) - baseline")
     entropy: float = option(
         0.0,
-        "weight of the policy-entropy bonus added to the reward (0: the paper's objective)",
+        "weight of the policy-entropy bonus subtracted from the loss (0: the paper's objective)",
         bound=NON_NEGATIVE,
         space=Uniform(0.0, 0.3),
     )

@@ -14,7 +14,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.evaluate import evaluate_run, load_test
 from lar_cli.evaluation.pictures import chosen_views
 from lar_cli.methods import get_method
-from lar_cli.models import ActiveRecognizer, ModelSpec
+from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.models.walks import OpenLoop, large_moves
 from lar_cli.training.open_loop import best_of, choose_open_loop, searches_after
 from tests._train_data import BUDGET, FAST, one_row_benchmark, tiny_benchmark
@@ -145,6 +145,86 @@ def test_the_greedy_search_picks_per_start_row_the_move_onto_the_informative_row
     table = choose_open_loop(model, env, instances, starts, 2)
     landing = [int(env.pose(env.move_cells(env.cell(torch.tensor([e, 0])), table[e, 0]))[0]) for e in range(3)]
     assert landing == [0, 0, 0] and torch.equal(model.open_loop, table)
+
+
+def random_view_env(cell: str = "rnn", masked: bool = True, n: int = 6) -> tuple[ViewGridEnv, ActiveRecognizer]:
+    """A 4 x 6 grid of random 5-d views, a few of them missing, and an untrained open-loop model on it."""
+    rng = np.random.default_rng(3)
+    valid = rng.random((n, 4, 6)) > 0.2 if masked else None
+    if valid is not None:
+        valid[:, :, 0] = True  # every scene keeps its azimuth-0 column, where the episodes start
+    split = SplitData(
+        rng.normal(size=(n, 4, 6, 5)).astype(np.float16), np.arange(n) % 3, [str(i) for i in range(n)], valid
+    )
+    meta = ViewGridMeta(
+        "toy",
+        GridSpec((0, 1, 2, 3), tuple(range(6)), False, True),
+        ["a", "b", "c"],
+        5,
+        block_motions(1, 2),
+        default_T=4,
+    )
+    env = ViewGridEnv(split, meta)
+    torch.manual_seed(0)
+    spec = ModelSpec(5, env.n_moves, 3, 0, 4, hidden=8, motion_dim=3, cell=cell, policy="open-loop", open_loop_bins=4)
+    model = ActiveRecognizer(spec)
+    with torch.no_grad():  # non-trivial running statistics, as after training
+        model.classifier.running_mean.normal_()
+        model.sensor.norm.running_var.uniform_(0.5, 2.0)  # type: ignore[union-attr]
+    return env, model
+
+
+def episodes_from_column_zero(env: ViewGridEnv) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every instance from every elevation at azimuth 0."""
+    instances = torch.arange(env.n_instances).repeat(4)
+    starts = torch.stack(
+        [torch.arange(4).repeat_interleave(env.n_instances), torch.zeros(4 * env.n_instances, dtype=torch.long)], 1
+    )
+    return instances, starts
+
+
+@pytest.mark.parametrize("cell, masked", [("rnn", True), ("lstm", True), ("rnn", False)])
+def test_branching_scores_every_last_move_as_a_rollout_that_takes_it(cell, masked):
+    env, model = random_view_env(cell, masked)
+    model.train()  # branch reads the model in evaluation mode whatever its mode, and leaves that mode
+    instances, starts = episodes_from_column_zero(env)
+    table = torch.randint(0, env.n_moves, (4, 3), generator=torch.Generator().manual_seed(2))
+    scores = torch.log_softmax(model.branch(env, instances, starts, 3, OpenLoop(table)), dim=2)
+    assert model.training and scores.shape == (len(instances), env.n_moves, 3)
+    for move in range(env.n_moves):
+        candidate = table.clone()
+        candidate[:, 1] = move
+        rolled, _, _ = answer(model, env, instances, starts, 3, True, torch.Generator(), "step", OpenLoop(candidate))
+        torch.testing.assert_close(scores[:, move], rolled[:, -1])
+
+
+def rollout_search(
+    model: ActiveRecognizer, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, T: int
+) -> torch.Tensor:
+    """The greedy open-loop search done the slow way: every candidate move rolled out from the start."""
+    table = torch.full_like(model.open_loop, -1)
+    bins, labels, n_bins = env.proprio_index_cells(env.cell(starts)), env.labels[instances], table.shape[0]
+    seen = torch.bincount(bins, minlength=n_bins) > 0
+    for t in range(T - 1):
+        correct, loglik = torch.zeros(env.n_moves, n_bins), torch.zeros(env.n_moves, n_bins)
+        for move in range(env.n_moves):
+            candidate = table.clone()
+            candidate[:, t] = move
+            log_probs = answer(
+                model, env, instances, starts, t + 2, True, torch.Generator(), "step", OpenLoop(candidate)
+            )[0][:, -1]
+            correct[move] = torch.bincount(bins, (log_probs.argmax(1) == labels).float(), n_bins)
+            loglik[move] = torch.bincount(bins, log_probs.gather(1, labels[:, None])[:, 0], n_bins)
+        table[:, t] = torch.where(seen, best_of(correct, loglik), -1)
+    return table
+
+
+def test_the_search_chooses_the_table_that_rolling_out_every_candidate_chooses():
+    env, model = random_view_env()
+    instances, starts = episodes_from_column_zero(env)
+    expected = rollout_search(model, env, instances, starts, 4)
+    assert torch.equal(choose_open_loop(model, env, instances, starts, 4), expected)
+    assert len({tuple(row) for row in expected.tolist()}) > 1  # the start value matters: not a trivial table
 
 
 @pytest.mark.parametrize("policy", ["large-moves", "open-loop"])

@@ -7,8 +7,8 @@ ascent): an epoch trains the recurrent model of random-recurrent (same sensor, a
 classifiers, options and loss) on episodes that follow the current table — random moves in the
 first epoch, before there is one — and then the table is chosen again, greedily step by step,
 on the run's fixed validation episodes with the model just trained
-(:func:`lar_cli.training.open_loop.choose_open_loop`; about M x T / 2 validation passes, M the
-number of moves). The epoch's validation accuracy is the new table's, early stopping and the
+(:func:`lar_cli.training.open_loop.choose_open_loop`; about (T-1)/2 + M (T-1)/T validation
+passes, M the number of moves). The epoch's validation accuracy is the new table's, early stopping and the
 best checkpoint follow it, and the table is saved with the weights (the model's ``open_loop``
 buffer), so evaluation replays exactly the chosen moves. The test split is never read.
 """

@@ -269,18 +269,24 @@ class ClassifierBank(nn.Module):
         self.weight = nn.Parameter(torch.empty(n_steps, hidden, n_classes).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(n_steps, n_classes).uniform_(-bound, bound))
 
-    def forward(self, aggregates: torch.Tensor) -> torch.Tensor:
-        """Class scores (logits) after every step, (B, T, C), from aggregates (B, T, H)."""
+    def forward(self, aggregates: torch.Tensor, first_step: int = 0) -> torch.Tensor:
+        """Class scores (logits) after every step, (B, T, C), from aggregates (B, T, H).
+
+        ``first_step``: the aggregates are those of steps first_step+1.., not 1.. (evaluation
+        only: a search that scores just the last step of many episodes classifies just that).
+        """
         batch, steps, hidden = aggregates.shape
         if steps > self.n_steps and self.training:
             if self.n_steps != 1:
                 raise ValueError(f"a bank of {self.n_steps} classifiers cannot be trained on {steps} steps")
             return self(aggregates.reshape(batch * steps, 1, hidden)).reshape(batch, steps, -1)
+        if first_step and self.training:
+            raise ValueError("only a bank in evaluation mode classifies from a later first step")
         heads = (self.norm_weight, self.norm_bias, self.running_mean, self.running_var, self.weight, self.bias)
-        if steps < self.n_steps:  # slices are views: training updates the statistics in place
+        if first_step == 0 and steps < self.n_steps:  # slices are views: training updates the statistics in place
             heads = tuple(h[:steps] for h in heads)
-        elif steps > self.n_steps:
-            pick = torch.arange(steps, device=aggregates.device).clamp(max=self.n_steps - 1)
+        elif first_step or steps > self.n_steps:
+            pick = torch.arange(first_step, first_step + steps, device=aggregates.device).clamp(max=self.n_steps - 1)
             heads = tuple(h[pick] for h in heads)
         norm_weight, norm_bias, mean, var, weight, bias = heads
         normed = F.batch_norm(  # each step's features are their own channels (see StepBatchNorm)

@@ -15,7 +15,7 @@ from torch import nn
 
 from lar_cli.env import ViewGridEnv
 from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor
-from lar_cli.models.walks import OpenLoop, Walk, large_moves, random_walk
+from lar_cli.models.walks import OpenLoop, Walk, large_moves, nearest_allowed, random_walk
 
 # "learned" is the ACTOR; the others are content-blind walks (lar_cli.models.walks)
 POLICIES = ("learned", "random", "large-moves", "open-loop")
@@ -106,6 +106,7 @@ class _Episode:
     allowed: torch.Tensor | None  # (B, T-1, M): the allowed moves at each choice, where views are masked
     prepared: torch.Tensor | None  # (B, T, F): the sensor's input at each step, where exploring sensed it
     dropout: tuple[torch.Tensor | None, torch.Tensor | None]  # the episode's masks (see Sensor.dropout_masks)
+    state: tuple[torch.Tensor, ...]  # the AGGREGATOR's state after the last view exploring sensed
 
 
 class ActiveRecognizer(nn.Module):
@@ -236,7 +237,38 @@ class ActiveRecognizer(nn.Module):
             entropy=None,
         )
         allowed = _over_time(allowed) if learned and masked else None
-        return _Episode(trajectory, learned, cells, allowed, prepared, dropout)
+        return _Episode(trajectory, learned, cells, allowed, prepared, dropout, state)
+
+    @torch.no_grad()
+    def branch(
+        self, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, T: int, walk: Walk
+    ) -> torch.Tensor:
+        """Class scores after view T, (N, M, C), of the N episodes that follow ``walk`` up to
+        view T-1 and then take each of the M moves (where a move is not allowed, the nearest
+        allowed one, as :class:`OpenLoop` does).
+
+        What M rollouts of T steps give, one per last move, for the cost of one rollout of T-1
+        steps and one further step of N x M episodes: the episodes share everything before
+        their last move. It reads the model as it is (evaluation mode: batch-norm's running
+        statistics, so each episode's scores do not depend on the others in the batch), whatever
+        mode it is in.
+        """
+        was_training = self.training
+        self.eval()
+        generator = torch.Generator(env.device).manual_seed(0)  # a walk's undecided moves draw
+        episode = self._explore(env, instances, starts, T - 1, True, generator, walk, replay=False)
+        n, m = len(instances), env.n_moves
+        pair = torch.arange(n, device=env.device).repeat_interleave(m)  # (N*M,): the episode of each pair
+        here, pair_instances = episode.cells[pair, -1], instances[pair]
+        move = nearest_allowed(env, pair_instances, here, torch.arange(m, device=env.device).repeat(n))
+        cells = env.move_cells(here, move)
+        table = self.sensor.motion_table(env.motions)
+        motion = None if table is None else table.index_select(0, move + 1)
+        views = self.sensor.prepare(env.stored_views(env.first_rows(pair_instances) + cells), None)
+        a, _ = self.aggregator(self.sensor(views, motion, None), tuple(s[pair] for s in episode.state))
+        scores = self.classifier(a[:, None], first_step=T - 1).view(n, m, -1)
+        self.train(was_training)
+        return scores
 
     def _replay(self, env: ViewGridEnv, instances: torch.Tensor, episode: _Episode) -> None:
         """Recompute the explored episode's a_t (and log pi of its moves) with autograd, in place.

@@ -5,8 +5,11 @@ at once (each b's episodes are scored apart), then, with it fixed, the move befo
 so on. A move's score is the number of validation episodes the model classifies right after
 the view it leads to (that step's own classifier); equal counts are broken by the summed
 log-probability of the true class, then by the motion set's order. A start value that no
-validation episode has keeps random moves. Cost: M x (T-1) greedy rollouts of 2..T steps over
-the validation episodes, about M x T / 2 validation passes (M moves; 35 and T=5: ~90).
+validation episode has keeps random moves. The M candidates of a step share every view before
+it, so each step costs one greedy rollout of the validation episodes up to the view before,
+then one step of every (episode, move) pair (:meth:`ActiveRecognizer.branch`): about
+(T-1)/2 + M (T-1)/T validation passes in all (M moves; 35 and T=5: 30), where rolling every
+candidate out from the start would cost about M x T / 2 (~90).
 """
 
 from __future__ import annotations
@@ -14,10 +17,10 @@ from __future__ import annotations
 import torch
 
 from lar_cli.env import ViewGridEnv
-from lar_cli.models import ActiveRecognizer, answer
+from lar_cli.models import ActiveRecognizer
 from lar_cli.models.walks import OpenLoop
 
-SEARCH_BATCH = 2048  # episodes per forward pass (bounded memory)
+SEARCH_ROWS = 8192  # (episode, move) pairs per forward pass (bounded memory)
 
 
 def searches_after(epoch: int) -> bool:
@@ -31,16 +34,23 @@ def searches_after(epoch: int) -> bool:
     return epoch >= 1 and epoch & (epoch - 1) == 0
 
 
-def _last_step_log_probs(
+def _last_move_log_probs(
     model: ActiveRecognizer, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, T: int, walk: OpenLoop
 ) -> torch.Tensor:
-    """The class log-posterior after view T of greedy episodes that follow ``walk``, (N, C)."""
-    generator = torch.Generator(env.device).manual_seed(0)  # only a move not chosen yet draws
-    parts = []
-    for lo in range(0, len(instances), SEARCH_BATCH):
-        idx, pose = instances[lo : lo + SEARCH_BATCH], starts[lo : lo + SEARCH_BATCH]
-        parts.append(answer(model, env, idx, pose, T, True, generator, "step", walk)[0][:, -1])
-    return torch.cat(parts)
+    """The class log-posterior after view T of greedy episodes that follow ``walk`` and then
+    take each move, (N, M, C) (see :meth:`ActiveRecognizer.branch`)."""
+    chunk = max(1, SEARCH_ROWS // env.n_moves)
+    parts = [
+        model.branch(env, instances[lo : lo + chunk], starts[lo : lo + chunk], T, walk)
+        for lo in range(0, len(instances), chunk)
+    ]
+    return torch.log_softmax(torch.cat(parts), dim=2)
+
+
+def _per_start_value(values: torch.Tensor, bins: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """Per move and start value, the sum of ``values`` (N, M) over the episodes of that start
+    value (``bins``, N): (M, bins)."""
+    return values.new_zeros((n_bins, values.shape[1])).index_add_(0, bins, values).t()
 
 
 def best_of(correct: torch.Tensor, loglik: torch.Tensor) -> torch.Tensor:
@@ -60,15 +70,10 @@ def choose_open_loop(
     n_bins, labels = table.shape[0], env.labels[instances]
     seen = torch.bincount(bins, minlength=n_bins) > 0
     for t in range(min(T - 1, table.shape[1])):
-        correct = torch.zeros((env.n_moves, n_bins), device=env.device)
-        loglik = torch.zeros_like(correct)
-        for move in range(env.n_moves):
-            candidate = table.clone()
-            candidate[:, t] = move
-            log_probs = _last_step_log_probs(model, env, instances, starts, t + 2, OpenLoop(candidate))
-            hits = (log_probs.argmax(dim=1) == labels).float()
-            correct[move] = torch.bincount(bins, weights=hits, minlength=n_bins)
-            loglik[move] = torch.bincount(bins, weights=log_probs.gather(1, labels[:, None])[:, 0], minlength=n_bins)
+        log_probs = _last_move_log_probs(model, env, instances, starts, t + 2, OpenLoop(table))
+        truth = log_probs.gather(2, labels[:, None, None].expand(-1, env.n_moves, 1))[..., 0]  # (N, M)
+        hits = (log_probs.argmax(dim=2) == labels[:, None]).float()
+        correct, loglik = _per_start_value(hits, bins, n_bins), _per_start_value(truth, bins, n_bins)
         table[:, t] = torch.where(seen, best_of(correct, loglik), -1)
     model.open_loop.copy_(table)
     return table

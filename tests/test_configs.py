@@ -29,14 +29,14 @@ BASE = {
     "motion_dim": 16,
     "dropout": 0.0,
     "view_dropout": 0.0,
-    "lr": 7e-3,
+    "lr": 1.4e-2,
     "momentum": 0.9,
     "weight_decay": 5e-3,
-    "batch_size": 32,
+    "batch_size": 128,
     "max_epochs": 60,
     "min_epoch_episodes": 2048,
     "standardise": True,
-    "patience": 12,
+    "patience": 6,
     "val_starts": 16,
     "val_episodes": 4096,
     "threads": 1,
@@ -253,7 +253,7 @@ def test_list_options_prints_the_methods_keys_and_defaults(data):
 def test_resume_compares_the_resolved_options_not_their_spelling(data, tmp_path):
     out = tmp_path / "r"
     sets = [a for s in (*FAST, "max_epochs=1") for a in ("--set", s)]
-    run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.007")
+    run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "lr=0.014")
     # the same values written differently (the default lr, a bool as "yes") resume
     run_cli("train", data, "--method", "single-view", "--out", out, *sets, "--set", "standardise=yes", "--resume")
     changed = run_cli(

@@ -7,9 +7,14 @@ the options tables of docs/training.md and docs/prior.md are generated from
 ``__post_init__`` parses every value by its field's type (a ``--set`` text or a JSON value may
 be given as is) and raises one :class:`LarError` naming every bad value at once.
 
-Neural defaults follow the paper and the group's later public code (SGD lr 7e-3, momentum 0.9,
-weight decay 5e-3, batch 32, hidden 256, lambda 1.5, policy gradient-norm clip 10), with the
-epoch budget chosen so that a run on the small built-in benchmark takes seconds. GERMS-like data
+Neural defaults follow the paper and the group's later public code (SGD momentum 0.9, weight
+decay 5e-3, hidden 256, lambda 1.5, policy gradient-norm clip 10), with the epoch budget chosen
+so that a run on the small built-in benchmark takes seconds. One departure, a compute budget
+chosen on validation: steps of 128 episodes at lr 1.4e-2 (theirs: 32 at 7e-3; a step of 32 is
+bound by its number of ops, not its FLOPs, so 4x the episodes cost about 2x the time) and a
+patience of 6 epochs (12 before) reached the same validation accuracy in about 0.4x the
+training time (docs/training.md, "The step size"). ``--set batch_size=32 --set lr=0.007 --set
+patience=12`` trains the paper's way. GERMS-like data
 (one degree of freedom, few instances) gets the "more aggressive regularisation" the paper says
 it needed (:meth:`Config.for_kind`).
 """
@@ -198,17 +203,17 @@ class NeuralConfig(Config):
     )
     dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY, space=Uniform(0.0, 0.6))
     view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY, space=Uniform(0.0, 0.5))
-    lr: float = option(7e-3, "SGD learning rate", bound=NON_NEGATIVE, space=LogUniform(1e-3, 5e-2))
+    lr: float = option(1.4e-2, "SGD learning rate", bound=NON_NEGATIVE, space=LogUniform(1e-3, 5e-2))
     momentum: float = option(0.9, "SGD momentum (its buffers survive --resume)", bound=NON_NEGATIVE)
     weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE, space=LogUniform(1e-5, 1e-2))
-    batch_size: int = option(32, "episodes per SGD step", bound=BATCH, space=Choice((16, 32, 64)))
+    batch_size: int = option(128, "episodes per SGD step", bound=BATCH, space=Choice((32, 64, 128)))
     max_epochs: int = option(60, "at most this many epochs", bound=POSITIVE)
     min_epoch_episodes: int = option(
         2048, "an epoch repeats shuffled passes (fresh starts each) until it has this many episodes", bound=POSITIVE
     )
     standardise: bool = option(True, "standardise views with the training split's per-dimension mean and std")
     patience: int = option(
-        12, "stop after this many epochs without a better validation accuracy at step T", bound=NON_NEGATIVE
+        6, "stop after this many epochs without a better validation accuracy at step T", bound=NON_NEGATIVE
     )
     val_starts: int = option(
         16, "random start poses per validation instance, drawn once per run (at most: see val_episodes)", bound=POSITIVE

@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from lar_cli.data.motions import block_motions
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
+from benchmarks._grids import random_panorama_grid
+from lar_cli.data.viewgrid import SplitData
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step
 from lar_cli.methods.base import Rollout
@@ -45,20 +45,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(0)
-    meta = ViewGridMeta(
-        "bench",
-        GridSpec(tuple(range(12)), tuple(range(12)), False, True),
-        [f"c{i}" for i in range(26)],
-        1024,
-        block_motions(2, 3),
-        5,
-    )
-    split = SplitData(
-        rng.normal(size=(args.instances, 12, 12, 1024)).astype(np.float16),
-        rng.integers(0, 26, args.instances),
-        [str(i) for i in range(args.instances)],
-    )
+    split, meta = random_panorama_grid(args.instances, 1024, 26, 5)
+    rng = np.random.default_rng(1)
     env = ViewGridEnv(split, meta)
     agent = RandomWalkLinear(torch.from_numpy(rng.normal(size=(1024, 26)).astype(np.float32)))
     rows = []

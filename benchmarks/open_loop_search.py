@@ -16,11 +16,9 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 import torch
 
-from lar_cli.data.motions import block_motions
-from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
+from benchmarks._grids import random_panorama_grid
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec
 from lar_cli.training.open_loop import choose_open_loop
@@ -42,20 +40,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(0)
-    meta = ViewGridMeta(
-        "bench",
-        GridSpec(tuple(range(12)), tuple(range(12)), False, True),
-        [f"c{i}" for i in range(10)],
-        args.features,
-        block_motions(2, 3),
-        args.T,
-    )
-    split = SplitData(
-        rng.normal(size=(args.scenes, 12, 12, args.features)).astype(np.float16),
-        rng.integers(0, 10, args.scenes),
-        [str(i) for i in range(args.scenes)],
-    )
+    split, meta = random_panorama_grid(args.scenes, args.features, 10, args.T)
     env = ViewGridEnv(split, meta)
     torch.manual_seed(0)
     spec = ModelSpec(args.features, env.n_moves, 10, 0, args.T, policy="open-loop", open_loop_bins=12)

@@ -384,6 +384,20 @@ def test_panoramas_draw_every_object_where_the_recipe_says_in_its_own_colour(tmp
     assert np.mean(drawn) > 0.9  # all but the few objects another one covers
 
 
+def test_no_shape_reaches_past_the_square_the_renderer_shades():
+    """The renderer shades an object only within COVERED_MIN_DEPTH of its centre, the
+    circle round the square |u|, |v| <= 1: a shape that reached further would be cut off."""
+    from lar_cli.data.synthetic.panoramas import COVERED_MIN_DEPTH, N_SHAPES, OBJECT_HALF_SIZE_DEG, _shape_mask
+
+    u, v = np.meshgrid(np.linspace(-3, 3, 601), np.linspace(-3, 3, 601))
+    outside = np.maximum(np.abs(u), np.abs(v)) > 1.0
+    for shape in range(N_SHAPES):
+        covered = _shape_mask(shape, u, v)
+        assert covered.any() and not (covered & outside).any(), shape
+    corner = np.tan(np.radians(OBJECT_HALF_SIZE_DEG)) * np.sqrt(2.0)  # the square's corner, on the tangent plane
+    assert np.cos(np.arctan(corner)) == pytest.approx(COVERED_MIN_DEPTH)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -7,6 +7,7 @@ the object is (in version 2 the colour is the direction its partner lies in).
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,28 +80,44 @@ class PanoramaScene:
     wall_bgr: np.ndarray  # (3,), jittered again per panorama by the renderer
 
 
+# No shape reaches past |u|, |v| <= 1 (tangent-plane units of the half size): a covered pixel is
+# within atan(sqrt(2) tan(half size)) of the object's centre, 23.4 deg at 17 deg. Only pixels
+# that close are shaded, so drawing an object costs one dot product over the image.
+COVERED_MIN_DEPTH = float(np.cos(np.arctan(np.sqrt(2.0) * np.tan(np.radians(OBJECT_HALF_SIZE_DEG)))))
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_directions(width: int, height: int) -> np.ndarray:
+    """The unit direction (H, W, 3) of every pixel's centre of an equirectangular image (read-only)."""
+    lon = ((np.arange(width) + 0.5) / width * 360.0) - 180.0
+    lat = 90.0 - (np.arange(height) + 0.5) / height * 180.0
+    dirs = unit_vectors(*np.meshgrid(lon, lat))
+    dirs.flags.writeable = False
+    return dirs
+
+
 def render_panorama(scene: PanoramaScene, size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     """An equirectangular BGR panorama (H, W, 3) uint8 of one scene."""
     width, height = size
-    lon = ((np.arange(width) + 0.5) / width * 360.0) - 180.0
-    lat = 90.0 - (np.arange(height) + 0.5) / height * 180.0
-    dirs = unit_vectors(*np.meshgrid(lon, lat))  # (H, W, 3)
-    up = dirs[..., 1:2]
+    dirs = _pixel_directions(width, height)
+    up = dirs[:, :1, 1:2]  # (H, 1, 1): how far up a row looks, the same along the row
     sky = rng.uniform(120, 250, size=3)
     wall = np.clip(scene.wall_bgr + rng.normal(0, 30, size=3), 0, 255)
     floor = rng.uniform(40, 160, size=3)
-    image = np.where(up > 0, sky * up + wall * (1 - up), floor * (-up) + wall * (1 + up))
-    image = image + rng.normal(0, 10, size=(height, width, 1)) * (up < 0)  # textured floor
+    rows = np.where(up > 0, sky * up + wall * (1 - up), floor * (-up) + wall * (1 + up))  # (H, 1, 3)
+    image = rows + rng.normal(0, 10, size=(height, width, 1)) * (up < 0)  # textured floor
     half = np.tan(np.radians(OBJECT_HALF_SIZE_DEG))
     for shape, colour, lo, la in zip(scene.shapes, scene.colours, scene.lon_deg, scene.lat_deg):
         centre = unit_vectors(np.asarray(lo), np.asarray(la))
         e_u = np.array([np.cos(np.radians(lo)), 0.0, -np.sin(np.radians(lo))])
         e_v = np.cross(centre, e_u)
         depth = dirs @ centre
-        ahead = depth > 0.2
-        u = np.where(ahead, (dirs @ e_u) / np.maximum(depth, 1e-6), 9.0) / half
-        v = np.where(ahead, (dirs @ e_v) / np.maximum(depth, 1e-6), 9.0) / half
-        image[_shape_mask(int(shape), u, -v if e_v[1] < 0 else v)] = colour
+        rows, cols = np.nonzero(depth > COVERED_MIN_DEPTH)  # the pixels the object may cover
+        near, near_depth = dirs[rows, cols], depth[rows, cols]
+        u = (near @ e_u) / near_depth / half
+        v = (near @ e_v) / near_depth / half
+        covered = _shape_mask(int(shape), u, -v if e_v[1] < 0 else v)
+        image[rows[covered], cols[covered]] = colour
     image = image + rng.normal(0, 4, size=image.shape)
     return np.clip(image, 0, 255).astype(np.uint8)
 

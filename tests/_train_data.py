@@ -12,8 +12,9 @@ from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, wri
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
 FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2", "min_epoch_episodes=1")
-# Enough to learn where to look on the one-row benchmark: about 2 s a run on one CPU core.
-BUDGET = ("max_epochs=8", "min_epoch_episodes=512", "hidden=32", "motion_dim=8", "val_starts=4")
+# Enough to learn where to look on the one-row benchmark at the default step size and epoch
+# length (128 episodes a step, 2048 an epoch): about 1.5 s a run on one CPU core.
+BUDGET = ("max_epochs=8", "hidden=32", "motion_dim=8", "val_starts=4")
 
 
 def tiny_benchmark(folder: Path) -> Path:

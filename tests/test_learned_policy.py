@@ -27,8 +27,8 @@ def test_a_learned_policy_beats_random_moves_where_only_one_row_is_informative(o
     """Random moves find the informative row in 36 % of episodes (about 52 % accuracy with 4
     classes); a policy that has learned to move there from any row gets close to 100 %.
 
-    Measured over 22 (training seed, data seed) pairs: the active RNN beat random-recurrent by
-    40-49 points at T = 2 (about 90-100 % against 45-53 %).
+    Measured over 12 (data seed, training seed) pairs at the defaults of steps of 128 episodes:
+    the active RNN beat random-recurrent by 31-48 points at T = 2 (86-100 % against 50-56 %).
     """
     active = accuracy_at_T(one_row, "active-rnn", tmp_path / "active")
     random = accuracy_at_T(one_row, "random-recurrent", tmp_path / "random")

@@ -8,9 +8,10 @@ classifiers, options and loss) on episodes that follow the current table — ran
 first epoch, before there is one — and then the table is chosen again, greedily step by step,
 on the run's fixed validation episodes with the model just trained
 (:func:`lar_cli.training.open_loop.choose_open_loop`; about (T-1)/2 + M (T-1)/T validation
-passes, M the number of moves). The epoch's validation accuracy is the new table's, early stopping and the
-best checkpoint follow it, and the table is saved with the weights (the model's ``open_loop``
-buffer), so evaluation replays exactly the chosen moves. The test split is never read.
+passes, M the number of moves). The epoch's validation accuracy is the new table's, early
+stopping and the best checkpoint follow it, and the table is saved with the weights (the
+model's ``open_loop`` buffer), so evaluation replays exactly the chosen moves. The test split
+is never read.
 """
 
 from lar_cli.methods import register

@@ -14,9 +14,8 @@ chosen on validation: steps of 128 episodes at lr 1.4e-2 (theirs: 32 at 7e-3; a 
 bound by its number of ops, not its FLOPs, so 4x the episodes cost about 2x the time) and a
 patience of 6 epochs (12 before) reached the same validation accuracy in about 0.4x the
 training time (docs/training.md, "The step size"). ``--set batch_size=32 --set lr=0.007 --set
-patience=12`` trains the paper's way. GERMS-like data
-(one degree of freedom, few instances) gets the "more aggressive regularisation" the paper says
-it needed (:meth:`Config.for_kind`).
+patience=12`` trains the paper's way. GERMS-like data (one degree of freedom, few instances)
+gets the "more aggressive regularisation" the paper says it needed (:meth:`Config.for_kind`).
 """
 
 from __future__ import annotations

@@ -26,10 +26,10 @@ SEARCH_ROWS = 8192  # (episode, move) pairs per forward pass (bounded memory)
 def searches_after(epoch: int) -> bool:
     """Whether training chooses the table again after this (1-based) epoch: 1, 2, 4, 8, ...
 
-    A search costs several epochs' time on the built-in benchmark (M = 35, T = 5: about 4x an
-    epoch), and the model, hence the best table, changes most in the first epochs; doubling
-    the interval keeps the searches to log2 of the epochs (six in 60) and the run within about
-    1.5x random-recurrent's time.
+    A search costs several epochs' time on the built-in benchmark (M = 35, T = 5: about 5x an
+    epoch of 2,048 episodes), and the model, hence the best table, changes most in the first
+    epochs; doubling the interval keeps the searches to log2 of the epochs (six in 60) and the
+    run within about 1.8x random-recurrent's time.
     """
     return epoch >= 1 and epoch & (epoch - 1) == 0
 

@@ -15,7 +15,7 @@ from lar_cli.evaluation.evaluate import evaluate_run, load_test
 from lar_cli.evaluation.pictures import chosen_views
 from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
-from lar_cli.models.walks import OpenLoop, large_moves
+from lar_cli.models.walks import OpenLoop, large_moves, nearest_allowed
 from lar_cli.training.open_loop import best_of, choose_open_loop, searches_after
 from tests._train_data import BUDGET, FAST, one_row_benchmark, tiny_benchmark
 from tests.conftest import run_cli
@@ -106,6 +106,16 @@ def test_an_open_loop_move_that_is_not_allowed_becomes_the_nearest_allowed_one()
     table = torch.full((10, 1), plus3)
     moves = OpenLoop(table)(env, torch.tensor([0, 0]), env.cell(torch.tensor([[0, 0], [0, 1]])), 2, torch.Generator())
     assert moves[:, 0].tolist() == [plus2, plus3]  # from 0, +3 is missing: +2; from 1, +3 exists
+
+
+def test_an_allowed_move_stays_itself_where_an_earlier_move_does_the_same_at_a_clamped_edge():
+    valid = np.ones((1, 1, 10), bool)
+    valid[0, 0, 5] = False  # a mask makes moves go through nearest_allowed at all
+    env = grid_env((1, 10), axis_motions(3), (False, False), valid=valid, proprio="azimuth", n=1)
+    at_zero = env.cell(torch.tensor([[0, 0]])).repeat(4)
+    minus3, minus1, stay, plus1 = 0, 2, 3, 4  # from azimuth 0, -3..-1 all do what staying does
+    wanted = torch.tensor([minus3, minus1, stay, plus1])
+    assert nearest_allowed(env, torch.zeros(4, dtype=torch.long), at_zero, wanted).tolist() == wanted.tolist()
 
 
 def test_the_best_move_is_the_most_correct_then_the_most_likely_then_the_first():

@@ -96,12 +96,18 @@ def large_moves(
 def nearest_allowed(
     env: ViewGridEnv, instances: torch.Tensor, cells: torch.Tensor, wanted: torch.Tensor
 ) -> torch.Tensor:
-    """``wanted`` (B,) where allowed; elsewhere the allowed move whose displacement is closest to it."""
+    """``wanted`` (B,) where allowed; elsewhere the allowed move whose displacement is closest to it.
+
+    An allowed move is kept even where an earlier move of the set does the same there (at a
+    clamped edge): the two land on the same view but tell the sensor different motions.
+    """
     if env.valid is None:
         return wanted
     made = env.displacements[cells].float()  # (B, M, 2)
     target = made.gather(1, wanted[:, None, None].expand(-1, 1, 2))
-    return _best_allowed(env, instances, cells, -((made - target) ** 2).sum(dim=2))
+    nearest = _best_allowed(env, instances, cells, -((made - target) ** 2).sum(dim=2))
+    allowed = env.move_mask_cells(instances, cells).gather(1, wanted[:, None])[:, 0]
+    return torch.where(allowed, wanted, nearest)
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,31 @@ def one_row_benchmark(folder: Path, instances: int = 240, classes: int = 4, dim:
     return path
 
 
+def pointer_benchmark(folder: Path, instances: int = 240, classes: int = 4, dim: int = 16, seed: int = 0) -> Path:
+    """A view grid where only what is seen tells where to look: one view names the class, every
+    other view points to it.
+
+    1 elevation x 7 azimuths (wrapping), moves d_azim in -3..3, so every cell is one move from
+    every other. Each scene hides its class's prototype at a random azimuth; every other view
+    shows the arrow of its offset to that cell, the same for every class. From anywhere, one
+    move that follows the arrow finds the class; no move is better than another without looking
+    (start and class cell are uniform), so a content-blind policy finds it 2 times in 7.
+    """
+    n_azim = 7
+    rng = np.random.default_rng(seed)
+    prototypes, arrows = rng.normal(size=(classes, dim)), rng.normal(size=(n_azim, dim))
+    labels = rng.permutation(np.arange(instances) % classes)
+    target = rng.integers(0, n_azim, size=instances)
+    offsets = (target[:, None] - np.arange(n_azim)[None, :]) % n_azim  # (N, A): 0 on the class's cell
+    feats = arrows[offsets][:, None]  # (N, 1, A, F)
+    feats[np.arange(instances), 0, target] = prototypes[labels]
+    feats += 0.3 * rng.normal(size=feats.shape)
+    grid = GridSpec((0,), tuple(range(0, 360, 360 // n_azim))[:n_azim], False, True)
+    path = folder / "pointer.h5"
+    write_split_features(path, "pointer", feats, labels, grid, block_motions(0, 3))
+    return path
+
+
 def write_split_features(
     path: Path, dataset: str, feats: np.ndarray, labels: np.ndarray, grid: GridSpec, motions: np.ndarray, T: int = 2
 ) -> Path:

@@ -49,6 +49,7 @@ POLICY = {
     "policy_clip": 10.0,
     "reward_scale": 1.0,
     "entropy": 0.0,
+    "teacher": 0.0,
     "baseline": "majority",
 }
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.distributions import Categorical
 
 from lar_cli.env import ViewGridEnv
 from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Lookahead, Sensor
@@ -94,6 +95,7 @@ class Trajectory:
     proprio: torch.Tensor  # (B, T, P): proprioception at each view's pose
     move_log_probs: torch.Tensor | None  # (B, T-1): log pi of the moves taken (learned policy, with grad)
     entropy: torch.Tensor | None  # (B, T-1): policy entropy at each choice (idem; the entropy bonus)
+    choice_log_probs: torch.Tensor | None = None  # (B, T-1, M): log pi of every move at each choice (idem; the teacher)
 
 
 @dataclass
@@ -288,16 +290,17 @@ class ActiveRecognizer(nn.Module):
         s = self.sensor(prepared, _motion_rows(table, trajectory.moves), merge_mask, counted)
         trajectory.aggregates = self.aggregator.sequence(s)
         if episode.learned and trajectory.moves.shape[1]:  # only the training losses use them
-            trajectory.move_log_probs, trajectory.entropy = self._policy(trajectory, episode.allowed)
+            policy = self._policy(trajectory, episode.allowed)
+            trajectory.move_log_probs, trajectory.entropy = policy.log_prob(trajectory.moves), policy.entropy()
+            trajectory.choice_log_probs = policy.logits
 
-    def _policy(self, trajectory: Trajectory, allowed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """log pi of the moves taken and the policy's entropy at every choice, (B, T-1) each.
+    def _policy(self, trajectory: Trajectory, allowed: torch.Tensor | None) -> Categorical:
+        """The policy at every choice, a batch of (B, T-1) distributions over the moves.
 
         The actor treats every choice independently (LayerNorm, Linear), so it is evaluated
         once over all B x (T-1) choices: the very distributions the moves were drawn from.
         """
-        policy = self.actor(trajectory.aggregates[:, :-1], trajectory.proprio[:, :-1], allowed)
-        return policy.log_prob(trajectory.moves), policy.entropy()
+        return self.actor(trajectory.aggregates[:, :-1], trajectory.proprio[:, :-1], allowed)
 
     def classify(self, trajectory: Trajectory) -> torch.Tensor:
         """Class scores after every step, (B, T, C), each from its own classifier."""

@@ -136,3 +136,18 @@ class OpenLoop:
             return move
 
         return _walk(env, cells, T, choose)
+
+
+@dataclass(frozen=True)
+class Replay:
+    """The given moves again, ``moves[:, :T-1]``: episodes retrace explored ones (the policy
+    teacher branches from an episode's own first moves, ``lar_cli.training.teacher``)."""
+
+    moves: torch.Tensor  # (B, at least T-1) long
+
+    def __call__(
+        self, env: ViewGridEnv, instances: torch.Tensor, cells: torch.Tensor, T: int, generator: torch.Generator
+    ) -> torch.Tensor:
+        if self.moves.shape[1] < T - 1:
+            raise ValueError(f"a replay of {self.moves.shape[1]} moves cannot walk {T - 1}")
+        return self.moves[:, : T - 1]

@@ -263,6 +263,14 @@ class PolicyConfig(MemoryConfig):
         bound=NON_NEGATIVE,
         space=Uniform(0.0, 0.3),
     )
+    teacher: float = option(
+        0.0,
+        "weight of the one-step teacher: the actor's cross-entropy toward the move whose next view "
+        "gives the true class the highest log-odds (0: the paper's objective; 3 was best on validation "
+        "of benchmark v2; about 10x the epoch time)",
+        bound=NON_NEGATIVE,
+        space=Uniform(0.0, 5.0),
+    )
     baseline: str = option(
         "majority",
         "REINFORCE baseline: majority (the paper's) or batch (leave-one-out batch mean)",

@@ -23,6 +23,7 @@ from lar_cli.training.configs import LookaheadConfig, MemoryConfig, NeuralConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.objective import hybrid_loss
 from lar_cli.training.open_loop import choose_open_loop, searches_after
+from lar_cli.training.teacher import teacher_moves
 
 EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded memory)
 
@@ -71,7 +72,9 @@ def loss_options(config: NeuralConfig) -> dict[str, Any]:
     LOOKAHEAD has no REINFORCE or look-ahead term, so the loss's own defaults are never used."""
     options: dict[str, Any] = {}
     if isinstance(config, PolicyConfig):
-        options.update(reward_scale=config.reward_scale, baseline=config.baseline, entropy=config.entropy)
+        options.update(
+            reward_scale=config.reward_scale, baseline=config.baseline, entropy=config.entropy, teacher=config.teacher
+        )
     if isinstance(config, LookaheadConfig):
         options.update(lam=config.lam, detach_target=config.detach_target)
     return options
@@ -138,12 +141,13 @@ def train_epoch(
     model.train()
     order = epoch_order(env.n_instances, config.min_epoch_episodes, generator, str(env.device))
     batch_size = config.batch_size
-    sums = {"loss": 0.0, "softmax": 0.0, "reinforce": 0.0, "lookahead": 0.0, "reward": 0.0}
+    sums = {"loss": 0.0, "softmax": 0.0, "reinforce": 0.0, "lookahead": 0.0, "teacher": 0.0, "reward": 0.0}
     correct = torch.zeros(T, device=env.device)
     entropy = torch.zeros(max(T - 1, 0), device=env.device)
     moves = torch.zeros(env.n_moves, dtype=torch.long, device=env.device)
     actor = list(model.actor.parameters()) if model.actor is not None else []
     clip = config.policy_clip if isinstance(config, PolicyConfig) else None  # only a learned policy has an actor
+    teaching = isinstance(config, PolicyConfig) and config.teacher > 0 and T > 1
     n_batches = 0
     for lo in range(0, len(order), batch_size):
         instances = order[lo : lo + batch_size]
@@ -151,7 +155,9 @@ def train_epoch(
             continue
         starts = env.random_starts(instances, generator)
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
-        losses = hybrid_loss(model, traj, env.labels[instances], majority, **loss_options(config))
+        labels = env.labels[instances]
+        taught = teacher_moves(model, env, instances, traj, labels) if teaching else None
+        losses = hybrid_loss(model, traj, labels, majority, teacher_moves=taught, **loss_options(config))
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         if actor and clip is not None:
@@ -159,7 +165,7 @@ def train_epoch(
         optimizer.step()
         n_batches += 1
         sums["loss"] += float(losses.total.detach())
-        for key in ("softmax", "reinforce", "lookahead", "reward"):
+        for key in ("softmax", "reinforce", "lookahead", "teacher", "reward"):
             sums[key] += getattr(losses, key)
         correct += losses.correct.float().mean(dim=0)
         if traj.entropy is not None:

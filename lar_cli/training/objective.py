@@ -1,4 +1,5 @@
-"""The hybrid objective of the paper: per-step softmax loss + REINFORCE + look-ahead loss.
+"""The hybrid objective of the paper: per-step softmax loss + REINFORCE + look-ahead loss
+(and, on request, a one-step teacher's cross-entropy for the policy: lar_cli.training.teacher).
 
 Three pitfalls of public REINFORCE-attention code are avoided here on purpose: the REINFORCE
 term sums log pi over the steps of an episode (not a mean that shrinks it by T-1); the log
@@ -47,6 +48,7 @@ class Losses:
     softmax: float
     reinforce: float
     lookahead: float
+    teacher: float  # the teacher's cross-entropy, summed over the choices (0 without a teacher)
     reward: float  # mean REINFORCE reward of the batch
     correct: torch.Tensor  # (B, T) bool: arg-max after each step equals the label
 
@@ -61,6 +63,8 @@ def hybrid_loss(
     baseline: str = "majority",
     detach_target: bool = True,
     entropy: float = 0.0,
+    teacher: float = 0.0,
+    teacher_moves: torch.Tensor | None = None,
 ) -> Losses:
     """SM + RL + lambda * LA for one batch of training episodes.
 
@@ -75,6 +79,9 @@ def hybrid_loss(
       methods: with a 0/1 reward REINFORCE only ever pushes up the moves it happened to take,
       and the policy turned deterministic before the recogniser could tell good views from bad
       (docs/training.md).
+      ``teacher`` > 0 adds teacher * CE, the cross-entropy of the policy at each choice toward
+      ``teacher_moves`` (B, T-1), summed over the choices (lar_cli.training.teacher): a signal
+      for every choice, where the reward only says whether the episode ended right.
     - LA (look-ahead only): cosine distance between LOOKAHEAD's forecast of a_{t+1} and the
       actual a_{t+1}, t = 1..T-1, summed. LOOKAHEAD learns from it at full weight, while
       AGGREGATOR and SENSOR receive it scaled by lambda (the paper's Delta W = ... + lambda
@@ -91,7 +98,7 @@ def hybrid_loss(
     ) / len(labels)
     correct = logits.detach().argmax(dim=2) == labels[:, None]
     total = softmax
-    reinforce = lookahead = reward_mean = 0.0
+    reinforce = lookahead = imitation = reward_mean = 0.0
     if traj.move_log_probs is not None:
         reward = (correct[:, -1].float() - reward_baseline(correct[:, -1], labels, majority, baseline)) * reward_scale
         rl = -(traj.move_log_probs.sum(dim=1) * reward).mean()
@@ -99,6 +106,12 @@ def hybrid_loss(
         if entropy:
             total = total - entropy * traj.entropy.sum(dim=1).mean()
         reinforce, reward_mean = float(rl.detach()), float(reward.mean())
+        if teacher:
+            if teacher_moves is None:
+                raise ValueError("a teacher weight needs the teacher's moves")
+            ce = -traj.choice_log_probs.gather(2, teacher_moves[..., None])[..., 0].sum(dim=1).mean()
+            total = total + teacher * ce
+            imitation = float(ce.detach())
     if model.lookahead is not None and steps > 1:
         trunk = scale_grad(traj.aggregates, lam)
         forecast = model.forecast(traj, trunk)
@@ -106,4 +119,4 @@ def hybrid_loss(
         la = (1.0 - F.cosine_similarity(forecast, target, dim=-1)).sum(dim=1).mean()
         total = total + la
         lookahead = float(la.detach())
-    return Losses(total, float(softmax.detach()), reinforce, lookahead, reward_mean, correct)
+    return Losses(total, float(softmax.detach()), reinforce, lookahead, imitation, reward_mean, correct)

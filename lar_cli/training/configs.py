@@ -267,7 +267,7 @@ class PolicyConfig(MemoryConfig):
         0.0,
         "weight of the one-step teacher: the actor's cross-entropy toward the move whose next view "
         "gives the true class the highest log-odds (0: the paper's objective; 3 was best on validation "
-        "of benchmark v2; about 10x the epoch time)",
+        "of benchmark v2; an epoch takes about 14x as long)",
         bound=NON_NEGATIVE,
         space=Uniform(0.0, 5.0),
     )

@@ -12,8 +12,9 @@ log-odds. The actor is then also trained by cross-entropy toward those moves
 learns which move tends to reveal the most from what it has seen so far: what a policy that
 reads its views needs.
 
-Cost: one further step of B x M episodes per choice, so an epoch takes about M (T-1) / T more
-sensing than REINFORCE alone (35 moves, T=5: about 10x an epoch on the built-in benchmark).
+Cost: one further step of B x M episodes at each of the T-1 choices, where exploring and
+replaying an episode sense 2T views: with 35 moves and T = 5 an epoch takes about 14x as long
+(``benchmarks/teacher_cost.py``).
 """
 
 from __future__ import annotations

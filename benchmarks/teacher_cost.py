@@ -1,0 +1,68 @@
+"""What the one-step policy teacher costs: an active-RNN training epoch with and without it.
+
+Builds an in-memory grid of the built-in SUN360-like benchmark's shape (300 training scenes of
+12 x 12 views, 388-d features, 35 moves, T = 5) and trains one active RNN at the defaults
+(steps of 128 episodes, epochs of 2,048) with ``teacher=0`` (the paper's REINFORCE, the
+baseline) and another with ``--teacher`` (default 3), alternating their epochs so both see the
+same load on a shared machine. Prints the median seconds per epoch of each and the ratio.
+
+    PYTHONPATH=$PWD python benchmarks/teacher_cost.py [--epochs 3] [--teacher 3] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from benchmarks._grids import random_panorama_grid
+from lar_cli.env import ViewGridEnv
+from lar_cli.models import ActiveRecognizer
+from lar_cli.training.configs import PolicyConfig
+from lar_cli.training.loop import Recipe, build_spec, make_optimizer, train_epoch
+
+RECIPE = Recipe(policy="learned", memory=True, lookahead=False)  # the active RNN
+
+
+def trainer(env: ViewGridEnv, teacher: float):
+    """One epoch of a fresh active RNN at ``teacher``, as a call that returns its seconds."""
+    torch.manual_seed(0)
+    config = PolicyConfig.for_kind("sun360").with_values({"teacher": teacher}, "--teacher")
+    model = ActiveRecognizer(build_spec(RECIPE, config, env, 5))
+    optimizer, generator = make_optimizer(model, config), torch.Generator().manual_seed(0)
+    majority = int(torch.bincount(env.labels).argmax())
+
+    def epoch() -> float:
+        began = time.perf_counter()
+        train_epoch(model, optimizer, env, config, 5, majority, generator)
+        return time.perf_counter() - began
+
+    return epoch
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=300)
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--teacher", type=float, default=3.0)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    split, meta = random_panorama_grid(args.scenes, 388, 10, 5)
+    env = ViewGridEnv(split, meta)
+    plain, taught = trainer(env, 0.0), trainer(env, args.teacher)
+    times: dict[str, list[float]] = {"plain": [], "taught": []}
+    for _ in range(args.epochs):
+        times["plain"].append(plain())
+        times["taught"].append(taught())
+    base, cost = statistics.median(times["plain"]), statistics.median(times["taught"])
+    print(f"{args.scenes} scenes, {env.n_moves} moves, T = 5, {args.epochs} epochs each, {args.threads} thread(s)\n")
+    print("| training | s/epoch (median) | ratio |\n| --- | ---: | ---: |")
+    print(f"| REINFORCE only, teacher=0 (baseline) | {base:.2f} | 1.00x |")
+    print(f"| with the teacher, teacher={args.teacher:g} | {cost:.2f} | {cost / base:.1f}x |")
+
+
+if __name__ == "__main__":
+    main()

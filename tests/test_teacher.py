@@ -70,7 +70,7 @@ def test_the_teacher_term_adds_the_weighted_cross_entropy_and_teaches_the_moves(
     traj = rollout()
     ce = -traj.choice_log_probs.gather(2, wanted[..., None]).sum() / 6
     torch.testing.assert_close(taught.total, plain.total + 0.5 * ce)
-    assert taught.teacher == float(ce) and plain.teacher == 0.0
+    assert taught.teacher == float(ce.detach()) and plain.teacher == 0.0
     # a step down the term alone makes the teacher's moves likelier at the same choices
     model.zero_grad()
     ce.backward()

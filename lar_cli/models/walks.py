@@ -98,16 +98,18 @@ def nearest_allowed(
 ) -> torch.Tensor:
     """``wanted`` (B,) where allowed; elsewhere the allowed move whose displacement is closest to it.
 
-    An allowed move is kept even where an earlier move of the set does the same there (at a
-    clamped edge): the two land on the same view but tell the sensor different motions.
+    Of equally close allowed moves ``wanted`` itself wins: at a clamped edge an earlier move of
+    the set may do the same as an allowed ``wanted``, landing on the same view but telling the
+    sensor another motion. The squared distances are whole numbers, so the half point that
+    ``wanted`` gets only ever breaks that tie.
     """
     if env.valid is None:
         return wanted
     made = env.displacements[cells].float()  # (B, M, 2)
     target = made.gather(1, wanted[:, None, None].expand(-1, 1, 2))
-    nearest = _best_allowed(env, instances, cells, -((made - target) ** 2).sum(dim=2))
-    allowed = env.move_mask_cells(instances, cells).gather(1, wanted[:, None])[:, 0]
-    return torch.where(allowed, wanted, nearest)
+    closeness = -((made - target) ** 2).sum(dim=2)
+    closeness.scatter_add_(1, wanted[:, None], closeness.new_full((len(wanted), 1), 0.5))
+    return _best_allowed(env, instances, cells, closeness)
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ Conventions (the same as the SUN360 view grids of the paper, made explicit):
 - a pose (elevation e, azimuth a) is a pinhole camera turned right by a (yaw) and pitched up
   by e. Pitch keeps going past +-90 deg: e = 120 looks over the zenith at the scene behind,
   upside down, which is how a 12 x 30 deg = 360 deg elevation axis wraps around the sphere.
+  A clamped grid (``sun360_grid(..., "clamp")``) keeps every elevation strictly inside +-90.
 - ``fov_deg`` is the horizontal field of view, spanned between the OUTER EDGES of the first
   and last pixel columns; the vertical one follows from the aspect ratio (equal for square
   views).
@@ -32,15 +33,32 @@ SUN360_ELEVATIONS_DEG = tuple(float(-150 + 30 * i) for i in range(12))  # index 
 SUN360_AZIMUTHS_DEG = tuple(float(30 * j) for j in range(12))
 
 
-def sun360_grid(n_elev: int = 12, n_azim: int = 12) -> GridSpec:
-    """The paper's grid generalised: both axes evenly cover 360 deg, so both wrap.
+ELEVATION_MODES = ("wrap", "clamp")
 
-    Elevations are ``(i - n_elev // 2 + 1) * step`` so that for 12 x 30 deg index 5 is the
-    horizon and the list runs -150..180, the layout used throughout docs/sun360.md.
+
+def sun360_grid(n_elev: int = 12, n_azim: int = 12, elevations: str = "wrap") -> GridSpec:
+    """The pose grid of ``lar prepare sun360``: azimuths evenly cover 360 deg and wrap; the
+    elevations as ``elevations`` says.
+
+    ``wrap`` (the paper's grid generalised): elevations evenly cover 360 deg, continuing over
+    the poles, and wrap. They are ``(i - n_elev // 2 + 1) * step`` so that for 12 x 30 deg
+    index 5 is the horizon and the list runs -150..180, the layout used throughout
+    docs/sun360.md.
+
+    ``clamp`` (the look-around papers' grid): elevations evenly spaced strictly inside
+    (-90, 90), ``-90 + (i + 0.5) * 180 / n_elev`` (4 -> -67.5, -22.5, 22.5, 67.5); the axis
+    does not wrap, so the camera stops at the top and bottom rows.
     """
-    e_step, a_step = 360.0 / n_elev, 360.0 / n_azim
-    elevs = tuple(float((i - n_elev // 2 + 1) * e_step) for i in range(n_elev))
+    if elevations not in ELEVATION_MODES:
+        raise ValueError(f"elevations must be one of {ELEVATION_MODES}, got {elevations!r}")
+    a_step = 360.0 / n_azim
     azims = tuple(float(j * a_step) for j in range(n_azim))
+    if elevations == "clamp":
+        e_step = 180.0 / n_elev
+        elevs = tuple(float(-90.0 + (i + 0.5) * e_step) for i in range(n_elev))
+        return GridSpec(elevs, azims, wrap_elev=False, wrap_azim=True)
+    e_step = 360.0 / n_elev
+    elevs = tuple(float((i - n_elev // 2 + 1) * e_step) for i in range(n_elev))
     return GridSpec(elevs, azims, wrap_elev=True, wrap_azim=True)
 
 

@@ -1,4 +1,4 @@
-"""``lar prepare sun360 PANO_ROOT OUT.h5``: panoramas to a 12 x 12 view grid of CNN features."""
+"""``lar prepare sun360 PANO_ROOT OUT.h5``: panoramas to a view grid of CNN features (12 x 12 by default)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ from pathlib import Path
 
 import click
 
-from lar_cli.cli.common import device_option, overwrite_option, quiet_option
+from lar_cli.cli.common import device_option, overwrite_option, parse_size, quiet_option
 from lar_cli.core.errors import LarError
 from lar_cli.data.features import RUNTIMES
 from lar_cli.data.outputs import AlreadyDone
+from lar_cli.data.projection import ELEVATION_MODES
 from lar_cli.data.sun360 import (
     PrepareSummary,
     Sun360Config,
@@ -53,8 +54,33 @@ def report(summary: PrepareSummary) -> str:
     "grid",
     default="12x12",
     show_default=True,
-    help="ELEVxAZIM views: the azimuths evenly cover 360 deg, and so do the elevations, which continue"
-    " over the poles (the paper's 12 x 12 grid of 30 deg steps; both axes wrap).",
+    help="ELEVxAZIM views: the azimuths evenly cover 360 deg and wrap; the elevations as --elevations says"
+    " (the paper's 12 x 12 grid of 30 deg steps, both axes wrapping).",
+)
+@click.option(
+    "--elevations",
+    type=click.Choice(ELEVATION_MODES),
+    default=_DEFAULT.elevations,
+    show_default=True,
+    help="wrap: the elevations evenly cover 360 deg, continuing over the poles, and wrap (the paper's);"
+    " clamp: evenly spaced strictly inside -90..90 deg (4: -67.5, -22.5, 22.5, 67.5), and the camera"
+    " stops at the top and bottom rows (the look-around papers').",
+)
+@click.option(
+    "--moves",
+    default="x".join(map(str, _DEFAULT.moves)),
+    show_default=True,
+    metavar="ExA",
+    help="The block of moves the file declares, odd sizes centred on staying put: 5x7 is d_elev in -2..2"
+    " and d_azim in -3..3 (the paper's), 3x5 is -1..1 x -2..2 (the look-around papers').",
+)
+@click.option(
+    "--steps",
+    type=int,
+    default=_DEFAULT.steps,
+    show_default=True,
+    metavar="T",
+    help="The file's default episode length (default_T), what lar train uses unless told otherwise.",
 )
 @click.option(
     "--fov",
@@ -182,6 +208,7 @@ def command(
     pano_root: str,
     out: str,
     grid: str,
+    moves: str,
     shard: str | None,
     categories: str | None,
     overwrite: bool,
@@ -201,9 +228,12 @@ def command(
       lar prepare sun360 panos/ hog.h5 --backbone hog --view-size 64 --thumbnails 32
       lar prepare sun360 pano1024x512/ part1.h5 --shard 1/4            # then lar prepare merge
       lar prepare sun360 pano1024x512/ again.h5 --manifest sun360.manifest.csv   # the same split
+      # the look-around papers' setting: 4 x 8 views, elevations clamped, 3 x 5 moves, T = 4
+      lar prepare sun360 panos/ la.h5 --grid 4x8 --elevations clamp --moves 3x5 --steps 4 --thumbnails 32 --backbone hog
     """
     config = Sun360Config(
         grid=_grid(grid),
+        moves=parse_size(moves, "--moves"),
         shard=parse_shard(shard) if shard else None,
         categories=parse_categories(categories) if categories is not None else None,
         **options,

@@ -24,7 +24,7 @@ from lar_cli.data.outputs import (
     finished_output,
     preparing,
 )
-from lar_cli.data.projection import sun360_grid
+from lar_cli.data.projection import ELEVATION_MODES, sun360_grid
 from lar_cli.data.sun360.inventory import (
     Entry,
     Inventory,
@@ -47,6 +47,9 @@ class Sun360Config:
     """Every option of ``lar prepare sun360``; the defaults are the paper's setting."""
 
     grid: tuple[int, int] = (12, 12)
+    elevations: str = "wrap"  # wrap: over the poles (the paper's); clamp: inside +-90 deg, stopping at the edges
+    moves: tuple[int, int] = (5, 7)  # the block of moves, d_elev x d_azim sizes (odd: centred on staying)
+    steps: int = 5  # the file's default_T: the episode length lar train uses unless told otherwise
     fov_deg: float = 45.0
     view_size: int = 224
     backbone: str = "googlenet"
@@ -79,6 +82,11 @@ class Sun360Config:
             (self.batch_size >= 1, f"--batch-size must be at least 1, got {self.batch_size}"),
             (self.workers is None or self.workers >= 0, f"--workers must be >= 0: {self.workers}"),
             (min(self.grid) >= 1, f"--grid sizes must be positive, got {self.grid}"),
+            (
+                self.elevations in ELEVATION_MODES,
+                f"--elevations must be one of {', '.join(ELEVATION_MODES)}, got '{self.elevations}'",
+            ),
+            (self.steps >= 1, f"--steps must be at least 1, got {self.steps}"),
             (self.min_per_category >= 0, f"--min-per-category must be 0 or more, got {self.min_per_category}"),
             (
                 not (self.manifest and (self.categories is not None or self.min_per_category)),
@@ -89,8 +97,37 @@ class Sun360Config:
         for ok, message in checks:
             if not ok:
                 raise LarError(message)
+        self._check_moves()
         if self.categories is not None:
             self._check_categories()
+
+    def _check_moves(self) -> None:
+        """An odd block (centred on staying put) that the grid can hold: on a clamped axis no
+        move longer than from one edge to the other (n - 1 views), on a wrapping one no move
+        longer than once round (n views); a longer move would only repeat a shorter one."""
+        moves = tuple(int(m) for m in self.moves)
+        text = "x".join(map(str, moves))
+        if len(moves) != 2 or min(moves) < 1 or not all(m % 2 for m in moves):
+            raise LarError(f"--moves sizes must be odd and positive (a block centred on staying put), got {text}")
+        grid = self.grid_spec()
+        wraps = (grid.wrap_elev, grid.wrap_azim)
+        for name, size, n, wrap in zip(("elevation", "azimuth"), moves, grid.shape, wraps):
+            longest = n if wrap else n - 1
+            if (size - 1) // 2 > longest:
+                raise LarError(
+                    f"--moves {text} is larger than --grid {self.grid[0]}x{self.grid[1]} allows: on its "
+                    f"{'wrapping' if wrap else 'clamped'} {name} axis a move spans at most {longest} views "
+                    f"(a block at most {2 * longest + 1} wide)"
+                )
+        object.__setattr__(self, "moves", moves)  # frozen: normalised once, here
+
+    def grid_spec(self) -> GridSpec:
+        """The pose grid the views are rendered on (``--grid`` and ``--elevations``)."""
+        return sun360_grid(*self.grid, self.elevations)
+
+    def motions(self) -> np.ndarray:
+        """The moves the file declares: the centred ``--moves`` block, stay included."""
+        return block_motions((self.moves[0] - 1) // 2, (self.moves[1] - 1) // 2)
 
     def _check_categories(self) -> None:
         """Names are folder names, stored sorted and once each: the same selection written in
@@ -113,14 +150,31 @@ class Sun360Config:
         advice = ", ".join([name for name, short in options if short] + ["or add panoramas"])
         return f"{advice} (a category gives val and test one each from 3 panoramas on)"
 
+    def recorded(self) -> dict[str, Any]:
+        """The options as the file's provenance records them (and the job compares them).
+
+        The options of the look-around setting (``LATER_OPTIONS``) are recorded only when
+        they differ from their defaults: a file of the default options records what a file
+        made before they existed records, so either is the same job (found done, resumed);
+        any other value is recorded, so a resume or rerun with another one is refused."""
+        config = asdict(self)
+        for name, default in LATER_OPTIONS.items():
+            if config[name] == default:
+                config.pop(name)
+        return config
+
     def job_key(self) -> dict[str, Any]:
         """The options that change the output (not how many workers compute it, nor whether
         the weights could be downloaded: their sha256 is part of the job anyway; nor the
         runtime asked for: the job pins the one ``auto`` resolved to)."""
-        key = asdict(self)
+        key = self.recorded()
         for name in ("workers", "offline", "runtime"):
             key.pop(name)
         return key
+
+
+# Options added after files were made with their defaults: recorded only when not at these.
+LATER_OPTIONS: dict[str, Any] = {"elevations": "wrap", "moves": (5, 7), "steps": 5}
 
 
 @dataclass
@@ -203,13 +257,13 @@ def _prepare(
     manifest_path = manifest_path_for(out_path)
     manifest_sha = hashlib.sha256(manifest_bytes(entries)).hexdigest()
     inputs = {"manifest": manifest_sha, "weights": extractor.weights_sha256}
-    done = finished_output(out_path, asdict(config), inputs, overwrite, ignore=NOT_OUTPUT_OPTIONS)
+    done = finished_output(out_path, config.recorded(), inputs, overwrite, ignore=NOT_OUTPUT_OPTIONS)
     if done is not None:
         if not manifest_path.is_file():
             write_manifest(manifest_path, entries)
         return done
     write_manifest(manifest_path, entries)
-    grid = sun360_grid(*config.grid)
+    grid = config.grid_spec()
     rows = shard_rows(len(entries), config.shard)
     # The runtime is pinned: features of torch and OpenVINO agree to cosine > 0.999, not to
     # the bit, and one file's features come from one runtime (its provenance says which).
@@ -297,14 +351,14 @@ def _meta(
         grid=grid,
         classes=classes,
         feature_dim=extractor.dim,
-        motions=block_motions(2, 3),  # the paper's 5 x 7 block of moves
-        default_T=5,
+        motions=config.motions(),  # --moves: the paper's 5 x 7 block unless told otherwise
+        default_T=config.steps,
         proprio_axis="elevation",
         backbone=extractor.name,
         weights_sha256=extractor.weights_sha256,
         fov_deg=config.fov_deg,
         view_size=(config.view_size, config.view_size),
-        provenance=provenance(asdict(config), {"manifest": manifest_sha, "weights": extractor.weights_sha256}),
+        provenance=provenance(config.recorded(), {"manifest": manifest_sha, "weights": extractor.weights_sha256}),
         extra={
             "weights": extractor.weights_label,
             "runtime": extractor.runtime_label,

@@ -121,11 +121,25 @@ def _merged_extra(grids: list[ViewGrid]) -> dict[str, Any]:
 
 
 def _check_same_job(first: ViewGridMeta, first_has_views: bool, grid: ViewGrid) -> None:
-    """Shards of one job share the manifest, the grid, the backbone and its weights."""
+    """Shards of one job share the manifest, the grid (its angles and wrapping: --elevations),
+    the moves and episode length (--moves, --steps), the backbone and its weights."""
     meta = grid.meta
-    for key in ("classes", "grid", "feature_dim", "backbone", "weights_sha256", "fov_deg", "view_size", "dataset"):
+    same = (
+        "classes",
+        "grid",
+        "default_T",
+        "feature_dim",
+        "backbone",
+        "weights_sha256",
+        "fov_deg",
+        "view_size",
+        "dataset",
+    )
+    for key in same:
         if getattr(meta, key) != getattr(first, key):
             raise file_error(grid.path, f"{key} differs from the first shard's: not the same job")
+    if not np.array_equal(meta.motions, first.motions):
+        raise file_error(grid.path, "motions differ from the first shard's: not the same job")
     if grid.has_views != first_has_views:
         raise file_error(grid.path, "thumbnails differ from the first shard's: not the same job")
     if meta.extra.get("manifest_sha256") != first.extra.get("manifest_sha256"):

@@ -30,7 +30,7 @@ def _one_line(result) -> str:
         (["info", "."], "Error: Invalid value for 'FILE.h5': File '.' is a directory. (see 'lar info -h')"),
         (
             ["eval", "x", "--table", "html"],
-            "Error: Invalid value for '--table': 'html' is not one of 'md', 'latex'. (see 'lar eval -h')",
+            "Error: Invalid value for '--table': 'html' is not one of 'md', 'latex', 'csv', 'json'. (see 'lar eval -h')",
         ),
         (["trian"], "Error: No such command 'trian'. Did you mean 'train'? (see 'lar -h')"),
         (

@@ -1,4 +1,5 @@
-"""``lar eval RUN_DIR...``: score finished runs on their test split and print Table 1."""
+"""``lar eval RUN_DIR...``: score finished runs on their test split (or, ``--split val``, their
+validation split) and print Table 1."""
 
 from __future__ import annotations
 
@@ -27,17 +28,39 @@ def parse_steps(text: str) -> tuple[int, ...]:
     "--starts",
     default="all",
     show_default=True,
-    help="Start poses per test instance: all, spread (every 2nd elevation and azimuth) or a number K of seeded random starts.",
+    help="Start poses per instance: all, spread (every 2nd elevation and azimuth) or a number K of seeded random starts.",
+)
+@click.option(
+    "--split",
+    type=click.Choice(["test", "val"]),
+    default="test",
+    show_default=True,
+    help="The split scored: the test split, or the validation split by the same protocol (the test split is then never read).",
+)
+@click.option(
+    "--moves",
+    type=click.Choice(["policy", "random"]),
+    default="policy",
+    show_default=True,
+    help="random: each run's own recogniser shown seeded random moves (--seed) instead of its policy, rows"
+    " labelled '(random moves)'; the control that shows whether a policy reads its views.",
 )
 @click.option("--sample", is_flag=True, help="Sample moves from learned policies instead of taking the arg-max.")
 @click.option("--seed", default=0, show_default=True, help="Seed of random starts and of random or sampled moves.")
-@click.option("--table", "fmt", type=click.Choice(["md", "latex"]), default="md", show_default=True)
+@click.option(
+    "--table",
+    "fmt",
+    type=click.Choice(["md", "latex", "csv", "json"]),
+    default="md",
+    show_default=True,
+    help="Markdown, LaTeX, CSV (one row per table row, a mean and an s.e. column per md column) or JSON (one object per cell).",
+)
 @click.option("--plot", type=click.Path(dir_okay=False), help="Also write accuracy against step to this PNG.")
 @click.option(
     "--out",
     type=click.Path(dir_okay=False),
     metavar="FILE",
-    help="A file: write the table (Markdown or LaTeX, as --table says) there instead of printing it.",
+    help="A file: write the table (as --table says) there instead of printing it.",
 )
 @device_option("the rollouts")
 @click.option(
@@ -59,6 +82,8 @@ def command(
     run_dirs: tuple[str, ...],
     steps: str,
     starts: str,
+    split: str,
+    moves: str,
     sample: bool,
     seed: int,
     fmt: str,
@@ -74,6 +99,7 @@ def command(
     Results are cached in each run directory and reused until the protocol or checkpoint changes.
     Rows of readout methods (e.g. random-average) come with the runs they read. Runs are grouped
     by data file: runs on two files of one dataset name get a column each, headed by the file name.
+    A validation table (--split val) heads its columns "name (validation)" and says so under it.
 
     \b
     Examples:
@@ -82,11 +108,26 @@ def command(
       lar eval runs/ --steps 1,2,3,4,5 --plot acc.png    # and accuracy against step
       lar eval runs/ --jobs 2                            # two runs at a time
       lar eval runs/la0 --data /new/place/sun360.h5      # the data file has moved
+      lar eval runs/ --split val                         # scored on validation, not test
+      lar eval runs/ --moves random                      # each recogniser shown random moves
+      lar eval runs/ --table csv --out table1.csv        # for a spreadsheet
     """
     from lar_cli.evaluation import evaluate_runs, parse_starts, render_tables  # torch: only when run
 
     columns = parse_steps(steps)
-    records = evaluate_runs(run_dirs, columns, parse_starts(starts), not sample, seed, device, quiet, n_jobs, data=data)
+    records = evaluate_runs(
+        run_dirs,
+        columns,
+        parse_starts(starts),
+        not sample,
+        seed,
+        device,
+        quiet,
+        n_jobs,
+        data=data,
+        split=split,
+        moves=moves,
+    )
     text = render_tables(records, columns, fmt)
     if out:
         write_text_atomic(out, text)

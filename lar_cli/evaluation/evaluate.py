@@ -5,6 +5,13 @@ A result is cached as ``RUN_DIR/eval.json`` (the run's own method) or ``RUN_DIR/
 protocol, the sha256 of the checkpoint and of the data file the run was trained on, so a
 retrained run or a changed protocol is evaluated afresh, while rerunning a table costs nothing.
 
+Two options score a run otherwise, each cached beside the default result (:func:`cache_path`):
+``split="val"`` (``--split val``) the file's validation instances by the same protocol, opening
+the file for that split alone, so the test split is never read; ``moves="random"`` (``--moves
+random``) the run's own recogniser shown seeded random moves in place of its policy (the control
+that tells whether a policy reads its views), a row labelled "... (random moves)". Every record
+says which (``split``: "test" or "val"; ``moves``: "policy" or "random").
+
 A run records the path of its data file; ``data=FILE`` (``--data``) follows a file that has
 moved since, accepted only when its sha256 is the recorded one, so a run is never scored on
 other data than it was trained on.
@@ -26,28 +33,72 @@ from lar_cli import __version__
 from lar_cli.core.devices import resolve_device
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.processes import job_threads, worker_pool
-from lar_cli.core.progress import progress
+from lar_cli.core.progress import note, progress
 from lar_cli.core.provenance import sha256_file, sha256_file_cached, utc_now, write_json_atomic
 from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step, error_per_step
 from lar_cli.methods import Method, get_method, method_names
+from lar_cli.methods.look_around import LookAroundMethod
+from lar_cli.methods.neural import NeuralMethod
+from lar_cli.models.walks import random_walk
 
 EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
+EVAL_SPLITS = ("test", "val")  # what --split scores (the training split never: runs learned it)
+MOVES = ("policy", "random")  # --moves: the run's own policy, or seeded random moves
+RANDOM_MOVES_LABEL = " (random moves)"  # appended to the row label of a --moves random row
 
 
 @functools.lru_cache(maxsize=1)
-def _test_split(path: str, size: int, mtime_ns: int) -> tuple[ViewGridMeta, SplitData]:
-    grid = open_viewgrid(path)
-    return grid.meta, grid.load_split("test")
+def _load_split(path: str, size: int, mtime_ns: int, split: str) -> tuple[ViewGridMeta, SplitData]:
+    grid = open_viewgrid(path, splits=(split,))  # only this split is opened, checked and read
+    return grid.meta, grid.load_split(split)
+
+
+def check_split(split: str) -> str:
+    """``split`` if evaluation scores it (:data:`EVAL_SPLITS`), else a one-line error."""
+    if split not in EVAL_SPLITS:
+        raise LarError(f"evaluation scores the test or the val split, not '{split}'")
+    return split
+
+
+def check_moves(moves: str) -> str:
+    """``moves`` if it is one of :data:`MOVES`, else a one-line error."""
+    if moves not in MOVES:
+        raise LarError(f"moves must be 'policy' or 'random', not '{moves}'")
+    return moves
+
+
+def load_split(path: Path, split: str = "test") -> tuple[ViewGridMeta, SplitData]:
+    """A split of a data file (the file opened for it alone), kept in memory while consecutive
+    runs share the file."""
+    stat = path.stat()
+    return _load_split(str(path), stat.st_size, stat.st_mtime_ns, check_split(split))
 
 
 def load_test(path: Path) -> tuple[ViewGridMeta, SplitData]:
     """The test split of a data file, kept in memory while consecutive runs share the file."""
-    stat = path.stat()
-    return _test_split(str(path), stat.st_size, stat.st_mtime_ns)
+    return load_split(path, "test")
+
+
+def shows_random_moves(method: Method) -> bool:
+    """Whether ``method``'s agent can be shown random moves in place of its own (``--moves
+    random``): the neural rows and the look-around rows, whose recogniser (sensor, aggregator,
+    classifiers or decoder) takes its moves from a walk. Chance reads no view, and the prior
+    active methods' belief is their move rule's own; they have no such row."""
+    return isinstance(method, (NeuralMethod, LookAroundMethod))
+
+
+def with_random_moves(agent: Any, method: Method) -> Any:
+    """``agent`` (of ``method``) walking uniformly random allowed moves, drawn from the
+    evaluation's generator: the rule of the random rows (:func:`lar_cli.models.walks.random_walk`),
+    so a run whose method already moves at random scores exactly as it does without."""
+    if not shows_random_moves(method) or not hasattr(agent, "policy"):
+        raise LarError(f"method '{method.name}' has no recogniser that can be shown random moves (--moves random)")
+    agent.policy = random_walk
+    return agent
 
 
 def checkpoint_fingerprint(run: RunDir) -> str:
@@ -79,12 +130,24 @@ def readouts_of(method: str, meta: ViewGridMeta | None = None) -> list[str]:
     ]
 
 
-def cache_path(run: RunDir, method: str, config: dict[str, Any]) -> Path:
-    return run.path / ("eval.json" if method == config["method"] else f"eval-{method}.json")
+def cache_path(run: RunDir, method: str, config: dict[str, Any], split: str = "test", moves: str = "policy") -> Path:
+    """``eval.json`` (the run's own method) or ``eval-NAME.json`` (a readout NAME); a result on
+    the validation split or with random moves adds ``.val`` and ``.random-moves`` before
+    ``.json`` (``eval.val.random-moves.json``), so each is cached beside the default one."""
+    stem = "eval" if method == config["method"] else f"eval-{method}"
+    stem += (".val" if split == "val" else "") + (".random-moves" if moves == "random" else "")
+    return run.path / f"{stem}.json"
 
 
-def _cache_key(config: dict[str, Any], method: str, protocol: Protocol, fingerprint: str) -> dict[str, Any]:
-    return {
+def _cache_key(
+    config: dict[str, Any],
+    method: str,
+    protocol: Protocol,
+    fingerprint: str,
+    split: str = "test",
+    moves: str = "policy",
+) -> dict[str, Any]:
+    key = {
         "eval_format": EVAL_FORMAT,
         "method": method,
         "protocol": protocol.as_dict(),
@@ -92,6 +155,12 @@ def _cache_key(config: dict[str, Any], method: str, protocol: Protocol, fingerpr
         "data_sha256": config["data_sha256"],
         "T": int(config["T"]),
     }
+    # only where not the default: caches of the test split and the policy's moves stay valid
+    if split != "test":
+        key["split"] = split
+    if moves != "policy":
+        key["moves"] = moves
+    return key
 
 
 def _read_cache(path: Path) -> dict[str, Any] | None:
@@ -174,6 +243,8 @@ def evaluate_run(
     device: str = "cpu",
     quiet: bool = False,
     data: str | Path | None = None,
+    split: str = "test",
+    moves: str = "policy",
 ) -> dict[str, Any]:
     """Accuracy of a finished run at every step 1..T under the protocol, cached in the run dir.
 
@@ -183,25 +254,36 @@ def evaluate_run(
     ``at_steps`` (the requested ``steps`` that are <= T) and the data file's ``data_sha256`` and
     ``data_file`` name, which tables group by: runs of one dataset name on different files
     (other features, other test set) must not be averaged.
+
+    ``split`` is the split scored ("test", or "val": the validation instances by the same
+    protocol, the test split never read); ``moves`` "policy" (the method's own moves) or
+    "random" (its recogniser shown seeded random moves, :func:`with_random_moves`; refused for
+    a method without one, :func:`shows_random_moves`). The record says both (``split``,
+    ``moves``), and a random-moves record's ``label`` ends in " (random moves)".
     """
+    check_split(split)
+    check_moves(moves)
     run = RunDir(run_dir)
     config = run_config(run)
     evaluated = method_reading(run, config, method)
     name = evaluated.name
+    if moves == "random" and not shows_random_moves(evaluated):
+        raise LarError(f"method '{name}' has no recogniser that can be shown random moves (--moves random)")
     protocol = Protocol(starts=starts, greedy=greedy, seed=seed)
-    key = _cache_key(config, name, protocol, checkpoint_fingerprint(run))
+    key = _cache_key(config, name, protocol, checkpoint_fingerprint(run), split, moves)
     if data is not None:
         data = run_data_path(run, config, data)  # checked even when the cache answers: it names the record's file
-    path = cache_path(run, name, config)
+    path = cache_path(run, name, config, split, moves)
     record = _read_cache(path)
     if record is None or record.get("key") != key:
-        record = _evaluate(run, config, evaluated, protocol, key, device, quiet, data)
+        record = _evaluate(run, config, evaluated, protocol, key, device, quiet, data, split, moves)
         write_json_atomic(path, record)
     T = int(config["T"])
     record["at_steps"] = {str(t): record["per_step"][t - 1] for t in steps if 1 <= t <= T}
     record["run"] = str(run.path)
     record["data_sha256"] = key["data_sha256"]  # caches written before records held it have it in their key
     record["data_file"] = Path(data or config["data"]).name
+    record["split"], record["moves"] = split, moves  # so do caches written before records held these
     return record
 
 
@@ -214,21 +296,27 @@ def _evaluate(
     device: str,
     quiet: bool,
     data: str | Path | None,
+    split: str = "test",
+    moves: str = "policy",
 ) -> dict[str, Any]:
     began = time.perf_counter()
     path = run_data_path(run, config, data)
-    meta, test = load_test(path)
+    meta, instances = load_split(path, split)
     check_applies(method, path, meta)
-    env = ViewGridEnv(test, meta, device=device)
+    env = ViewGridEnv(instances, meta, device=device)
     agent = method.load_agent(run, device=device)
+    if moves == "random":
+        agent = with_random_moves(agent, method)
     score = error_per_step if method.task == "completion" else accuracy_per_step
-    per_step, n_episodes = score(agent, env, int(config["T"]), protocol, method.name, quiet)
+    per_step, n_episodes = score(agent, env, int(config["T"]), protocol, method.name, quiet, split)
     return {
         "key": key,
         "task": method.task,
         "method": method.name,
-        "label": method.label,
+        "label": method.label + (RANDOM_MOVES_LABEL if moves == "random" else ""),
         "group": method.group,
+        "split": split,
+        "moves": moves,
         "run_method": config["method"],
         "dataset": config["dataset"],
         "data_sha256": config["data_sha256"],
@@ -236,7 +324,7 @@ def _evaluate(
         "T": int(config["T"]),
         "per_step": per_step,
         "n_episodes": n_episodes,
-        "n_instances": len(test),
+        "n_instances": len(instances),
         "lar_version": __version__,
         "created": utc_now(),
         "seconds": round(time.perf_counter() - began, 3),
@@ -270,16 +358,22 @@ def rows_of_run(
     device: str,
     threads: int = 0,
     data: Path | None = None,
+    split: str = "test",
+    moves: str = "policy",
 ) -> list[dict[str, Any]]:
     """A run's rows of the table: its own method and each readout of it (``threads``: torch's, in a
-    worker; ``data``: its moved data file)."""
+    worker; ``data``: its moved data file); with ``moves="random"`` only those of them that can
+    be shown random moves (:func:`shows_random_moves`), maybe none."""
     if threads:
         torch.set_num_threads(threads)
     config = run_config(RunDir(path))
-    own, meta = config["method"], load_test(run_data_path(RunDir(path), config, data))[0]
+    own, meta = config["method"], load_split(run_data_path(RunDir(path), config, data), split)[0]
+    names = [own, *readouts_of(own, meta)]
+    if moves == "random":
+        names = [name for name in names if shows_random_moves(get_method(name))]
     return [
-        evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True, data=data)
-        for name in [own, *readouts_of(own, meta)]
+        evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True, data=data, split=split, moves=moves)
+        for name in names
     ]
 
 
@@ -293,6 +387,8 @@ def evaluate_runs(
     quiet: bool = False,
     jobs: int = 1,
     data: str | Path | None = None,
+    split: str = "test",
+    moves: str = "policy",
 ) -> list[dict[str, Any]]:
     """Evaluate every run as its own method and as each readout of it: one record per row and run.
 
@@ -300,23 +396,50 @@ def evaluate_runs(
     cache; the records come back in the runs' order either way. A SUN360-scale table spends
     most of its evaluation in a few prior-method runs of minutes each, which one process would
     evaluate one after the other. ``data`` is a moved data file, standing in for the recorded
-    one of the runs :func:`data_for_runs` says.
+    one of the runs :func:`data_for_runs` says. ``split`` and ``moves`` as :func:`evaluate_run`
+    says; with random moves, rows that cannot be shown them are left out (a note names their
+    methods) and none at all is a one-line error.
     """
+    check_split(split)
+    check_moves(moves)
     device = resolve_device(device)
     runs = find_runs(run_dirs)
-    moved = data_for_runs([(RunDir(path), run_config(RunDir(path))) for path in runs], data)
+    configs = [run_config(RunDir(path)) for path in runs]
+    moved = data_for_runs([(RunDir(path), config) for path, config in zip(runs, configs)], data)
+    blind = _blind_to_random_moves(configs) if moves == "random" else []
     args = (steps, starts, greedy, seed, device)
     if jobs <= 1 or len(runs) <= 1:
         rows = [
-            rows_of_run(path, *args, data=file)
+            rows_of_run(path, *args, data=file, split=split, moves=moves)
             for path, file in progress(zip(runs, moved), total=len(runs), desc="runs", quiet=quiet)
         ]
     else:
         with worker_pool(min(jobs, len(runs))) as pool:
             pending = [
-                pool.submit(rows_of_run, path, *args, job_threads(jobs), file) for path, file in zip(runs, moved)
+                pool.submit(rows_of_run, path, *args, job_threads(jobs), file, split, moves)
+                for path, file in zip(runs, moved)
             ]
             for _ in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
                 pass
         rows = [future.result() for future in pending]
-    return [record for run_rows in rows for record in run_rows]
+    records = [record for run_rows in rows for record in run_rows]
+    if moves == "random" and blind:
+        note(f"--moves random leaves out {', '.join(blind)} (no recogniser that can be shown random moves)", quiet)
+    return records
+
+
+def _blind_to_random_moves(configs: Sequence[dict[str, Any]]) -> list[str]:
+    """The methods of these runs that have no row with random moves (neither theirs nor a
+    readout's); a one-line error, before anything is evaluated, when no run has one."""
+    blind = sorted(
+        {
+            c["method"]
+            for c in configs
+            if not any(shows_random_moves(get_method(name)) for name in [c["method"], *readouts_of(c["method"])])
+        }
+    )
+    if configs and len(blind) == len({c["method"] for c in configs}):
+        raise LarError(
+            f"--moves random: none of the runs has a recogniser that can be shown random moves ({', '.join(blind)})"
+        )
+    return blind

@@ -51,7 +51,7 @@ def _panel(ax: Any, dataset: str, dataset_curves: list[Curve], colours: dict[str
             label=curve.label,
             marker=marker,
             linestyle=line,
-            color=colours[curve.method],
+            color=colours[curve.row],
             capsize=3,
             linewidth=1.6 if curve.group == "ours" else 1.1,
             markersize=5,
@@ -69,7 +69,8 @@ DPI = 120  # of the saved PNG
 
 def accuracy_figure(records: Sequence[dict[str, Any]]) -> Any:
     """The figure of accuracy (mean +- s.e. over seeds) against step: one panel per data file
-    (titled as its table column), one legend entry per method under the panels.
+    and split (titled as its table column: ``name (validation)`` where not all records are of
+    the test split), one legend entry per row (a method, or its random moves) under the panels.
 
     The legend hangs below the panels, outside the figure's own area; :func:`plot_accuracy`
     saves with ``bbox_inches="tight"``, which grows the image to hold it, so no entry is cut off
@@ -82,10 +83,10 @@ def accuracy_figure(records: Sequence[dict[str, Any]]) -> Any:
     plt = pyplot()
     fig, axes = plt.subplots(1, len(per_dataset), figsize=(5.2 * len(per_dataset), 4.4), squeeze=False)
     methods = sorted(
-        {c.method: c for cs in per_dataset.values() for c in cs}.values(), key=lambda c: rank(c.group, c.method)
+        {c.row: c for cs in per_dataset.values() for c in cs}.values(), key=lambda c: rank(c.group, c.method, c.moves)
     )
     palette = plt.get_cmap("tab10")
-    colours = {c.method: palette(k % 10) for k, c in enumerate(methods)}  # the same colour in every panel
+    colours = {c.row: palette(k % 10) for k, c in enumerate(methods)}  # the same colour in every panel
     for ax, (dataset, dataset_curves) in zip(axes[0], per_dataset.items()):
         _panel(ax, dataset, dataset_curves, colours)
     axes[0][0].set_ylabel(TASKS[next(iter(tasks))].unit)

@@ -1,7 +1,8 @@
-"""The test protocol: which episodes a trained run is scored on, and how they are batched.
+"""The evaluation protocol: which episodes a trained run is scored on, and how they are batched.
 
 Every method is scored the same way so its row in the table is comparable with the others:
-every test instance is started from a fixed, seeded set of poses, the agent runs its T steps,
+every instance of the split scored (the test split; ``lar eval --split val`` the validation
+split, by the same protocol) is started from a fixed, seeded set of poses, the agent runs its T steps,
 and the accuracy of its belief is counted after every step 1..T (so one evaluation answers
 "T=2", "T=3" and "T=5"). Episodes are run in chunks of (instance, start) pairs, so memory stays
 bounded while no Python loop runs over single episodes.
@@ -123,14 +124,14 @@ def _check_poses(
 
 
 def protocol_chunks(
-    env: ViewGridEnv, protocol: Protocol, name: str, quiet: bool
+    env: ViewGridEnv, protocol: Protocol, name: str, quiet: bool, split: str = "test"
 ) -> Iterator[tuple[torch.Tensor, torch.Tensor, torch.Generator]]:
     """The protocol's episodes in chunks: (instances, starts, the generator of the agent's draws),
-    with a progress bar."""
+    with a progress bar (``split``: which split ``env`` holds, for the error of an empty one)."""
     generator = torch.Generator(device=env.device).manual_seed(protocol.seed)
     instances, starts = episodes(env, protocol, generator)
     if len(instances) == 0:
-        raise LarError("the test split has no episodes to evaluate (no instances or no valid start)")
+        raise LarError(f"the {split} split has no episodes to evaluate (no instances or no valid start)")
     bounds = range(0, len(instances), protocol.chunk)
     for lo in progress(bounds, total=len(bounds), desc=f"eval {name}", quiet=quiet):
         yield instances[lo : lo + protocol.chunk], starts[lo : lo + protocol.chunk], generator
@@ -138,13 +139,19 @@ def protocol_chunks(
 
 @torch.no_grad()
 def error_per_step(
-    agent: Any, env: ViewGridEnv, T: int, protocol: Protocol, name: str = "agent", quiet: bool = False
+    agent: Any,
+    env: ViewGridEnv,
+    T: int,
+    protocol: Protocol,
+    name: str = "agent",
+    quiet: bool = False,
+    split: str = "test",
 ) -> tuple[list[float], int]:
     """The look-around task's mean completion error x 1000 after each step 1..T (lower is better),
     over the protocol's episodes, and the episode count (``agent``: a look-around agent, see
     ``lar_cli.methods.look_around.CompletionAgent``)."""
     total, count = torch.zeros(T, dtype=torch.float64, device=env.device), 0
-    for inst, st, generator in protocol_chunks(env, protocol, name, quiet):
+    for inst, st, generator in protocol_chunks(env, protocol, name, quiet, split):
         out = agent.complete(env, inst, st, T, greedy=protocol.greedy, generator=generator)
         if tuple(out.errors.shape) != (len(inst), T) or tuple(out.poses.shape) != (len(inst), T, 2):
             raise LarError(f"method '{name}' broke the completion contract: errors {tuple(out.errors.shape)}")
@@ -156,11 +163,17 @@ def error_per_step(
 
 @torch.no_grad()
 def accuracy_per_step(
-    agent: Agent, env: ViewGridEnv, T: int, protocol: Protocol, name: str = "agent", quiet: bool = False
+    agent: Agent,
+    env: ViewGridEnv,
+    T: int,
+    protocol: Protocol,
+    name: str = "agent",
+    quiet: bool = False,
+    split: str = "test",
 ) -> tuple[list[float], int]:
     """Percent of episodes whose arg-max label is right after each step 1..T, and the episode count."""
     correct, count = torch.zeros(T, dtype=torch.long, device=env.device), 0
-    for inst, st, generator in protocol_chunks(env, protocol, name, quiet):
+    for inst, st, generator in protocol_chunks(env, protocol, name, quiet, split):
         out = agent.rollout(env, inst, st, T, greedy=protocol.greedy, generator=generator)
         _check_rollout(out.log_probs, out.poses, len(inst), T, env, inst, st, name)
         correct += (out.log_probs.argmax(dim=-1) == env.labels[inst][:, None]).sum(dim=0)

@@ -1,4 +1,4 @@
-"""Turning per-run evaluation records into the paper's Table 1 (Markdown or LaTeX).
+"""Turning per-run evaluation records into the paper's Table 1 (Markdown, LaTeX, CSV or JSON).
 
 Records are grouped by data file (its sha256) and method; a cell is the mean over the seeds with
 its standard error (sample standard deviation / sqrt(n), shown when there are two or more seeds).
@@ -13,10 +13,18 @@ The paper's text allows two readings of its T=2 and T=3 columns: read off runs t
 dataset's T, or from runs trained for that T (``lar reproduce --per-T``). A cell here reads the
 runs trained for exactly its T where there are any, else the longest-trained ones, and the table
 says under it which reading every column got (:func:`reading`).
+
+A record scored on the validation split (``lar eval --split val``) is never averaged with one of
+the test split: the split is part of a column's key, and a table that is not all test results
+heads its columns ``name (validation)`` (and ``name (test)``) and says so under the table. A row
+of random moves (``lar eval --moves random``) is a row of its own beside the method's, labelled
+"... (random moves)".
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import os
@@ -59,8 +67,24 @@ TASKS = {
 }
 
 
+# How a column heading names the split its cells were scored on (only where not all are test).
+SPLIT_WORDS = {"test": "test", "val": "validation"}
+FORMATS = ("md", "latex", "csv", "json")
+
+
 def task_of(record: dict[str, Any]) -> str:
     return record.get("task", "recognition")
+
+
+def split_of(record: dict[str, Any]) -> str:
+    """The split a record was scored on; records written before they said are of the test split."""
+    return record.get("split", "test")
+
+
+def moves_of(record: dict[str, Any]) -> str:
+    """Whose moves a record's episodes took: "policy" (the method's own) or "random" (``--moves
+    random``); records written before they said took the policy's."""
+    return record.get("moves", "policy")
 
 
 def by_task(records: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
@@ -106,13 +130,20 @@ class Curve:
     cells: list[Cell]
     runs: list[str] = field(default_factory=list)
     trained_T: list[int] = field(default_factory=list)  # per step: the T its cell's runs were trained for
+    moves: str = "policy"  # "random": the method's recogniser shown random moves, a row of its own
+
+    @property
+    def row(self) -> tuple[str, str]:
+        """What tells rows apart: the method, and whose moves."""
+        return self.method, self.moves
 
 
 def _check_unique(records: Iterable[dict[str, Any]]) -> None:
-    """Two runs of one method, seed and T on the very same data file would count one seed twice."""
+    """Two runs of one method, seed and T on the very same data file (and split, and moves)
+    would count one seed twice."""
     seen: dict[tuple, str] = {}
     for r in records:
-        key = (r["data_sha256"], r["method"], r["seed"], r["T"])
+        key = (r["data_sha256"], split_of(r), r["method"], moves_of(r), r["seed"], r["T"])
         if key in seen:
             raise LarError(
                 f"runs {seen[key]} and {r['run']} are both {r['method']} on {r['dataset']} with seed"
@@ -144,11 +175,25 @@ def data_headings(records: Iterable[dict[str, Any]]) -> dict[str, str]:
     return headings
 
 
-def rank(group: str, method: str) -> tuple[int, int, str]:
-    """Table order: the paper's groups, then registration order; unknown names last, by name."""
+def column_headings(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], str]:
+    """Per (data file sha256, split), in order of first appearance, its column heading: the
+    file's :func:`data_headings` where every record is of the test split (today's tables
+    unchanged), else that and the split, ``sun360 (validation)``, ``sun360 (test)``, so a
+    validation result is never read as a test result nor averaged with one."""
+    records = list(records)
+    files = data_headings(records)
+    keys = list(dict.fromkeys((r["data_sha256"], split_of(r)) for r in records))
+    if all(split == "test" for _, split in keys):
+        return {key: files[key[0]] for key in keys}
+    return {(digest, split): f"{files[digest]} ({SPLIT_WORDS.get(split, split)})" for digest, split in keys}
+
+
+def rank(group: str, method: str, moves: str = "policy") -> tuple[int, int, str, bool]:
+    """Table order: the paper's groups, then registration order; unknown names last, by name;
+    a method's random-moves row right after its own."""
     names = method_names()
     group_rank = list(GROUPS).index(group) if group in GROUPS else len(GROUPS)
-    return group_rank, names.index(method) if method in names else len(names), method
+    return group_rank, names.index(method) if method in names else len(names), method, moves != "policy"
 
 
 def runs_for_step(records: Sequence[dict[str, Any]], t: int) -> list[dict[str, Any]]:
@@ -162,23 +207,25 @@ def runs_for_step(records: Sequence[dict[str, Any]], t: int) -> list[dict[str, A
 
 
 def curves(records: Sequence[dict[str, Any]]) -> dict[str, list[Curve]]:
-    """Per data file (keyed by its heading, :func:`data_headings`; in order of first appearance),
-    one curve per method in table order."""
+    """Per data file and split (keyed by its heading, :func:`column_headings`; in order of first
+    appearance), one curve per method (and per moves: a random-moves row is a curve of its own)
+    in table order."""
     _check_unique(records)
-    headings = data_headings(records)
-    grouped: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    headings = column_headings(records)
+    grouped: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in records:
-        grouped.setdefault((headings[r["data_sha256"]], r["method"]), []).append(r)
+        heading = headings[(r["data_sha256"], split_of(r))]
+        grouped.setdefault((heading, r["method"], moves_of(r)), []).append(r)
     by_dataset: dict[str, list[Curve]] = {}
-    for (dataset, method), rs in grouped.items():
+    for (dataset, method, moves), rs in grouped.items():
         steps = [runs_for_step(rs, t) for t in range(1, max(r["T"] for r in rs) + 1)]
         cells = [mean_se([r["per_step"][t] for r in read]) for t, read in enumerate(steps)]
         first = rs[0]
         trained_T = [read[0]["T"] for read in steps]
-        curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs], trained_T)
+        curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs], trained_T, moves)
         by_dataset.setdefault(dataset, []).append(curve)
     for dataset_curves in by_dataset.values():
-        dataset_curves.sort(key=lambda c: rank(c.group, c.method))
+        dataset_curves.sort(key=lambda c: rank(c.group, c.method, c.moves))
     return by_dataset
 
 
@@ -193,6 +240,9 @@ class Table:
     protocols: list[dict[str, Any]]
     reading: list[str] = field(default_factory=list)  # per data file: how its T columns were read
     task: str = "recognition"  # what the cells measure (TASKS)
+    notes: list[str] = field(default_factory=list)  # under the reading: the split, random moves
+    row_keys: list[tuple[str, str]] = field(default_factory=list)  # per row: (method, moves)
+    headings: dict[str, dict[str, str]] = field(default_factory=dict)  # heading -> its data file and split
 
 
 def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3, 5)) -> Table:
@@ -205,6 +255,7 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
         raise LarError(f"records of {' and '.join(tasks)} make separate tables (see render_tables)")
     better = 1.0 if TASKS[tasks[0]].higher_is_better else -1.0
     per_dataset = curves(records)
+    headings = column_headings(records)
     columns = [
         (dataset, t)
         for dataset, cs in per_dataset.items()
@@ -213,14 +264,14 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
     ]
     if not columns:
         raise LarError(f"no requested step ({', '.join(map(str, steps))}) is within the runs' T")
-    keys = [(c.group, c.label, c.method) for cs in per_dataset.values() for c in cs]
-    row_keys = sorted(dict.fromkeys(keys), key=lambda k: rank(k[0], k[2]))
-    lookup = {(c.dataset, c.method): c for cs in per_dataset.values() for c in cs}
+    keys = [(c.group, c.label, c.method, c.moves) for cs in per_dataset.values() for c in cs]
+    row_keys = sorted(dict.fromkeys(keys), key=lambda k: rank(k[0], k[2], k[3]))
+    lookup = {(c.dataset, c.row): c for cs in per_dataset.values() for c in cs}
     rows = []
-    for group, label, method in row_keys:
+    for group, label, method, moves in row_keys:
         cells = []
         for dataset, t in columns:
-            curve = lookup.get((dataset, method))
+            curve = lookup.get((dataset, (method, moves)))
             cells.append(curve.cells[t - 1] if curve and t <= len(curve.cells) else None)
         rows.append((group, label, cells))
     best = set()
@@ -238,7 +289,46 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
     reading_lines = [
         reading(dataset, cs, [t for d, t in columns if d == dataset]) for dataset, cs in per_dataset.items()
     ]
-    return Table(columns, rows, best, runs, protocols, reading_lines, tasks[0])
+    files = {r["data_sha256"]: (r["dataset"], r["data_file"]) for r in records}
+    heading_info = {
+        heading: {"dataset": files[digest][0], "data_file": files[digest][1], "data_sha256": digest, "split": split}
+        for (digest, split), heading in headings.items()
+    }
+    return Table(
+        columns,
+        rows,
+        best,
+        runs,
+        protocols,
+        reading_lines,
+        tasks[0],
+        table_notes(records),
+        [(method, moves) for _, _, method, moves in row_keys],
+        heading_info,
+    )
+
+
+def table_notes(records: Sequence[dict[str, Any]]) -> list[str]:
+    """The lines under a table that say what is not the default: which split its columns were
+    scored on (none where all are of the test split) and what a random-moves row is."""
+    splits = set(map(split_of, records))
+    lines = []
+    if splits == {"val"}:
+        lines.append(
+            "validation split: every column scores the runs' validation instances (lar eval --split val),"
+            " by the test protocol; these are not test results"
+        )
+    elif splits != {"test"}:
+        named = ", ".join(
+            f"those headed ({SPLIT_WORDS.get(s, s)}) the {SPLIT_WORDS.get(s, s)} split" for s in sorted(splits)
+        )
+        lines.append(f"splits: {named}; no cell averages the two")
+    if any(moves_of(r) == "random" for r in records):
+        lines.append(
+            "(random moves): the run's own recogniser shown seeded random moves (lar eval --moves random,"
+            " --seed) in place of its policy"
+        )
+    return lines
 
 
 def _read_off(pairs: Sequence[tuple[int, int]]) -> str:
@@ -296,8 +386,8 @@ def to_markdown(table: Table) -> str:
         previous = group
         out += _cell_texts(table, i, cells, "–", "±", lambda v: f"**{v}**")
         lines.append("| " + " | ".join(out) + " |")
-    if table.reading:
-        lines += ["", *(f"- {line}" for line in table.reading)]
+    if table.reading or table.notes:
+        lines += ["", *(f"- {line}" for line in [*table.reading, *table.notes])]
     return "\n".join(lines) + "\n"
 
 
@@ -331,8 +421,9 @@ _LATEX_SPECIAL = {
 
 
 def latex_escape(text: str) -> str:
-    """Escape LaTeX's special characters in a label or dataset name."""
-    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in text)
+    """Escape LaTeX's special characters in a label, dataset name or note (``--`` stays two
+    hyphens, as in ``--split``, not an en dash)."""
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in text).replace("--", "-{}-")
 
 
 def to_latex(table: Table) -> str:
@@ -363,17 +454,84 @@ def to_latex(table: Table) -> str:
             lines.append(f"{head} & {latex_escape(label)} & " + " & ".join(values) + r" \\")
     lines.append(r"\bottomrule")
     width = len(table.columns) + 2
-    lines += [rf"\multicolumn{{{width}}}{{l}}{{\footnotesize {latex_escape(line)}}} \\" for line in table.reading]
+    lines += [
+        rf"\multicolumn{{{width}}}{{l}}{{\footnotesize {latex_escape(line)}}} \\"
+        for line in [*table.reading, *table.notes]
+    ]
     lines.append(r"\end{tabular}")
     return "\n".join(lines) + "\n"
 
 
+def _heading_names(table: Table) -> list[str]:
+    """The md table's heading of each column, ``sun360 T=2``."""
+    return [f"{d} T={t}" for d, t in table.columns]
+
+
+def to_csv(tables: Sequence[Table]) -> str:
+    """The tables as one wide CSV (the csv module's quoting): a row per table row with its task,
+    group and method (the md table's label), then per md column heading two columns, the mean
+    and ``HEADING s.e.``, as the md table prints them (two decimals; the s.e. empty for one
+    seed, both empty where the md table shows "–"). Tables of two tasks share the header: a
+    task's rows leave the other's columns empty."""
+    headings = list(dict.fromkeys(h for table in tables for h in _heading_names(table)))
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(["task", "group", "method", *(name for h in headings for name in (h, f"{h} s.e."))])
+    for table in tables:
+        names = _heading_names(table)
+        for group, label, cells in table.rows:
+            values: dict[str, tuple[str, str]] = {h: cell.text() for h, cell in zip(names, cells) if cell is not None}
+            row = [table.task, GROUPS.get(group, group), label]
+            writer.writerow(row + [text for h in headings for text in values.get(h, ("", ""))])
+    return out.getvalue()
+
+
+def table_cells(table: Table) -> list[dict[str, Any]]:
+    """Every cell of ``table`` as an object: task, group, method (its name), label, moves, the
+    column's heading, dataset, data file and split, step (the column's T), mean, sem (None for
+    one seed), n_seeds and best (bold in the md table). Missing cells are left out."""
+    out = []
+    for i, ((group, label, cells), (method, moves)) in enumerate(zip(table.rows, table.row_keys)):
+        for j, ((heading, t), cell) in enumerate(zip(table.columns, cells)):
+            if cell is None:
+                continue
+            info = table.headings.get(heading, {})
+            out.append(
+                {
+                    "task": table.task,
+                    "group": group,
+                    "method": method,
+                    "label": label,
+                    "moves": moves,
+                    "heading": heading,
+                    "dataset": info.get("dataset", heading),
+                    "data_file": info.get("data_file"),
+                    "split": info.get("split", "test"),
+                    "step": t,
+                    "mean": cell.mean,
+                    "sem": cell.se,
+                    "n_seeds": cell.n,
+                    "best": (i, j) in table.best,
+                }
+            )
+    return out
+
+
+def to_json(tables: Sequence[Table]) -> str:
+    """The tables' cells (:func:`table_cells`) as one JSON list, every task's in turn."""
+    return json.dumps([cell for table in tables for cell in table_cells(table)], indent=2) + "\n"
+
+
 def render_tables(records: Sequence[dict[str, Any]], steps: Sequence[int], fmt: str) -> str:
     """Every task's table of ``records`` (recognition, then look-around), one after the other;
-    each but a lone recognition table says above it what its cells measure."""
+    each but a lone recognition table says above it what its cells measure (csv and json: one
+    table or list holding every task's, each row or object naming its task)."""
     grouped = by_task(records)
     if not grouped:
         raise LarError("no evaluation results to tabulate")
+    if fmt in ("csv", "json"):
+        tables = [build_table(task_records, steps) for task_records in grouped.values()]
+        return to_csv(tables) if fmt == "csv" else to_json(tables)
     texts = []
     for task, task_records in grouped.items():
         text = render(build_table(task_records, steps), fmt)
@@ -385,9 +543,13 @@ def render_tables(records: Sequence[dict[str, Any]], steps: Sequence[int], fmt: 
 
 
 def render(table: Table, fmt: str) -> str:
-    """The table as 'md' or 'latex' text."""
+    """The table as 'md', 'latex', 'csv' or 'json' text."""
     if fmt == "md":
         return to_markdown(table)
     if fmt == "latex":
         return to_latex(table)
-    raise LarError(f"unknown table format '{fmt}' (choose md or latex)")
+    if fmt == "csv":
+        return to_csv([table])
+    if fmt == "json":
+        return to_json([table])
+    raise LarError(f"unknown table format '{fmt}' (choose {', '.join(FORMATS)})")

@@ -29,6 +29,7 @@ BASE = {
     "motion_dim": 16,
     "dropout": 0.0,
     "view_dropout": 0.0,
+    "optimizer": "sgd",
     "lr": 1.4e-2,
     "momentum": 0.9,
     "weight_decay": 5e-3,

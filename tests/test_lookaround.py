@@ -25,8 +25,10 @@ from lar_cli.training.completion import (
     leave_one_out_mean,
     pasted,
     seen_views,
+    view_bonus,
 )
 from lar_cli.training.loop import load_model
+from lar_cli.training.sidekick import view_informativeness
 from tests._train_data import one_row_scenes, one_scene
 from tests.conftest import run_cli, watch_test_split
 
@@ -187,6 +189,93 @@ def test_a_frozen_transferred_policy_is_the_look_around_runs_bit_for_bit(scenes,
     assert torch.equal(theirs, ours)
     table = run_cli("eval", moved, look, "--quiet").output
     assert "Look-around policy (transferred)" in table and "**Look-around: completion error" in table
+
+
+def test_a_fine_tuned_recogniser_starts_as_the_look_around_model(scenes, tmp_path):
+    """At learning rate 0 no weight moves (batch-norm statistics do), so the fine-tuned run's
+    weights are where it started."""
+    look = tmp_path / "look"
+    quick = ("max_epochs=1", "hidden=16", "motion_dim=4", "val_starts=2", "min_epoch_episodes=64")
+    run_cli("train", scenes, "--method", "look-around", "--out", look, "--quiet", *_sets(*quick))
+    tuned = tmp_path / "tuned"
+    run_cli(
+        "train", scenes, "--method", "fine-tuned-look-around", "--policy-from", look, "--out", tuned, "--quiet",
+        *_sets(*quick, "lr=0"),
+    )  # fmt: skip
+    theirs, ours = (RunDir(run).load_checkpoint("best")["model"] for run in (look, tuned))
+    shared = [key for key in theirs if key.split(".")[0] in ("sensor", "aggregator", "actor") and "running_" not in key]
+    assert shared and all(torch.equal(ours[key], theirs[key]) for key in shared)
+    assert any(key.startswith("classifier.") for key in ours) and not any(key.startswith("guide.") for key in ours)
+    other = tmp_path / "other"
+    result = run_cli(
+        "train", scenes, "--method", "fine-tuned-look-around", "--policy-from", look, "--out", other,
+        *_sets(*quick, "hidden=8"), expect=2,
+    )  # fmt: skip
+    assert result.output.strip().splitlines()[-1].startswith(f"Error: {look}: its sensor does not fit this run's")
+
+
+def test_the_critic_predicts_the_error_a_choice_removes_better_than_a_constant(scenes, tmp_path):
+    """With baseline=critic the trained CRITIC explains part of the spread of the error its
+    policy's choices remove (a constant baseline, the batch's mean, explains none of it)."""
+    out = tmp_path / "critic"
+    pairs = [p for p in LEARN if not p.startswith("max_epochs")] + ["max_epochs=6", "baseline=critic"]
+    run_cli("train", scenes, "--method", "look-around", "--T", "3", "--out", out, "--quiet", *_sets(*pairs))
+    model = load_model(RunDir(out))
+    grid = open_viewgrid(scenes)
+    env = ViewGridEnv(grid.load_split("train"), grid.meta)
+    generator = torch.Generator().manual_seed(1)
+    instances = torch.arange(env.n_instances).repeat(8)
+    starts = env.random_starts(instances, generator)
+    with torch.no_grad():
+        traj = model.rollout(env, instances, starts, 3, False, generator)
+        errors = completion_errors(
+            model.complete(traj), episode_truth(env, grid_targets(model.decoder, env), instances, starts)
+        )
+        gains = errors[:, :-1] - errors[:, -1:]
+        values = model.critic(traj.aggregates[:, :-1], traj.proprio[:, :-1])
+    assert (values - gains).pow(2).mean() < 0.95 * gains.var(dim=0).mean()
+
+
+def test_the_reward_sidekick_scores_the_views_that_tell_the_scene_highest(scenes, tmp_path):
+    """A one-view run scores row 0 (whose views show the whole scene) above every other row, and
+    a look-around run trained with it logs a bonus weight that falls to 0."""
+    one = tmp_path / "one"
+    run_cli("train", scenes, "--method", "look-around-one-view", "--out", one, "--quiet", *_sets(*LEARN))
+    grid = open_viewgrid(scenes)
+    env = ViewGridEnv(grid.load_split("train"), grid.meta)
+    scores = view_informativeness(load_model(RunDir(one)), env).view(env.n_instances, env.n_elev, env.n_azim)
+    per_row = scores.mean(dim=(0, 2))
+    assert per_row[0] > per_row[1:].max() and per_row[0] > 0, per_row
+    out = tmp_path / "kick"
+    quick = ("max_epochs=3", "hidden=16", "motion_dim=4", "val_starts=2", "min_epoch_episodes=64")
+    run_cli(
+        "train", scenes, "--method", "look-around", "--out", out, "--quiet",
+        *_sets(*quick, f"sidekick_from={one}", "sidekick_epochs=2"),
+    )  # fmt: skip
+    weights = [json.loads(line)["sidekick_weight"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert weights == [1.0, 0.5, 0.0]
+    result = run_cli(
+        "train", scenes, "--method", "look-around", "--out", tmp_path / "bad", *_sets(*quick, f"sidekick_from={out}"),
+        expect=2,
+    )  # fmt: skip
+    assert result.output.strip().splitlines()[-1] == (
+        f"Error: {out}: is a 'look-around' run; sidekick_from takes a look-around-one-view run"
+    )
+
+
+def test_the_sidekick_bonus_counts_each_view_once():
+    """A view seen again earns nothing; the bonus of views 2..T is read at their cells."""
+
+    class Grid:
+        n_azim = 3
+
+        def cell(self, poses):
+            return poses[..., 0] * 3 + poses[..., 1]
+
+    informativeness = torch.arange(6.0).view(1, 6)  # scene 0: cell c scores c
+    poses = torch.tensor([[[0, 1], [1, 2], [0, 1], [1, 2], [1, 0]]])  # cells 1, 5, 1, 5, 3
+    bonus = view_bonus(informativeness, Grid(), torch.tensor([0]), poses)
+    assert bonus.tolist() == [[5.0, 0.0, 0.0, 3.0]]
 
 
 def test_a_policy_from_a_run_that_is_not_look_around_is_one_line(scenes, tmp_path):

@@ -34,7 +34,9 @@ def command(
     run_dir: str, instances: int, seed: int, out: str, device: str, method: str | None, data: str | None
 ) -> None:
     """Draw, for a few test instances, the view chosen at each step, its place on the pose grid
-    and the label believed after it (green when right, red when wrong).
+    and the label believed after it (green when right, red when wrong); for a look-around run,
+    the completion error after it and, where the run completes pixels, the grid completed after
+    the last step beside the truth.
 
     The views are drawn from the thumbnails stored in the run's view-grid file (`lar prepare
     sun360 --thumbnails SIZE`; the built-in benchmark has them).

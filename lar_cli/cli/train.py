@@ -85,7 +85,8 @@ class TrainCommand(click.Command):
     type=click.Path(file_okay=False),
     default=None,
     metavar="RUN",
-    help="transferred-look-around: the look-around run whose policy chooses the views (the same as --set policy_from=RUN).",
+    help="transferred-look-around, fine-tuned-look-around: the look-around run whose policy is transferred"
+    " (the same as --set policy_from=RUN).",
 )
 @click.option("--list-options", is_flag=True, help="Print the method's options and defaults for DATA, then exit.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run from its last checkpoint.")

@@ -1,6 +1,7 @@
 """Pictures of what a trained policy looked at: for a few test instances, the view chosen at each
 step, where it lies on the pose grid, and the label believed after it (the paper's figure of
-selected views). Thumbnails come from the data file's ``/{split}/views``."""
+selected views); for a look-around run, the error each view leaves and, where it completes pixels,
+the grid it completed beside the truth. Thumbnails come from the data file's ``/{split}/views``."""
 
 from __future__ import annotations
 
@@ -61,6 +62,10 @@ class Episodes:
     views: np.ndarray  # (N, T, h, w, 3) the thumbnail seen at each step
     grid_shape: tuple[int, int]
     valid: np.ndarray | None  # (N, n_elev, n_azim) or None
+    # a look-around run that completes pixels: the grid after the last step (seen views pasted
+    # in) and the true grid, (N, n_elev, n_azim, h, w, 3) uint8; None otherwise
+    completed: np.ndarray | None = None
+    truth_grid: np.ndarray | None = None
 
 
 def chosen_views(
@@ -88,11 +93,19 @@ def chosen_views(
     generator = torch.Generator(device=env.device).manual_seed(seed)
     inst = torch.as_tensor(chosen, dtype=torch.long, device=env.device)
     agent, starts, T = reader.load_agent(run, device=device), env.random_starts(inst, generator), int(config["T"])
+    completed = None
     with torch.no_grad():
         if reader.task == "completion":  # the glimpses, each titled with the error it leaves
+            pixels = getattr(agent, "pixels", False)
+            if pixels:
+                agent.data = data  # the thumbnails are its targets: read where the file is now
+            drawn = generator.get_state()
             done = agent.complete(env, inst, starts, T, greedy=True, generator=generator)
             poses, beliefs = done.poses, [[f"error {e:.0f}" for e in row] for row in done.errors.tolist()]
             truths = ["look-around"] * len(chosen)
+            if pixels:  # the same episodes again, for the grid they leave
+                generator.set_state(drawn)
+                completed = agent.completed_grid(env, inst, starts, T, True, generator)
         else:
             rollout = agent.rollout(env, inst, starts, T, greedy=True, generator=generator)
             poses = rollout.poses
@@ -111,17 +124,45 @@ def chosen_views(
         views=thumbs[rows, poses[..., 0], poses[..., 1]],
         grid_shape=meta.grid.shape,
         valid=None if test.valid is None else test.valid[chosen],
+        completed=None if completed is None else _as_images(completed, thumbs.shape),
+        truth_grid=None if completed is None else thumbs,
     )
+
+
+def _as_images(grid: torch.Tensor, shape: tuple[int, ...]) -> np.ndarray:
+    """Completed pixel targets (N, V, h * w * C) in [0, 1] as thumbnails of ``shape``, (N,
+    n_elev, n_azim, h, w, C) uint8 (a target is its thumbnail flattened, / 255)."""
+    return (grid.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy().reshape(shape)
+
+
+def _mosaic(views: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+    """One picture of a grid's views (n_elev, n_azim, h, w, 3), elevation up and azimuth right
+    (as the pose grid panel), a white line between views and missing views grey."""
+    n_elev, n_azim, h, w, c = views.shape
+    canvas = np.full((n_elev * (h + 1) - 1, n_azim * (w + 1) - 1, c), 255, dtype=np.uint8)
+    for e in range(n_elev):
+        for a in range(n_azim):
+            top, left = (n_elev - 1 - e) * (h + 1), a * (w + 1)
+            missing = valid is not None and not valid[e, a]
+            canvas[top : top + h, left : left + w] = 140 if missing else views[e, a]
+    return canvas
 
 
 def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Path:
     """One row per instance; each step a panel: the view (left) and its place on the pose grid
     (right, as in the paper's figure); the label believed after the step is its title, green when
-    right and red when wrong. The grid keeps its true proportions (square for 12 x 12)."""
+    right and red when wrong. The grid keeps its true proportions (square for 12 x 12). A look-around
+    run that completes pixels gets two more panels a row: the grid it completed after the last
+    step (the views seen pasted in, as the error counts them) and the true grid."""
     n, T = episodes.poses.shape[:2]
     plt = pyplot()
-    fig = plt.figure(figsize=(3.3 * T + 0.6, 2.3 * n + 0.6))
-    rows = fig.add_gridspec(n, 2 * T, width_ratios=[3, 2] * T, hspace=0.4, wspace=0.06)
+    ratios, width = [3.0, 2.0] * T, 3.3 * T + 0.6
+    if episodes.completed is not None:  # each mosaic as wide as its grid's proportions ask
+        n_elev, n_azim, h, w = episodes.completed.shape[1:5]
+        wide = 2.0 * (n_azim * w) / (n_elev * h)
+        ratios, width = ratios + [wide, wide], width + 2 * 1.1 * wide
+    fig = plt.figure(figsize=(width, 2.3 * n + 0.6))
+    rows = fig.add_gridspec(n, len(ratios), width_ratios=ratios, hspace=0.4, wspace=0.06)
     for r in range(n):
         for t in range(T):
             ax = fig.add_subplot(rows[r, 2 * t])
@@ -136,6 +177,16 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
                 ax.set_ylabel(f"{episodes.ids[r]}\n({episodes.truths[r]})", fontsize=9)
             valid = None if episodes.valid is None else episodes.valid[r]
             _grid_panel(fig.add_subplot(rows[r, 2 * t + 1]), episodes.grid_shape, episodes.poses[r], t, valid)
+        if episodes.completed is not None and episodes.truth_grid is not None:
+            valid = None if episodes.valid is None else episodes.valid[r]
+            for column, (grid, title) in enumerate(
+                ((episodes.completed[r], f"completed after t={T}"), (episodes.truth_grid[r], "truth"))
+            ):
+                ax = fig.add_subplot(rows[r, 2 * T + column])
+                ax.imshow(_mosaic(grid, valid))
+                ax.set_xticks([])
+                ax.set_yticks([])
+                ax.set_title(title, fontsize=9)
     fig.suptitle(
         f"{episodes.title}: chosen views\n(grid: elevation up, azimuth right; red = current pose,"
         " blue = seen before, grey = missing view)",

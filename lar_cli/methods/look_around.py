@@ -8,20 +8,30 @@ step, not by accuracy, so they make a table of their own (``task = "completion"`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from functools import partial
+from pathlib import Path
+from typing import ClassVar, cast
 
 import torch
 
+from lar_cli.core.errors import LarError
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import register
 from lar_cli.methods.base import Method
 from lar_cli.models import ActiveRecognizer
 from lar_cli.models.walks import PeekSaliency, Walk
-from lar_cli.training.completion import completion_error_per_step, fit_completion, grid_targets
+from lar_cli.training.completion import (
+    completed_grid,
+    completion_error_per_step,
+    env_thumbnails,
+    fit_completion,
+    grid_targets,
+)
 from lar_cli.training.configs import CompletionConfig, Config, LookAroundConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import Recipe, load_model
+from lar_cli.training.sidekick import load_sidekick, view_informativeness
 
 
 @dataclass
@@ -35,18 +45,53 @@ class Completion:
 class CompletionAgent:
     """A trained look-around model, asked how well it completes the grid after each step."""
 
-    def __init__(self, model: ActiveRecognizer, steps: int | None = None, policy: Walk | None = None):
+    def __init__(
+        self,
+        model: ActiveRecognizer,
+        steps: int | None = None,
+        policy: Walk | None = None,
+        data: str | Path | None = None,
+    ):
         self.model = model
         self.steps = steps  # the one-view control looks once, whatever T
         self.policy = policy  # a walk in place of the model's own policy (peek-saliency)
+        self.data = data  # the run's data file: where a pixel model's targets, the thumbnails, are read
         self._targets: tuple[ViewGridEnv, torch.Tensor] | None = None
+
+    @property
+    def pixels(self) -> bool:
+        """Whether the model completes the views' pixels (its targets are the thumbnails)."""
+        return self.model.decoder.target == "pixels"
 
     def targets(self, env: ViewGridEnv) -> torch.Tensor:
         """Every view's target on ``env``'s split, computed once per environment (the last one
-        is kept with its targets, so a new environment is never taken for it)."""
+        is kept with its targets, so a new environment is never taken for it); a pixel model's
+        from the thumbnails of the split of ``data`` that ``env`` holds."""
         if self._targets is None or self._targets[0] is not env:
-            self._targets = (env, grid_targets(self.model.decoder, env))
+            if self.pixels and self.data is None:
+                raise LarError("a pixel look-around agent needs its data file to read the views' thumbnails")
+            thumbnails = env_thumbnails(self.data, env) if self.pixels and self.data is not None else None
+            self._targets = (env, grid_targets(self.model.decoder, env, thumbnails))
         return self._targets[1]
+
+    def completed_grid(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        starts: torch.Tensor,
+        T: int,
+        greedy: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """(B, V, D): the grid as completed after the last step (seen views pasted in), in the
+        grid's own cells; the episodes of :meth:`complete` from a generator in the same state."""
+        generator = generator or torch.Generator(env.device).manual_seed(0)
+        self.model.to(env.device)
+        steps = T if self.steps is None else min(self.steps, T)
+        grid, _ = completed_grid(
+            self.model, env, self.targets(env), instances, starts, steps, greedy, generator, self.policy
+        )
+        return grid
 
     def complete(
         self,
@@ -81,7 +126,7 @@ class LookAroundMethod(Method):
         fit_completion(context, self.recipe, self.steps)
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> CompletionAgent:
-        return CompletionAgent(load_model(run, "best", device), self.steps)
+        return CompletionAgent(load_model(run, "best", device), self.steps, data=run.read_config().get("data"))
 
 
 @register
@@ -119,7 +164,8 @@ class LookAroundPeekSaliency(LookAroundMethod):
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> CompletionAgent:
         model = load_model(run, "best", device)
-        return CompletionAgent(model, policy=PeekSaliency(model.sensor.feat_mean, model.sensor.feat_scale))
+        walk = PeekSaliency(model.sensor.feat_mean, model.sensor.feat_scale)
+        return CompletionAgent(model, policy=walk, data=run.read_config().get("data"))
 
 
 @register
@@ -128,3 +174,12 @@ class LookAround(LookAroundMethod):
     label = "Look-around policy (learned)"
     recipe = Recipe(policy="learned", memory=True, lookahead=False)
     config_class = LookAroundConfig
+
+    def train(self, context: TrainContext) -> None:
+        """As every look-around row, with the reward sidekick where ``sidekick_from`` names one."""
+        config = cast(LookAroundConfig, context.config)
+        informativeness_of = None
+        if config.sidekick_from:
+            sidekick = load_sidekick(config.sidekick_from, context.data_sha256, context.device)
+            informativeness_of = partial(view_informativeness, sidekick)
+        fit_completion(context, self.recipe, informativeness_of=informativeness_of)

@@ -1,10 +1,12 @@
-"""Look-around policy (transferred): a recogniser trained on the views a frozen look-around
-policy chooses (lar_cli.training.transfer; ``lar train --method transferred-look-around
---policy-from RUN``, RUN a finished ``look-around`` run on the same data file)."""
+"""Look-around policies transferred to recognition (lar_cli.training.transfer; ``lar train
+--method transferred-look-around --policy-from RUN``, RUN a finished ``look-around`` run on the
+same data file): frozen, the recogniser learns on the views the look-around policy chooses;
+fine-tuned, the recogniser starts from the look-around model and the recognition objective
+trains all of it, its policy included."""
 
 from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
-from lar_cli.training.configs import TransferConfig
+from lar_cli.training.configs import FineTuneConfig, TransferConfig
 from lar_cli.training.loop import Recipe
 
 
@@ -15,4 +17,14 @@ class TransferredLookAround(NeuralMethod):
     group = "transfer"
     recipe = Recipe(policy="transferred", memory=True, lookahead=False)
     config_class = TransferConfig
+    needs = "look-around"
+
+
+@register
+class FineTunedLookAround(NeuralMethod):
+    name = "fine-tuned-look-around"
+    label = "Look-around policy, fine-tuned"
+    group = "transfer"
+    recipe = Recipe(policy="learned", memory=True, lookahead=False)
+    config_class = FineTuneConfig
     needs = "look-around"

@@ -311,21 +311,37 @@ class Decoder(nn.Module):
     completion). p_t is the known pose coordinate (the elevation on a panorama): with the
     motions the aggregate has seen, it places the episode's views on the grid's known axis.
 
-    The targets' recipe (the training views' mean and spread, a projection onto their main
-    directions, an overall scale) is kept as buffers, saved with the weights, so that a run
-    computes the very targets it was trained for on any split.
+    ``target`` says what a view's target is. "features": its feature vector standardised with
+    the training views' mean and spread, projected onto their main directions and scaled; that
+    recipe is kept as buffers, saved with the weights, so that a run computes the very targets it
+    was trained for on any split. "pixels": its thumbnail (h, w, C) uint8 as D = h * w * C
+    numbers in [0, 1], a fixed recipe with no buffer.
     """
 
-    def __init__(self, hidden: int, proprio_dim: int, n_views: int, view_dim: int, feature_dim: int, width: int = 512):
+    TARGETS = ("features", "pixels")
+
+    def __init__(
+        self,
+        hidden: int,
+        proprio_dim: int,
+        n_views: int,
+        view_dim: int,
+        feature_dim: int,
+        width: int = 512,
+        target: str = "features",
+    ):
         super().__init__()
-        self.n_views, self.view_dim = n_views, view_dim
+        if target not in self.TARGETS:
+            raise ValueError(f"target must be one of {self.TARGETS}, not {target!r}")
+        self.n_views, self.view_dim, self.target = n_views, view_dim, target
         self.net = nn.Sequential(
             nn.Linear(hidden + proprio_dim, width), nn.ReLU(), nn.Linear(width, n_views * view_dim)
         )
-        self.register_buffer("target_mean", torch.zeros(feature_dim))
-        self.register_buffer("target_scale", torch.ones(feature_dim))
-        self.register_buffer("target_basis", torch.eye(feature_dim, view_dim))
-        self.register_buffer("target_norm", torch.ones(()))
+        if target == "features":
+            self.register_buffer("target_mean", torch.zeros(feature_dim))
+            self.register_buffer("target_scale", torch.ones(feature_dim))
+            self.register_buffer("target_basis", torch.eye(feature_dim, view_dim))
+            self.register_buffer("target_norm", torch.ones(()))
 
     def forward(self, a: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """(B, T, V, D) completions from aggregates (B, T, H) and proprioception (B, T, P)."""
@@ -333,9 +349,31 @@ class Decoder(nn.Module):
         return out.view(*a.shape[:-1], self.n_views, self.view_dim)
 
     def targets(self, views: torch.Tensor) -> torch.Tensor:
-        """The targets (..., D) of feature vectors (..., F): standardised, projected, scaled."""
+        """The targets (..., D) of views: feature vectors (..., F) standardised, projected and
+        scaled; or, for pixels, thumbnails (..., h, w, C) uint8 flattened and divided by 255."""
+        if self.target == "pixels":
+            flat = views.flatten(-3)
+            if flat.shape[-1] != self.view_dim:
+                raise ValueError(f"thumbnails of {flat.shape[-1]} numbers for a decoder of {self.view_dim}")
+            return flat.float() / 255.0
         standard = (views.float() - self.target_mean) * self.target_scale
         return standard @ self.target_basis * self.target_norm
+
+
+class Critic(nn.Module):
+    """CRITIC (look-around): V(a_t, p_t), the error a policy is expected to remove from choice
+    t + 1 to the end of the episode, learned by regression on what it did remove; the actor's
+    REINFORCE advantage is the removal less this value (the papers' critic baseline), which,
+    unlike the batch's mean, can tell a start from which much can be learned from one from
+    which little can."""
+
+    def __init__(self, hidden: int, proprio_dim: int, width: int = 128):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(hidden + proprio_dim, width), nn.ReLU(), nn.Linear(width, 1))
+
+    def forward(self, a: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """(B, K) values from aggregates (B, K, H) and proprioception (B, K, P)."""
+        return self.net(torch.cat([a, proprio], dim=-1)).squeeze(-1)
 
 
 class Lookahead(nn.Module):

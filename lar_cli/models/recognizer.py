@@ -17,7 +17,7 @@ from torch import nn
 from torch.distributions import Categorical
 
 from lar_cli.env import ViewGridEnv
-from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Decoder, Lookahead, Sensor
+from lar_cli.models.parts import Actor, Aggregator, ClassifierBank, Critic, Decoder, Lookahead, Sensor
 from lar_cli.models.walks import OpenLoop, Walk, large_moves, nearest_allowed, random_walk
 
 # "learned" is the ACTOR; "transferred" the policy of a frozen look-around model (the GUIDE);
@@ -96,7 +96,9 @@ class ModelSpec:
     lookahead: bool = False
     n_views: int = 0  # > 0: a DECODER completes the grid's n_views views (look-around)
     view_dim: int = 0  # the size of each view's completion target
+    target: str = "features"  # what the DECODER completes of each view: "features" or "pixels"
     guide: dict[str, Any] | None = None  # policy "transferred": the look-around model's spec
+    critic: bool = False  # a CRITIC of the actor's choices (look-around's critic baseline)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -153,7 +155,7 @@ class ActiveRecognizer(nn.Module):
         self.aggregator = Aggregator(spec.hidden, spec.cell)
         self.classifier = ClassifierBank(spec.hidden, spec.n_classes, spec.n_steps) if spec.n_classes else None
         self.decoder = (
-            Decoder(spec.hidden, spec.proprio_dim, spec.n_views, spec.view_dim, spec.feature_dim)
+            Decoder(spec.hidden, spec.proprio_dim, spec.n_views, spec.view_dim, spec.feature_dim, target=spec.target)
             if spec.n_views
             else None
         )
@@ -163,6 +165,7 @@ class ActiveRecognizer(nn.Module):
             else None
         )
         self.lookahead = Lookahead(spec.hidden, spec.proprio_dim) if spec.lookahead else None
+        self.critic = Critic(spec.hidden, spec.proprio_dim) if spec.critic else None
         if spec.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, not {spec.policy!r}")
         self.guide = self._frozen_guide(spec.guide) if spec.policy == "transferred" else None

@@ -6,11 +6,14 @@ views are best predicted: a dense signal that needs no label and does not fade w
 knows its training scenes by heart. The model is lar's SENSOR, AGGREGATOR and ACTOR with a
 DECODER (:class:`lar_cli.models.parts.Decoder`) that predicts every view after every step.
 
-- **Targets.** A view's target is its feature vector, standardised with the training views' mean
-  and spread, projected onto their ``target_dim`` main directions (principal components of the
-  training views) and scaled so that the training views' targets have a mean square of 1: an
-  error of 1 (1000 in the table's unit, the papers' MSE x 1000) is that of predicting the average
-  view. The papers complete 32 x 32 pixels of a 4 x 8 grid; features serve every file lar makes.
+- **Targets.** ``target`` (CompletionConfig) says what they are; ``auto`` is pixels where the data
+  file stores thumbnails, else features. *Pixels*, the papers' (32 x 32 pixels of a 4 x 8 grid):
+  a view's target is its thumbnail, h x w x C numbers in [0, 1] (uint8 / 255), so the error x 1000
+  is the papers' per-pixel MSE x 1000. *Features*: a view's target is its feature vector,
+  standardised with the training views' mean and spread, projected onto their ``target_dim`` main
+  directions (principal components of the training views) and scaled so that the training views'
+  targets have a mean square of 1: an error of 1 (1000 in the table's unit) is that of predicting
+  the average view.
 - **The frame.** Where the agent cannot know its azimuth (a panorama: the azimuth wraps and is
   not proprioceptive), the grid is completed in the episode's own frame, its azimuths counted
   from the first view's; the elevation is known and absolute.
@@ -18,7 +21,8 @@ DECODER (:class:`lar_cli.models.parts.Decoder`) that predicts every view after e
   the actor by REINFORCE on the reduction of that error from each choice to the end of the
   episode, err_t - err_T (the papers reward -err_T; err_t is known before choice t, so it is a
   baseline that leaves the gradient unbiased), less the mean of the other episodes of the batch
-  (the papers' average-reward baseline, leave-one-out so it stays unbiased); an entropy bonus on
+  (the papers' average-reward baseline, leave-one-out so it stays unbiased) or a learned CRITIC's
+  value of the choice (the papers' other baseline); an entropy bonus on
   request; and the one-step teacher (a demo sidekick, :mod:`lar_cli.training.teacher`) on request.
 - **Metric.** As the papers: views seen so far are pasted into the completion (they are known),
   the error is averaged over all views of the grid, after each step.
@@ -26,13 +30,18 @@ DECODER (:class:`lar_cli.models.parts.Decoder`) that predicts every view after e
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, cast
 
+import h5py
+import numpy as np
 import torch
 
+from lar_cli.core.errors import LarError, file_error
 from lar_cli.data.statistics import view_statistics
-from lar_cli.data.viewgrid import SplitData
+from lar_cli.data.viewgrid import SplitData, decode_bytes, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, Trajectory
 from lar_cli.models.parts import Decoder
@@ -63,7 +72,10 @@ ROWS = 4096  # views per block when fitting or computing targets (bounded memory
 
 
 def fit_targets(decoder: Decoder, split: SplitData) -> None:
-    """Set ``decoder``'s target recipe from the training views (see the module's docstring)."""
+    """Set ``decoder``'s target recipe from the training views (see the module's docstring);
+    pixels have a fixed recipe (/ 255), with nothing to fit."""
+    if decoder.target == "pixels":
+        return
     mean, std = view_statistics(split)
     scale = 1.0 / std.clamp_min(1e-6)
     views = _existing_views(split)
@@ -90,11 +102,89 @@ def _existing_views(split: SplitData) -> torch.Tensor:
 
 
 @torch.no_grad()
-def grid_targets(decoder: Decoder, env: ViewGridEnv) -> torch.Tensor:
-    """Every view's target on ``env``'s split, (N, V, D) float32 on its device."""
-    views = env.feats.reshape(-1, env.feature_dim)
-    blocks = [decoder.targets(views[lo : lo + ROWS]) for lo in range(0, len(views), ROWS)]
+def grid_targets(decoder: Decoder, env: ViewGridEnv, thumbnails: np.ndarray | None = None) -> torch.Tensor:
+    """Every view's target on ``env``'s split, (N, V, D) float32 on its device; a pixel decoder's
+    are made of ``thumbnails``, the split's (N, n_elev, n_azim, h, w, C) uint8 (``/{split}/views``)."""
+    if decoder.target == "pixels":
+        if thumbnails is None:
+            raise LarError("a pixel look-around model's targets are its split's thumbnails, and none were given")
+        if tuple(thumbnails.shape[:3]) != (env.n_instances, env.n_elev, env.n_azim):
+            raise LarError(f"thumbnails of shape {tuple(thumbnails.shape)} for a split of {env.n_instances} grids")
+        views = torch.from_numpy(np.ascontiguousarray(thumbnails)).reshape(-1, *thumbnails.shape[3:])
+    else:
+        views = env.feats.reshape(-1, env.feature_dim)
+    if not len(views):
+        return torch.zeros((env.n_instances, env.n_elev * env.n_azim, decoder.view_dim), device=env.device)
+    blocks = [decoder.targets(views[lo : lo + ROWS].to(env.device)) for lo in range(0, len(views), ROWS)]
     return torch.cat(blocks).view(env.n_instances, env.n_elev * env.n_azim, -1)
+
+
+def completion_target(config: CompletionConfig, thumbnails: np.ndarray | None) -> str:
+    """What the DECODER completes, "pixels" or "features": ``config.target``, where ``auto`` is
+    pixels when the training split's ``thumbnails`` are known (the file stores them)."""
+    if config.target == "pixels" and thumbnails is None:
+        raise LarError("target=pixels completes the views' thumbnails, and this data has none")
+    return "pixels" if config.target != "features" and thumbnails is not None else "features"
+
+
+def read_thumbnails(path: str | Path, split: str) -> np.ndarray:
+    """All the thumbnails of a split of a view-grid file, (N, n_elev, n_azim, h, w, C) uint8."""
+    grid = open_viewgrid(path, (split,))
+    if not grid.has_views:
+        raise file_error(path, f"/{split}/views: this file stores no thumbnails")
+    with h5py.File(path, "r") as handle:
+        return handle[f"{split}/views"][()]
+
+
+def with_thumbnails(context: TrainContext) -> TrainContext:
+    """``context`` with its training and validation splits' thumbnails, read from the run's data
+    file, where its config's target completes them (pixels; auto on a file that stores them);
+    unchanged otherwise. target=pixels on a file without thumbnails: one line naming the file."""
+    config = cast(CompletionConfig, context.config)
+    if config.target == "features" or (context.train.views is not None and context.val.views is not None):
+        return context
+    data = context.run.read_config().get("data") if context.run.config_path.is_file() else None
+    if data is not None and open_viewgrid(data, ("train", "val")).has_views:
+        train, val = (replace(getattr(context, s), views=read_thumbnails(data, s)) for s in ("train", "val"))
+        return replace(context, train=train, val=val)
+    if config.target == "pixels":
+        where = data if data is not None else context.run.path
+        raise file_error(
+            where,
+            "stores no view thumbnails, which target=pixels completes (prepare it with --thumbnails, or use"
+            " target=features)",
+        )
+    return context
+
+
+def env_thumbnails(path: str | Path, env: ViewGridEnv) -> np.ndarray:
+    """The thumbnails of the split of the view-grid file ``path`` that ``env`` was made from:
+    the one whose instances' ids (and, where several splits agree on them, features) are the
+    environment's (what a pixel look-around agent is scored on, when it is handed an environment
+    alone)."""
+    path = Path(path)
+    if not path.is_file():
+        raise file_error(
+            path,
+            "not found: a pixel look-around run reads its targets, the views' thumbnails, from the data file"
+            " it was trained on",
+        )
+    with h5py.File(path, "r") as handle:
+        same = [
+            split
+            for split in ("test", "val", "train")
+            if split in handle
+            and len(handle[f"{split}/ids"]) == env.n_instances
+            and [decode_bytes(x) for x in handle[f"{split}/ids"][()]] == env.ids
+        ]
+        if len(same) > 1:
+            feats = env.feats.cpu().numpy()
+            same = [split for split in same if np.array_equal(handle[f"{split}/feats"][()], feats)]
+    if not same:
+        raise file_error(
+            path, "holds no split with the instances being scored; a pixel look-around run reads their thumbnails there"
+        )
+    return read_thumbnails(path, same[0])
 
 
 def relative_azimuth(env: ViewGridEnv) -> bool:
@@ -146,6 +236,30 @@ def pasted(completion: torch.Tensor, truth: Truth, seen: torch.Tensor) -> torch.
     return torch.where(seen[..., None], truth.targets[:, None], completion)
 
 
+@torch.no_grad()
+def completed_grid(
+    model: ActiveRecognizer,
+    env: ViewGridEnv,
+    targets: torch.Tensor,
+    instances: torch.Tensor,
+    starts: torch.Tensor,
+    T: int,
+    greedy: bool,
+    generator: torch.Generator,
+    policy: Any = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The completion of each episode after its last step, seen views pasted in, in the grid's own
+    cells (the episode's frame undone), (B, V, D), and the poses visited, (B, T, 2): the same
+    episodes as :func:`completion_error_per_step`'s from the same generator (what ``lar show``
+    draws)."""
+    with evaluation_mode(model):
+        traj = model.rollout(env, instances, starts, T, greedy, generator, policy)
+        truth = episode_truth(env, targets, instances, starts)
+        last = pasted(model.complete(traj), truth, seen_views(env.cell(traj.poses), truth.frame))[:, -1]
+    grid = torch.empty_like(last).scatter_(1, truth.frame[..., None].expand_as(last), last)
+    return grid, traj.poses
+
+
 # ---------------------------------------------------------------------------------------- loss
 
 
@@ -158,6 +272,7 @@ class CompletionLosses:
     reinforce: float
     teacher: float
     reward: float  # mean REINFORCE return of the batch (error reduction, per element)
+    critic: float  # the CRITIC's squared error (0 without one)
     errors: torch.Tensor  # (B, T) detached
 
 
@@ -174,14 +289,25 @@ def completion_loss(
     entropy: float = 0.0,
     teacher: float = 0.0,
     teacher_moves: torch.Tensor | None = None,
+    bonus: torch.Tensor | None = None,
 ) -> CompletionLosses:
-    """Reconstruction + REINFORCE (+ entropy bonus, + the teacher's cross-entropy) for one batch."""
+    """Reconstruction + REINFORCE (+ entropy bonus, + the teacher's cross-entropy) for one batch;
+    the REINFORCE baseline is the CRITIC's value where the model has one, else the batch's mean.
+    ``bonus`` (B, T-1): a reward sidekick's extra reward for views 2..T (:func:`view_bonus`)."""
     errors = completion_errors(model.complete(traj), truth)  # (B, T)
     reconstruction = errors.sum(dim=1).mean()
-    total, reinforce, imitation, reward = reconstruction, 0.0, 0.0, 0.0
+    total, reinforce, imitation, reward, critic = reconstruction, 0.0, 0.0, 0.0, 0.0
     if traj.move_log_probs is not None and traj.move_log_probs.shape[1]:
         gains = (errors[:, :-1] - errors[:, -1:]).detach()  # error removed from each choice to the end
-        advantage = (gains - leave_one_out_mean(gains)) * reward_scale
+        if bonus is not None:  # and the bonus of every view from each choice to the end
+            gains = gains + bonus.flip(1).cumsum(dim=1).flip(1)
+        if model.critic is None:
+            baseline = leave_one_out_mean(gains)
+        else:
+            values = model.critic(traj.aggregates[:, :-1].detach(), traj.proprio[:, :-1])
+            regression = (values - gains).pow(2).mean()
+            total, critic, baseline = total + regression, float(regression.detach()), values.detach()
+        advantage = (gains - baseline) * reward_scale
         rl = -(traj.move_log_probs * advantage).sum(dim=1).mean()
         total = total + rl
         if entropy:
@@ -191,7 +317,9 @@ def completion_loss(
             total = total + teacher * ce
             imitation = float(ce.detach())
         reinforce, reward = float(rl.detach()), float(gains[:, 0].mean())
-    return CompletionLosses(total, float(reconstruction.detach()), reinforce, imitation, reward, errors.detach())
+    return CompletionLosses(
+        total, float(reconstruction.detach()), reinforce, imitation, reward, critic, errors.detach()
+    )
 
 
 def completion_score(model: ActiveRecognizer, env: ViewGridEnv, truth: Truth) -> BranchScore:
@@ -204,6 +332,25 @@ def completion_score(model: ActiveRecognizer, env: ViewGridEnv, truth: Truth) ->
         return -completion_errors(model.decoder(aggregates, proprio), truth)  # (N, M)
 
     return score
+
+
+def view_bonus(
+    informativeness: torch.Tensor, env: ViewGridEnv, instances: torch.Tensor, poses: torch.Tensor
+) -> torch.Tensor:
+    """(B, T-1): the reward sidekick's bonus for views 2..T of each episode, the informativeness
+    (N, C) of each view (:func:`lar_cli.training.sidekick.view_informativeness`) where the view
+    is new to the episode (a view seen again teaches nothing)."""
+    cells = env.cell(poses)  # (B, T)
+    same = cells[:, :, None] == cells[:, None, :]  # (B, T, T): view t is view s
+    earlier = torch.ones(same.shape[1:], dtype=torch.bool, device=cells.device).tril(-1)  # s < t
+    new = ~(same & earlier).any(dim=2)
+    return (informativeness[instances[:, None], cells] * new)[:, 1:]
+
+
+def sidekick_weight(config: LookAroundConfig, epoch: int) -> float:
+    """The bonus's weight in epoch ``epoch`` (from 0): ``sidekick``, falling linearly to 0 at
+    epoch ``sidekick_epochs`` (the sidekick teaches early; the task's own reward then rules)."""
+    return config.sidekick * max(0.0, 1.0 - epoch / config.sidekick_epochs)
 
 
 # ------------------------------------------------------------------------------ epochs, validation
@@ -228,10 +375,13 @@ def completion_epoch(
     config: CompletionConfig,
     T: int,
     generator: torch.Generator,
+    informativeness: torch.Tensor | None = None,
+    bonus_weight: float = 0.0,
 ) -> dict[str, Any]:
-    """One epoch over the training scenes (see :func:`lar_cli.training.loop.training_batches`)."""
+    """One epoch over the training scenes (see :func:`lar_cli.training.loop.training_batches`);
+    ``informativeness`` (N, C) and ``bonus_weight``: the reward sidekick's (:func:`view_bonus`)."""
     model.train()
-    sums = {"loss": 0.0, "reconstruction": 0.0, "reinforce": 0.0, "teacher": 0.0, "reward": 0.0}
+    sums = {"loss": 0.0, "reconstruction": 0.0, "reinforce": 0.0, "teacher": 0.0, "reward": 0.0, "critic": 0.0}
     errors = torch.zeros(T, device=env.device)
     moves = torch.zeros(env.n_moves, dtype=torch.long, device=env.device)
     policy = config if isinstance(config, LookAroundConfig) else None  # a walk has no actor options
@@ -243,10 +393,15 @@ def completion_epoch(
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
         truth = episode_truth(env, targets, instances, starts)
         taught = teacher_moves(model, env, instances, traj, completion_score(model, env, truth)) if teaching else None
-        losses = completion_loss(model, traj, truth, **policy_options(policy, teaching), teacher_moves=taught)
+        bonus = None
+        if informativeness is not None and bonus_weight > 0 and T > 1:
+            bonus = bonus_weight * view_bonus(informativeness, env, instances, traj.poses)
+        losses = completion_loss(
+            model, traj, truth, **policy_options(policy, teaching), teacher_moves=taught, bonus=bonus
+        )
         sums["loss"] += sgd_step(optimizer, losses.total, actor, clip, n_batches + 1)
         n_batches += 1
-        for key in ("reconstruction", "reinforce", "teacher", "reward"):
+        for key in ("reconstruction", "reinforce", "teacher", "reward", "critic"):
             sums[key] += getattr(losses, key)
         errors += losses.errors.mean(dim=0)
         moves += torch.bincount(traj.moves.reshape(-1), minlength=env.n_moves)
@@ -288,36 +443,58 @@ def completion_error_per_step(
 # --------------------------------------------------------------------------------------- fitting
 
 
-def completion_spec(recipe: Recipe, config: CompletionConfig, env: ViewGridEnv, T: int) -> ModelSpec:
+def completion_spec(
+    recipe: Recipe, config: CompletionConfig, env: ViewGridEnv, T: int, thumbnails: np.ndarray | None = None
+) -> ModelSpec:
     """The look-around architecture: :func:`~lar_cli.training.loop.build_spec`'s, with no
     classifiers but a DECODER of every view, which reads the known pose coordinate
-    (proprioception) unless a learned policy's ``proprio`` turns it off."""
+    (proprioception) unless a learned policy's ``proprio`` turns it off; it completes each view's
+    pixels (h * w * C numbers) or its features (``target_dim``), as :func:`completion_target`
+    says from the training split's ``thumbnails``."""
     proprio = not isinstance(config, ActorConfig) or config.proprio
+    target = completion_target(config, thumbnails)
+    pixels = thumbnails is not None and target == "pixels"
     return replace(
         build_spec(recipe, config, env, T),
         n_classes=0,
         proprio_dim=env.proprio_dim if proprio else 0,
         n_views=env.n_elev * env.n_azim,
-        view_dim=min(config.target_dim, env.feature_dim),
+        view_dim=int(np.prod(thumbnails.shape[3:])) if pixels else min(config.target_dim, env.feature_dim),
+        target=target,
+        critic=isinstance(config, LookAroundConfig) and config.baseline == "critic",
     )
 
 
-def fit_completion(context: TrainContext, recipe: Recipe, T: int | None = None) -> None:
+def fit_completion(
+    context: TrainContext,
+    recipe: Recipe,
+    T: int | None = None,
+    informativeness_of: Callable[[ViewGridEnv, np.ndarray | None], torch.Tensor] | None = None,
+) -> None:
     """Train a look-around model into ``context.run`` (``T``: its episode length, when it is not
-    the run's, as for the one-view control), continuing from its last checkpoint if any."""
+    the run's, as for the one-view control), continuing from its last checkpoint if any;
+    ``informativeness_of(env, thumbnails)``: a reward sidekick's view scores of the training scenes."""
     config = cast(CompletionConfig, context.config)
     T = context.T if T is None else T
+    context = with_thumbnails(context)  # pixel targets: the splits' thumbnails (before anything starts)
     generator = start(context)
     env = ViewGridEnv(context.train, context.meta, device=context.device)
     val_env = ViewGridEnv(context.val, context.meta, device=context.device)
-    model = ActiveRecognizer(completion_spec(recipe, config, env, T)).to(context.device)
+    model = ActiveRecognizer(completion_spec(recipe, config, env, T, context.train.views)).to(context.device)
     optimizer = make_optimizer(model, config)
     if not context.run.has_checkpoint("last"):  # a resumed run restores them
         model.sensor.set_standardisation(*view_statistics(context.train))
         fit_targets(model.decoder, context.train)
     state = resume(context, model, optimizer, generator)
-    train_targets, val_targets = grid_targets(model.decoder, env), grid_targets(model.decoder, val_env)
+    train_targets = grid_targets(model.decoder, env, context.train.views)
+    val_targets = grid_targets(model.decoder, val_env, context.val.views)
     val_instances, val_starts = validation_episodes(context, val_env)
+    informativeness = None if informativeness_of is None else informativeness_of(env, context.train.views)
+
+    def train_one() -> dict[str, Any]:
+        weight = sidekick_weight(config, state["epoch"]) if informativeness is not None else 0.0
+        record = completion_epoch(model, optimizer, env, train_targets, config, T, generator, informativeness, weight)
+        return record if informativeness is None else {**record, "sidekick_weight": weight}
 
     def validate(record: dict[str, Any], _epoch: int) -> None:
         episode_generator = torch.Generator(context.device).manual_seed(context.seed)
@@ -332,7 +509,7 @@ def fit_completion(context: TrainContext, recipe: Recipe, T: int | None = None) 
         optimizer,
         generator,
         state,
-        lambda: completion_epoch(model, optimizer, env, train_targets, config, T, generator),
+        train_one,
         validate,
         ERROR,
     )

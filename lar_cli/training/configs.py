@@ -35,6 +35,9 @@ from lar_cli.training.objective import BASELINES
 from lar_cli.training.space import Choice, LogUniform, Range, Uniform
 
 KINDS = ("sun360", "germs")
+OPTIMIZERS = ("sgd", "adam")
+LOOK_AROUND_BASELINES = ("batch", "critic")
+COMPLETION_TARGETS = ("auto", "features", "pixels")
 TRUE_WORDS = ("true", "1", "yes", "on")
 FALSE_WORDS = ("false", "0", "no", "off")
 
@@ -203,9 +206,14 @@ class NeuralConfig(Config):
     )
     dropout: float = option(0.0, "dropout after the sensor's merge layer", bound=PROBABILITY, space=Uniform(0.0, 0.6))
     view_dropout: float = option(0.0, "dropout on the input feature vector", bound=PROBABILITY, space=Uniform(0.0, 0.5))
-    lr: float = option(1.4e-2, "SGD learning rate", bound=NON_NEGATIVE, space=LogUniform(1e-3, 5e-2))
-    momentum: float = option(0.9, "SGD momentum (its buffers survive --resume)", bound=NON_NEGATIVE)
-    weight_decay: float = option(5e-3, "SGD weight decay", bound=NON_NEGATIVE, space=LogUniform(1e-5, 1e-2))
+    optimizer: str = option(
+        "sgd",
+        "sgd (with momentum: the paper's) or adam (the look-around papers'); its state survives --resume",
+        choices=OPTIMIZERS,
+    )
+    lr: float = option(1.4e-2, "learning rate", bound=NON_NEGATIVE, space=LogUniform(1e-3, 5e-2))
+    momentum: float = option(0.9, "SGD momentum (adam: unused)", bound=NON_NEGATIVE)
+    weight_decay: float = option(5e-3, "L2 weight decay", bound=NON_NEGATIVE, space=LogUniform(1e-5, 1e-2))
     batch_size: int = option(128, "episodes per SGD step", bound=BATCH, space=Choice((32, 64, 128)))
     max_epochs: int = option(60, "at most this many epochs", bound=POSITIVE)
     min_epoch_episodes: int = option(
@@ -290,27 +298,54 @@ class PolicyConfig(ActorConfig):
 
 @dataclass(frozen=True)
 class TransferConfig(MemoryConfig):
-    """Recognition whose moves come from a trained look-around policy, frozen (lar_cli.training.transfer)."""
+    """Recognition whose moves come from a trained look-around policy (lar_cli.training.transfer)."""
 
-    policy_from: str = option(
-        "", "the look-around run whose policy chooses the views (lar train --policy-from RUN; it stays frozen)"
-    )
+    policy_from: str = option("", "the look-around run whose policy is transferred (lar train --policy-from RUN)")
+
+
+@dataclass(frozen=True)
+class FineTuneConfig(PolicyConfig, TransferConfig):
+    """Recognition whose SENSOR, AGGREGATOR and ACTOR start as a look-around run's and are
+    fine-tuned by the recognition objective (the active RNN's options, and ``policy_from``)."""
 
 
 @dataclass(frozen=True)
 class CompletionConfig(MemoryConfig):
     """The look-around task (lar_cli.training.completion): what each view's target is."""
 
+    target: str = option(
+        "features",
+        "what is completed of each view: features, pixels (its thumbnail in [0, 1], the papers' target;"
+        " a decoder of V x h x w x C outputs), or auto (pixels where the data file stores thumbnails)",
+        choices=COMPLETION_TARGETS,
+    )
     target_dim: int = option(
         32,
-        "size of each view's completion target: its standardised features' leading principal components",
+        "features: size of each view's completion target, its standardised features' leading principal components",
         bound=POSITIVE,
     )
 
 
 @dataclass(frozen=True)
 class LookAroundConfig(ActorConfig, CompletionConfig):
-    """The look-around task with a learned policy."""
+    """The look-around task with a learned policy: the baseline of its REINFORCE reward."""
+
+    baseline: str = option(
+        "batch",
+        "REINFORCE baseline: batch (the papers' average reward, leave-one-out) or critic (a learned "
+        "value of each choice, regressed on the error it removed)",
+        choices=LOOK_AROUND_BASELINES,
+        space=Choice(LOOK_AROUND_BASELINES),
+    )
+    sidekick_from: str = option(
+        "",
+        "a finished look-around-one-view run on the same file: the reward sidekick that scores each "
+        "training view by how well it alone completes its scene ('': none)",
+    )
+    sidekick: float = option(
+        1.0, "weight of the sidekick's bonus for a new view (with sidekick_from)", bound=NON_NEGATIVE
+    )
+    sidekick_epochs: int = option(10, "the sidekick's weight falls linearly to 0 over these epochs", bound=POSITIVE)
 
 
 @dataclass(frozen=True)
@@ -366,8 +401,9 @@ FAMILIES: dict[str, type[Config]] = {
         LookaheadConfig,
         TransferConfig,
         CompletionConfig,
+        LookAroundConfig,
         PriorConfig,
-    )  # LookAroundConfig adds no option of its own: ActorConfig's and CompletionConfig's tables hold it
+    )  # FineTuneConfig adds no option of its own: PolicyConfig's and TransferConfig's tables hold it
 }
 
 

@@ -34,7 +34,7 @@ from lar_cli.training.context import TrainContext
 from lar_cli.training.objective import hybrid_loss
 from lar_cli.training.open_loop import choose_open_loop, searches_after
 from lar_cli.training.teacher import recognition_score, teacher_moves
-from lar_cli.training.transfer import load_guide
+from lar_cli.training.transfer import load_guide, start_from_look_around
 
 EVAL_BATCH = 2048  # episodes per forward pass when measuring accuracy (bounded memory)
 
@@ -271,8 +271,8 @@ def load_model(run: RunDir, name: str = "best", device: str = "cpu") -> ActiveRe
     return model.eval()
 
 
-def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim.SGD:
-    """SGD with momentum and weight decay, created once per run (its momentum is checkpointed).
+def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim.Optimizer:
+    """SGD with momentum (or Adam) and weight decay, created once per run (its state is checkpointed).
 
     The actor gets its own parameter group when ``actor_lr`` scales its learning rate (see
     ActorConfig). ``fused``: one kernel over all parameters, where ``foreach`` falls back to
@@ -287,6 +287,8 @@ def make_optimizer(model: ActiveRecognizer, config: NeuralConfig) -> torch.optim
             {"params": [p for p in model.trainable_parameters() if id(p) not in actor]},
             {"params": list(model.actor.parameters()), "lr": config.lr * scale},
         ]
+    if config.optimizer == "adam":
+        return torch.optim.Adam(groups, lr=config.lr, weight_decay=config.weight_decay, fused=True)
     return torch.optim.SGD(
         groups,
         lr=config.lr,
@@ -404,13 +406,16 @@ def fit(context: TrainContext, recipe: Recipe) -> None:
     env = ViewGridEnv(context.train, context.meta, device=device)
     val_env = ViewGridEnv(context.val, context.meta, device=device)
     guide = load_guide(config.policy_from, context.data_sha256) if isinstance(config, TransferConfig) else None
-    model = ActiveRecognizer(build_spec(recipe, config, env, T, guide and guide["spec"])).to(device)
+    frozen = guide is not None and recipe.policy == "transferred"  # else fine-tuned from it
+    model = ActiveRecognizer(build_spec(recipe, config, env, T, guide["spec"] if frozen else None)).to(device)
     optimizer = make_optimizer(model, config)
     if not run.has_checkpoint("last"):  # a resumed run restores them
         if config.standardise:
             model.sensor.set_standardisation(*view_statistics(context.train))
-        if guide is not None:
+        if frozen:
             model.guide.load_state_dict(guide["model"])
+        elif guide is not None:
+            start_from_look_around(model, guide, config.policy_from)
     state = resume(context, model, optimizer, generator)
     majority = int(torch.bincount(env.labels, minlength=env.n_classes).argmax())
     val_instances, val_starts = validation_episodes(context, val_env)

@@ -6,17 +6,22 @@ the look-around model chooses the views and a recogniser names the scene. Here t
 run's whole model is the recogniser's GUIDE (:class:`lar_cli.models.recognizer.GuideWalk`): it is
 copied into the recognition model, frozen, and its greedy moves drive the episodes on which the
 recogniser's sensor, aggregator and classifiers are trained and evaluated, so the policy is
-bit for bit the look-around run's.
+bit for bit the look-around run's. Fine-tuned, the recognition model starts as the look-around
+model (its SENSOR, AGGREGATOR and ACTOR: :func:`start_from_look_around`) and the recognition
+objective trains all of it, the policy included.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from torch import nn
+
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.runs import RunDir
 
 GUIDES = ("look-around",)  # the methods whose runs hold a look-around policy to transfer
+SHARED_PARTS = ("sensor", "aggregator", "actor")  # what a fine-tuned recogniser starts from
 
 
 def load_guide(policy_from: str, data_sha256: str) -> dict[str, Any]:
@@ -35,3 +40,17 @@ def load_guide(policy_from: str, data_sha256: str) -> dict[str, Any]:
     if config.get("data_sha256") != data_sha256:
         raise file_error(run.path, "was trained on another data file (sha256 differs): its policy knows other scenes")
     return run.load_checkpoint("best")
+
+
+def start_from_look_around(model: nn.Module, guide: dict[str, Any], policy_from: str) -> None:
+    """Copy the look-around checkpoint ``guide``'s SENSOR, AGGREGATOR and ACTOR into ``model``."""
+    for part in SHARED_PARTS:
+        prefix = f"{part}."
+        weights = {key[len(prefix) :]: value for key, value in guide["model"].items() if key.startswith(prefix)}
+        try:
+            getattr(model, part).load_state_dict(weights)
+        except (AttributeError, RuntimeError):
+            raise file_error(
+                policy_from,
+                f"its {part} does not fit this run's: train both with the same hidden, motion_dim, cell and proprio",
+            ) from None

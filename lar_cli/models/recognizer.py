@@ -99,6 +99,7 @@ class ModelSpec:
     target: str = "features"  # what the DECODER completes of each view: "features" or "pixels"
     guide: dict[str, Any] | None = None  # policy "transferred": the look-around model's spec
     critic: bool = False  # a CRITIC of the actor's choices (look-around's critic baseline)
+    decoder_width: int = 512  # the DECODER's hidden layer
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -155,7 +156,15 @@ class ActiveRecognizer(nn.Module):
         self.aggregator = Aggregator(spec.hidden, spec.cell)
         self.classifier = ClassifierBank(spec.hidden, spec.n_classes, spec.n_steps) if spec.n_classes else None
         self.decoder = (
-            Decoder(spec.hidden, spec.proprio_dim, spec.n_views, spec.view_dim, spec.feature_dim, target=spec.target)
+            Decoder(
+                spec.hidden,
+                spec.proprio_dim,
+                spec.n_views,
+                spec.view_dim,
+                spec.feature_dim,
+                spec.decoder_width,
+                spec.target,
+            )
             if spec.n_views
             else None
         )

@@ -462,6 +462,7 @@ def completion_spec(
         view_dim=int(np.prod(thumbnails.shape[3:])) if pixels else min(config.target_dim, env.feature_dim),
         target=target,
         critic=isinstance(config, LookAroundConfig) and config.baseline == "critic",
+        decoder_width=config.decoder_width,
     )
 
 

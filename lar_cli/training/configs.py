@@ -319,6 +319,11 @@ class CompletionConfig(MemoryConfig):
         " a decoder of V x h x w x C outputs), or auto (pixels where the data file stores thumbnails)",
         choices=COMPLETION_TARGETS,
     )
+    decoder_width: int = option(
+        512,
+        "width of the DECODER's hidden layer (its output layer, width x views x target size, is most of its cost)",
+        bound=POSITIVE,
+    )
     target_dim: int = option(
         32,
         "features: size of each view's completion target, its standardised features' leading principal components",

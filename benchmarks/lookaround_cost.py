@@ -7,12 +7,13 @@ on random moves (the same episodes, plus the DECODER of all 144 views' targets a
 alternating their epochs so both see the same load on a shared machine. Prints the median
 seconds per epoch of each and the ratio.
 
-    PYTHONPATH=$PWD python benchmarks/lookaround_cost.py [--epochs 3] [--threads 1]
+    PYTHONPATH=$PWD python benchmarks/lookaround_cost.py [--epochs 3] [--threads 1] [--decoder-width 256 --target-dim 16]
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 import torch
 
@@ -37,10 +38,11 @@ def recognition(env: ViewGridEnv):
     return timed(lambda: train_epoch(model, optimizer, env, config, 5, 0, generator))
 
 
-def look_around(env: ViewGridEnv, split):
-    """One epoch of a fresh look-around model on random moves, as a call that returns its seconds."""
+def look_around(env: ViewGridEnv, split, **options):
+    """One epoch of a fresh look-around model on random moves (``options``: CompletionConfig's,
+    e.g. a smaller decoder), as a call that returns its seconds."""
     torch.manual_seed(0)
-    config = CompletionConfig.for_kind("sun360")
+    config = replace(CompletionConfig.for_kind("sun360"), **options)
     model = ActiveRecognizer(completion_spec(RANDOM, config, env, 5))
     fit_targets(model.decoder, split)
     targets = grid_targets(model.decoder, env)
@@ -54,17 +56,26 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=300)
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--decoder-width", type=int, default=256, help="the smaller decoder's hidden layer")
+    parser.add_argument("--target-dim", type=int, default=16, help="the smaller decoder's target size")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     split, meta = random_panorama_grid(args.scenes, 388, 10, 5)
     env = ViewGridEnv(split, meta)
+    smaller = {"decoder_width": args.decoder_width, "target_dim": args.target_dim}
     medians = alternating_medians(
-        {"recognition": recognition(env), "look-around": look_around(env, split)}, args.epochs
+        {
+            "recognition": recognition(env),
+            "look-around": look_around(env, split),
+            "smaller": look_around(env, split, **smaller),
+        },
+        args.epochs,
     )
     print(f"{args.scenes} scenes, {env.n_moves} moves, T = 5, {args.epochs} epochs each, {args.threads} thread(s)\n")
     rows = {
         "recognition, random-recurrent (baseline)": medians["recognition"],
         "look-around on random moves (look-around-random)": medians["look-around"],
+        f"the same, decoder_width={args.decoder_width}, target_dim={args.target_dim}": medians["smaller"],
     }
     print(ratio_table("training epoch", rows))
 

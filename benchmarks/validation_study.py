@@ -79,14 +79,10 @@ def main() -> None:
         for name, sets in variants:
             for seed in range(args.seeds):
                 out = args.out / data.stem / name / f"seed{seed}"
-                policy = (
-                    None
-                    if args.policy_from is None
-                    else args.policy_from / data.stem / args.policy_variant / f"seed{seed}"
-                )
-                runs.append((data, name, seed, sets, out, policy))
+                links = [arg for link in args.link for arg in ("--set", linked(link, data, seed))]
+                runs.append((data, seed, sets + links, out))
     with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(lambda r: train(r[0], args.method, r[2], r[3], r[4], r[5]), runs))
+        list(pool.map(lambda r: train(r[0], args.method, r[1], r[2], r[3]), runs))
     print(f"| data | variant | {args.method}: validation score at T (mean ± s.e.) | best epoch | epochs | seconds |")
     print("|---|---|---|---|---|---|")
     for data in args.data:

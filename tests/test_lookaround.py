@@ -32,14 +32,14 @@ from lar_cli.training.sidekick import view_informativeness
 from tests._train_data import one_row_scenes, one_scene
 from tests.conftest import run_cli, watch_test_split
 
-# Enough for the decoder to learn the one-row scenes (32 SGD steps an epoch) in ~15 s a run.
+# Enough for the decoder to learn the one-row scenes (32 Adam steps an epoch) in ~15 s a run.
 LEARN = (
     "max_epochs=12",
     "hidden=64",
     "motion_dim=8",
     "val_starts=4",
     "min_epoch_episodes=1024",
-    "lr=0.05",
+    "lr=0.01",
     "batch_size=32",
 )
 

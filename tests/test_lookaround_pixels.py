@@ -148,8 +148,7 @@ def test_the_decoder_completes_the_pixels_of_a_grid_it_memorised(one_scene, tmp_
         "patience=20",
         "hidden=64",
         "motion_dim=8",
-        "lr=0.5",  # 10 x the features' test: here the mean view scores 0.08, not the features' 1
-        "weight_decay=0",
+        "lr=0.01",
         "batch_size=8",
         "min_epoch_episodes=256",
         "target=pixels",

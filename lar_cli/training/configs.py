@@ -311,8 +311,18 @@ class FineTuneConfig(PolicyConfig, TransferConfig):
 
 @dataclass(frozen=True)
 class CompletionConfig(MemoryConfig):
-    """The look-around task (lar_cli.training.completion): what each view's target is."""
+    """The look-around task (lar_cli.training.completion): what each view's target is, and the
+    optimiser the papers used (Adam), whose rate and decay were chosen on validation of both
+    built-in sets (docs/lookaround.md, "Choices"): SGD's reached a worse validation error on the
+    SUN360-like set in 4x the epochs."""
 
+    optimizer: str = option(
+        "adam",
+        "sgd (with momentum: the paper's) or adam (the look-around papers')",
+        choices=OPTIMIZERS,
+    )
+    lr: float = option(3e-3, "learning rate", bound=NON_NEGATIVE, space=LogUniform(3e-4, 1e-2))
+    weight_decay: float = option(0.0, "L2 weight decay", bound=NON_NEGATIVE, space=LogUniform(1e-6, 1e-3))
     target: str = option(
         "features",
         "what is completed of each view: features, pixels (its thumbnail in [0, 1], the papers' target;"
@@ -332,7 +342,7 @@ class CompletionConfig(MemoryConfig):
 
 
 @dataclass(frozen=True)
-class LookAroundConfig(ActorConfig, CompletionConfig):
+class LookAroundConfig(CompletionConfig, ActorConfig):
     """The look-around task with a learned policy: the baseline of its REINFORCE reward."""
 
     baseline: str = option(
@@ -429,14 +439,24 @@ def _value_text(value: Any) -> str:
 
 
 def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
-    """(field, type text) of ``cls``'s fields; only those it adds to its base with ``own_only``."""
+    """(field, type text) of ``cls``'s fields; with ``own_only``, only those it adds to its base
+    or declares anew (another default)."""
     hints = get_type_hints(cls)
     inherited = (
-        {f.name for base in cls.__mro__[1:] if hasattr(base, "__dataclass_fields__") for f in fields(base)}
+        {
+            f.name: f.default
+            for base in reversed(cls.__mro__[1:])
+            if hasattr(base, "__dataclass_fields__")
+            for f in fields(base)
+        }
         if own_only
-        else set()
+        else {}
     )
-    return [(f, _type_text(f, hints[f.name])) for f in fields(cls) if f.name not in inherited]
+    return [
+        (f, _type_text(f, hints[f.name]))
+        for f in fields(cls)
+        if f.name not in inherited or inherited[f.name] != f.default
+    ]
 
 
 def options_table(cls: type[Config]) -> str:

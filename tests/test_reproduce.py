@@ -257,6 +257,12 @@ def test_a_method_that_needs_another_run_brings_it_and_trains_after_it(tmp_path)
     too, points the transfer to it, and trains it first."""
     data = toy_grid(tmp_path / "toy.h5")
     assert "look-around" not in rep.training_methods("all")  # Table 1 stays the paper's
+    assert rep.training_methods("transfer") == ["transferred-look-around", "fine-tuned-look-around", "look-around"]
+    everything = rep.training_methods("all,transfer,lookaround")
+    assert set(everything) == set(rep.training_methods("all")) | {
+        "transferred-look-around", "fine-tuned-look-around", "look-around", "look-around-one-view",
+        "look-around-random", "look-around-large-moves",
+    }  # fmt: skip
     assert rep.training_methods("transferred-look-around") == ["transferred-look-around", "look-around"]
     jobs = rep.plan([data], "transferred-look-around", 2, tmp_path / "out")
     needed = {j.seed: j.run_dir for j in jobs if j.method == "look-around"}

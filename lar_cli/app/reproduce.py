@@ -76,23 +76,34 @@ def train_job(job: Job) -> None:
 
 def training_methods(methods: str | Sequence[str]) -> list[str]:
     """The methods to train, in table order: 'all' = Table 1, every recognition method that is
-    neither a readout nor built on another run (the look-around rows are asked for by name).
+    neither a readout nor built on another run; the look-around rows are asked for by name or
+    by group (``all,transfer,lookaround`` trains every row).
 
     A readout method asked for by name is trained through the method it reads; a method that
     needs another's run (:attr:`Method.needs`) brings that method along.
     """
     if methods == "all":
-        return [
-            n
-            for n in method_names()
-            if get_method(n).readout_of is None and get_method(n).task == "recognition" and get_method(n).needs is None
-        ]
+        return list(_members("all"))
     names = [m.strip() for m in ([methods] if isinstance(methods, str) else methods) for m in m.split(",")]
+    names = [member for n in names for member in _members(n)]
     wanted = {get_method(n).readout_of or get_method(n).name for n in names if n}  # get_method rejects unknown names
     if not wanted:
         raise LarError("--methods names no method")
     wanted |= {get_method(n).needs for n in wanted if get_method(n).needs}
     return [n for n in method_names() if n in wanted]
+
+
+def _members(name: str) -> tuple[str, ...]:
+    """The methods a ``--methods`` word stands for: ``all`` (Table 1), a table group's key
+    (``transfer``, ``lookaround``: :attr:`Method.group`), or one method's name."""
+    if name == "all":
+        return tuple(
+            n
+            for n in method_names()
+            if get_method(n).readout_of is None and get_method(n).task == "recognition" and get_method(n).needs is None
+        )
+    group = tuple(n for n in method_names() if get_method(n).group == name)
+    return group or (name,)
 
 
 def _check_resumable(job: Job, data_sha: str, T: int, kind: str) -> None:

@@ -16,7 +16,9 @@ from lar_cli.data.synthetic import LATEST, VERSIONS
     "--methods",
     default="all",
     show_default=True,
-    help="'all' or a comma-separated list of methods (a readout trains the method it reads).",
+    help="'all' (Table 1) or a comma-separated list of methods and groups: transfer (the look-around"
+    " policies transferred to recognition), lookaround (the completion rows); a readout trains the"
+    " method it reads, a transfer the look-around run it needs.",
 )
 @click.option(
     "--out",
@@ -104,6 +106,7 @@ def command(
       lar reproduce sun360.h5 germs.h5 --out table1     # your prepared files
       lar reproduce sun360.h5 --launcher slurm --slurm-partition gpu
       lar reproduce sun360.h5 --tuned tune             # configs chosen by lar tune
+      lar reproduce --methods all,transfer,lookaround    # Table 1, the transferred look-around policies, the completion table
       lar reproduce sun360.h5 --tune 20 --jobs 2       # tune every method first, then train
       lar reproduce sun360.h5 --per-T                  # a run for each column's T
     """

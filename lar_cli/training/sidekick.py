@@ -16,12 +16,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lar_cli.core.errors import LarError, file_error
-from lar_cli.core.runs import RunDir
+from lar_cli.core.errors import LarError
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.completion import completion_error_per_step, grid_targets
 from lar_cli.training.loop import load_model
+from lar_cli.training.transfer import source_run
 
 SIDEKICKS = ("look-around-one-view",)  # the methods whose runs can score the views
 
@@ -29,18 +29,7 @@ SIDEKICKS = ("look-around-one-view",)  # the methods whose runs can score the vi
 def load_sidekick(sidekick_from: str, data_sha256: str, device: str) -> ActiveRecognizer:
     """The best model of the finished one-view run ``sidekick_from``, checked to be trained on
     the same data file."""
-    run = RunDir(sidekick_from)
-    if not run.config_path.is_file():
-        raise LarError(f"{sidekick_from}: not a run directory (sidekick_from wants a look-around-one-view run)")
-    config = run.read_config()
-    if config.get("method") not in SIDEKICKS:
-        raise file_error(
-            run.path, f"is a '{config.get('method')}' run; sidekick_from takes a {' or '.join(SIDEKICKS)} run"
-        )
-    if not run.is_finished():
-        raise file_error(run.path, "run is not finished (train it to the end, or resume it, first)")
-    if config.get("data_sha256") != data_sha256:
-        raise file_error(run.path, "was trained on another data file (sha256 differs): it knows other scenes")
+    run = source_run(sidekick_from, SIDEKICKS, "sidekick_from", data_sha256)
     return load_model(run, "best", device)
 
 

@@ -29,17 +29,23 @@ def load_guide(policy_from: str, data_sha256: str) -> dict[str, Any]:
     ``model``), checked to be a learned look-around policy trained on the same data file."""
     if not policy_from:
         raise LarError("a transferred policy needs its look-around run: --policy-from RUN")
-    run = RunDir(policy_from)
+    return source_run(policy_from, GUIDES, "--policy-from", data_sha256).load_checkpoint("best")
+
+
+def source_run(path: str, methods: tuple[str, ...], option: str, data_sha256: str) -> RunDir:
+    """The run ``path`` that ``option`` names for a run to build on, checked to be a finished run
+    of one of ``methods`` trained on the same data file (the scenes it knows are the new run's)."""
+    run = RunDir(path)
+    if not run.config_path.is_file():
+        raise LarError(f"{path}: not a run directory ({option} takes a {' or '.join(methods)} run)")
     config = run.read_config()
-    if config.get("method") not in GUIDES:
-        raise file_error(
-            run.path, f"is a '{config.get('method')}' run; --policy-from takes a {' or '.join(GUIDES)} run"
-        )
+    if config.get("method") not in methods:
+        raise file_error(run.path, f"is a '{config.get('method')}' run; {option} takes a {' or '.join(methods)} run")
     if not run.is_finished():
         raise file_error(run.path, "run is not finished (train it to the end, or resume it, first)")
     if config.get("data_sha256") != data_sha256:
-        raise file_error(run.path, "was trained on another data file (sha256 differs): its policy knows other scenes")
-    return run.load_checkpoint("best")
+        raise file_error(run.path, "was trained on another data file (sha256 differs): it knows other scenes")
+    return run
 
 
 def start_from_look_around(model: nn.Module, guide: dict[str, Any], policy_from: str) -> None:

@@ -9,7 +9,8 @@ import torch
 from lar_cli.data.motions import block_motions
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
-from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, Trajectory, answer
+from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, answer
+from lar_cli.models.reference import reference_rollout
 from lar_cli.training.objective import hybrid_loss, scale_grad
 
 
@@ -380,39 +381,6 @@ def test_gumbel_sampling_follows_the_distribution_and_the_generator():
     assert torch.equal(draws, draw(0)) and not torch.equal(draws, draw(1))
 
 
-def stepwise_trajectory(model, env, inst, starts, moves, dropout) -> Trajectory:
-    """The episode that took ``moves``, computed step by step with autograd: the straightforward
-    graph that the batched replay must equal (``dropout``: the episode's masks)."""
-    view_mask, merge_mask = dropout
-    table = model.sensor.motion_table(env.motions)
-    state = model.aggregator.initial(len(inst), env.device)
-    cells, aggregates, log_probs, entropy = [env.cell(starts)], [], [], []
-    for t in range(moves.shape[1] + 1):
-        rows = table[0].expand(len(inst), -1)
-        if t:
-            if model.actor is not None:
-                policy = model.actor(aggregates[-1], env.proprio_cells(cells[-1])[:, : model.spec.proprio_dim], None)
-                log_probs.append(policy.log_prob(moves[:, t - 1]))
-                entropy.append(policy.entropy().detach())
-            cells.append(env.move_cells(cells[-1], moves[:, t - 1]))
-            rows = table[moves[:, t - 1] + 1]
-        views = model.sensor.prepare(env.observe_cells(inst, cells[-1]), None if view_mask is None else view_mask[:, t])
-        s = model.sensor(views, rows, None if merge_mask is None else merge_mask[:, t])
-        a, state = model.aggregator(s, state)
-        aggregates.append(a)
-    move_vectors = torch.cat([torch.zeros(len(inst), 1, 2), env.motions[moves].float()], dim=1)
-    proprio = [env.proprio_cells(cell)[:, : model.spec.proprio_dim] for cell in cells]
-    return Trajectory(
-        torch.stack(aggregates, dim=1),
-        env.pose(torch.stack(cells, dim=1)),
-        moves,
-        move_vectors,
-        torch.stack(proprio, dim=1),
-        torch.stack(log_probs, dim=1) if log_probs else None,
-        torch.stack(entropy, dim=1) if entropy else None,
-    )
-
-
 @pytest.mark.parametrize(
     "cell,dropout,policy",
     [
@@ -443,7 +411,7 @@ def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout,
     model.load_state_dict(before)
     torch.manual_seed(7)
     masks = model.sensor.dropout_masks(12, 3, env.device)
-    reference = stepwise_trajectory(model, env, inst, starts, replayed.moves, masks)
+    reference = reference_rollout(model, env, inst, starts, replayed.moves, masks)
     torch.testing.assert_close(replayed.aggregates, reference.aggregates)
     stepwise = gradients(reference)
     assert stepwise.keys() == replayed_grads.keys()

@@ -92,7 +92,8 @@ def bench_googlenet(batch: int, reps: int) -> list[tuple[str, dict]]:
     fp32 loop timed in the same interleaved repetitions."""
     import torch
 
-    from lar_cli.data.features import TorchExtractor, _replace_classifier, build_extractor, build_torchvision_model
+    from lar_cli.data.features import TorchExtractor, build_extractor, build_torchvision_model
+    from lar_cli.data.features.torch_cnn import _replace_classifier
 
     rng = np.random.default_rng(0)
     views = rng.integers(0, 256, size=(batch, 224, 224, 3), dtype=np.uint8)

@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from lar_cli import methods as registry
 from lar_cli.core.provenance import sha256_file
 from lar_cli.core.runs import RunDir
 from lar_cli.data.motions import axis_motions
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta, write_viewgrid
 from lar_cli.env import ViewGridEnv
+from lar_cli.methods import registry
 from lar_cli.methods.base import Method, Rollout
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext

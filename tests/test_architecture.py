@@ -1,7 +1,8 @@
 """Imports run one way (docs/architecture.md): from the CLI down to the data format and the core.
 
 A module may import its own layer and the layers below it, never one above: so a change at the
-bottom (a data format, an error) never needs code at the top, and there is no import cycle.
+bottom (a data format, an error) never needs code at the top. Inside a layer the rule says
+nothing, so the import graph of all modules is checked for cycles too.
 """
 
 from __future__ import annotations
@@ -63,6 +64,110 @@ def test_the_rule_catches_an_upward_import(tmp_path):
     bad.write_text("from lar_cli.methods import get_method\n", encoding="utf-8")
     rank = LAYERS.index("data")
     assert [m for m in lar_imports(bad) if LAYERS.index(layer_of(m)) < rank] == ["lar_cli.methods"]
+
+
+def module_name(path: Path, package: Path = PACKAGE) -> str:
+    """``lar_cli/data/features/weights.py`` -> ``lar_cli.data.features.weights``; a package's
+    ``__init__.py`` is the package itself."""
+    parts = path.relative_to(package.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
+    """Each module of ``package`` -> the modules of it that it imports (function-level too).
+
+    ``from lar_cli.pkg import sub`` where ``sub`` is a module imports ``lar_cli.pkg.sub``, not
+    ``lar_cli.pkg``: a package's ``__init__`` re-exporting its submodules is no cycle. Any other
+    name from ``lar_cli.pkg`` comes from its ``__init__``.
+    """
+    paths = {module_name(path, package): path for path in sorted(package.rglob("*.py"))}
+    top = package.name
+    graph = {}
+    for module, path in paths.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                targets |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == top:
+                for alias in node.names:
+                    sub = f"{node.module}.{alias.name}"
+                    targets.add(sub if sub in paths else node.module)
+        graph[module] = targets & paths.keys()
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str]:
+    """One import cycle as ``[a, b, ..., a]``, or [] where there is none."""
+    done: set[str] = set()
+    path: list[str] = []  # the modules being visited, each importing the next
+
+    def visit(module: str) -> list[str]:
+        if module in path:
+            return path[path.index(module) :] + [module]
+        if module in done:
+            return []
+        path.append(module)
+        for target in sorted(graph[module]):
+            if cycle := visit(target):
+                return cycle
+        path.pop()
+        done.add(module)
+        return []
+
+    for module in sorted(graph):
+        if cycle := visit(module):
+            return cycle
+    return []
+
+
+def test_no_import_cycle():
+    """No module imports itself through others, within a layer or across layers (a lazy,
+    function-level import hides a cycle from Python but not from this check)."""
+    graph = import_graph()
+    assert "lar_cli.data.features" in graph and "lar_cli.data.features.weights" in graph["lar_cli.data.features"]
+    cycle = find_cycle(graph)
+    assert not cycle, "import cycle: " + " -> ".join(cycle)
+
+
+def _plant(root: Path, files: dict[str, str]) -> Path:
+    for name, text in files.items():
+        path = root / "lar_cli" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+    return root / "lar_cli"
+
+
+def test_the_rule_catches_a_planted_cycle(tmp_path):
+    """The check itself: a package's ``__init__`` importing its submodules is no cycle; a
+    submodule importing a name from that ``__init__`` is one, and so is a lazy loop of three."""
+    package = _plant(
+        tmp_path,
+        {
+            "__init__.py": "",
+            "data/__init__.py": "",
+            "data/pkg/__init__.py": "from lar_cli.data.pkg import sub\nfrom lar_cli.data.pkg.sub import f\n",
+            "data/pkg/sub.py": "from lar_cli.data.pkg import other\n\ndef f(): ...\n",
+            "data/pkg/other.py": "import lar_cli\n",
+        },
+    )
+    assert find_cycle(import_graph(package)) == []
+    _plant(tmp_path, {"data/pkg/other.py": "from lar_cli.data.pkg import f\n"})  # f from __init__
+    assert find_cycle(import_graph(package)) == [
+        "lar_cli.data.pkg",
+        "lar_cli.data.pkg.sub",
+        "lar_cli.data.pkg.other",
+        "lar_cli.data.pkg",
+    ]
+    _plant(
+        tmp_path,
+        {
+            "data/pkg/other.py": "",
+            "data/a.py": "from lar_cli.data.b import g\n",
+            "data/b.py": "import lar_cli.data.c\n",
+            "data/c.py": "def h():\n    from lar_cli.data import a\n",
+        },
+    )
+    assert find_cycle(import_graph(package)) == ["lar_cli.data.a", "lar_cli.data.b", "lar_cli.data.c", "lar_cli.data.a"]
 
 
 def test_only_the_cli_imports_click():

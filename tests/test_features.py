@@ -98,12 +98,12 @@ def test_other_torchvision_models_give_their_penultimate_layer(views):
 
 
 def test_precision_choice(tmp_path, monkeypatch):
-    from lar_cli.data import features
+    from lar_cli.data.features import torch_cnn  # resolve_precision looks cpu_flags up there
 
     avx512 = "flags\t\t: fpu sse2 avx2 avx512f avx512dq avx512bw avx512vl\n"
     for flags, expected in ((avx512, "fp32"), (avx512.replace("avx512vl", "avx512vl avx512_bf16"), "bf16")):
         (tmp_path / "cpuinfo").write_text("processor\t: 0\n" + flags)
-        monkeypatch.setattr(features, "cpu_flags", lambda path=tmp_path / "cpuinfo": cpu_flags(path))
+        monkeypatch.setattr(torch_cnn, "cpu_flags", lambda path=tmp_path / "cpuinfo": cpu_flags(path))
         assert resolve_precision("auto", "cpu") == expected, flags  # AVX-512 alone emulates bf16: slower
     assert cpu_flags(tmp_path / "missing") == set()
     assert resolve_precision("fp32", "cpu") == "fp32"

@@ -14,8 +14,8 @@ model's ``open_loop`` buffer), so evaluation replays exactly the chosen moves. T
 is never read.
 """
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
 from lar_cli.training.loop import Recipe
 

@@ -9,8 +9,8 @@ import torch
 
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
 

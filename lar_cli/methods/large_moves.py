@@ -10,8 +10,8 @@ classifiers, options and training are random-recurrent's; the classifiers are tr
 large-move episodes they will be asked about.
 """
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
 from lar_cli.training.loop import Recipe
 

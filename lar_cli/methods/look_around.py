@@ -17,8 +17,8 @@ import torch
 from lar_cli.core.errors import LarError
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods import register
 from lar_cli.methods.base import Method
+from lar_cli.methods.registry import register
 from lar_cli.models import ActiveRecognizer
 from lar_cli.models.walks import PeekSaliency, Walk
 from lar_cli.training.completion import (

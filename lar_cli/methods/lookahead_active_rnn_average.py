@@ -1,7 +1,7 @@
 """Look-ahead active RNN + average: the trained look-ahead model, per-step outputs averaged."""
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import LookaheadConfig
 from lar_cli.training.loop import Recipe
 

@@ -22,8 +22,8 @@ from lar_cli.data.synthetic import has_scene_layouts, oracle_tours, scene_layout
 from lar_cli.data.synthetic.oracle import landing_cells
 from lar_cli.data.viewgrid import ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod, RecognizerAgent
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
 from lar_cli.training.loop import Recipe, load_model
 

@@ -31,10 +31,10 @@ import torch
 
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods import register
 from lar_cli.methods.base import Method, Rollout
 from lar_cli.methods.chance import class_prior
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, shared_bank
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import PriorConfig
 from lar_cli.training.context import TrainContext
 

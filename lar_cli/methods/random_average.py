@@ -4,8 +4,8 @@ Nothing of its own is trained: it reads the ``single-view`` run, replacing "stay
 view" by uniformly random moves and averaging the class likelihoods over the views so far.
 """
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.loop import Recipe
 

@@ -1,7 +1,7 @@
 """Random views (recurrent): the full recurrent system with the ACTOR replaced by random moves."""
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
 from lar_cli.training.loop import Recipe
 

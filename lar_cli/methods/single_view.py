@@ -4,8 +4,8 @@ Trained on views from random poses (every view of an episode is a training examp
 time it answers from the starting view alone, so its accuracy is the same at every step.
 """
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.loop import Recipe
 

@@ -4,8 +4,8 @@ same data file): frozen, the recogniser learns on the views the look-around poli
 fine-tuned, the recogniser starts from the look-around model and the recognition objective
 trains all of it, its policy included."""
 
-from lar_cli.methods import register
 from lar_cli.methods.neural import NeuralMethod
+from lar_cli.methods.registry import register
 from lar_cli.training.configs import FineTuneConfig, TransferConfig
 from lar_cli.training.loop import Recipe
 

@@ -1,14 +1,18 @@
 """The OpenVINO runtime: a torchvision backbone, already loaded and folded by
-:class:`~lar_cli.data.features.TorchExtractor`, converted and compiled for the CPU.
+:class:`~lar_cli.data.features.torch_cnn.TorchExtractor`, converted and compiled for the CPU.
 
 On CPUs OpenVINO runs the same network several times faster than eager torch (it plans the
 whole graph, fuses the input normalisation and uses the AMX / AVX-512 units better). It is
 compiled once per job with the throughput hint, and batches run as asynchronous requests, so
 its streams stay busy while the caller collects the previous panorama's features.
+
+OpenVINO is an optional extra: :func:`openvino_module` imports it where it is installed (None
+elsewhere); importing this module does not.
 """
 
 from __future__ import annotations
 
+import importlib
 import importlib.metadata
 import itertools
 import warnings
@@ -18,9 +22,19 @@ from typing import Any
 
 import numpy as np
 
-from lar_cli.data.features import PRECISIONS, BatchedExtractor, TorchExtractor, openvino_module
+from lar_cli.data.features.base import PRECISIONS, BatchedExtractor
+from lar_cli.data.features.torch_cnn import TorchExtractor
 
+OPENVINO_INSTALL = "pip install 'lar[openvino]'"
 EXAMPLE_SHAPE = (2, 64, 64, 3)  # what conversion traces with; batch and view size stay dynamic
+
+
+def openvino_module() -> Any | None:
+    """The ``openvino`` package, or None where it is not installed (it is an optional extra)."""
+    try:
+        return importlib.import_module("openvino")
+    except ImportError:
+        return None
 
 
 class ConversionFailed(Exception):

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pytest
 
+from lar_cli.app.docs import documents
 from lar_cli.app.train import resolve_config
 from lar_cli.core.errors import LarError
 from lar_cli.methods import get_method, method_names
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.training.configs import (
-    DOCS,
     FAMILIES,
     LookaheadConfig,
     MemoryConfig,
@@ -186,17 +186,15 @@ def test_every_option_has_a_one_line_meaning():
             assert f.metadata["help"] and "\n" not in f.metadata["help"], f.name
 
 
-@pytest.mark.parametrize("doc", DOCS)
-def test_the_options_tables_of_the_docs_are_generated_from_the_configs(doc):
-    text = (REPO / doc).read_text(encoding="utf-8")
-    assert "<!-- options: " in text
-    regenerate = "python -c 'from lar_cli.training.configs import refresh_docs; refresh_docs()'"
-    assert refresh_tables(text) == text, f"{doc}: an options table is out of date; run {regenerate}"
-
-
 def test_every_config_family_is_documented():
-    docs = "".join((REPO / d).read_text(encoding="utf-8") for d in DOCS)
+    docs = "".join(path.read_text(encoding="utf-8") for path in documents(REPO))
     assert all(f"<!-- options: {name} -->" in docs for name in FAMILIES)
+
+
+def test_an_out_of_date_options_table_is_rewritten():
+    current = refresh_tables("<!-- options: CompletionConfig -->\n\n")
+    stale = current.replace("| 32 |", "| 16 |")
+    assert stale != current and refresh_tables(stale) == current
 
 
 # ---------------------------------------------------------------------------------- through the CLI

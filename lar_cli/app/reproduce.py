@@ -27,7 +27,14 @@ from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.locks import writer_lock
 from lar_cli.core.processes import job_threads, worker_pool
 from lar_cli.core.progress import note, progress
-from lar_cli.core.provenance import make_folder, sha256_file_cached, utc_now, write_json_atomic, write_text_atomic
+from lar_cli.core.provenance import (
+    make_folder,
+    sha256_file_cached,
+    source_commit,
+    utc_now,
+    write_json_atomic,
+    write_text_atomic,
+)
 from lar_cli.core.runs import LOCK_NAME, RunDir
 from lar_cli.data.synthetic import BUILTIN_SCALES, LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
@@ -298,7 +305,13 @@ def write_results(
     plots = plot_accuracy(records, out_dir / "accuracy.png")
     write_json_atomic(
         out_dir / "results.json",
-        {"lar_version": __version__, "created": utc_now(), "settings": settings, "records": records},
+        {
+            "lar_version": __version__,
+            "lar_commit": source_commit(),
+            "created": utc_now(),
+            "settings": settings,
+            "records": records,
+        },
     )
     return [*tables, *plots, out_dir / "results.json"]
 

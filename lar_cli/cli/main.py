@@ -5,8 +5,8 @@ from __future__ import annotations
 import click
 
 from lar_cli import __version__
+from lar_cli.cli import docs, info, prepare, reproduce, show, train, tune
 from lar_cli.cli import eval as eval_cmd
-from lar_cli.cli import info, prepare, reproduce, show, train, tune
 from lar_cli.cli.common import LarGroup
 from lar_cli.core.processes import terminate_like_ctrl_c
 
@@ -24,6 +24,7 @@ cli.add_command(eval_cmd.command)
 cli.add_command(show.command)
 cli.add_command(reproduce.command)
 cli.add_command(tune.command)
+cli.add_command(docs.group)
 
 
 def main() -> None:

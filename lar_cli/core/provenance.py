@@ -13,6 +13,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,24 @@ def sha256_file_cached(path: str | os.PathLike) -> str:
         with contextlib.suppress(OSError, LarError):  # atomic_path reports a failed write as LarError
             write_text_atomic(entry, digest)
     return digest
+
+
+def source_commit() -> str | None:
+    """The git commit lar runs from, ``+changes`` when its tracked files differ from it; None
+    outside a git checkout (an installed wheel), so results made from a checkout name their code."""
+    checkout = Path(__file__).resolve().parents[2]
+    if not (checkout / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+        )
+        dirty = subprocess.run(["git", "-C", str(checkout), "diff", "--quiet", "HEAD", "--", "lar_cli"], timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if head.returncode != 0:
+        return None
+    return head.stdout.strip() + ("+changes" if dirty.returncode else "")
 
 
 def utc_now() -> str:

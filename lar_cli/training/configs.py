@@ -3,7 +3,7 @@
 A field is declared with :func:`option`: its default, a one-line meaning, and the range or the
 choices its value must be in. The meaning is what ``lar train --list-options`` prints and what
 the options tables of docs/training.md and docs/prior.md are generated from
-(:func:`refresh_tables`; a test keeps them equal), so code, help and docs cannot drift apart.
+(:func:`refresh_tables`, run by ``lar docs refresh``; a test keeps them equal), so code, help and docs cannot drift apart.
 ``__post_init__`` parses every value by its field's type (a ``--set`` text or a JSON value may
 be given as is) and raises one :class:`LarError` naming every bad value at once.
 
@@ -24,11 +24,9 @@ import math
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import Field, dataclass, field, fields, replace
-from pathlib import Path
 from typing import Any, ClassVar, TypeVar, get_type_hints
 
 from lar_cli.core.errors import LarError, did_you_mean
-from lar_cli.core.provenance import write_text_atomic
 from lar_cli.data.viewgrid import ViewGridMeta
 from lar_cli.models.parts import ACTOR_HEADS, CELLS
 from lar_cli.training.objective import BASELINES
@@ -481,16 +479,9 @@ def options_text(config: Config) -> str:
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)) + "  " + row[3] for row in rows)
 
 
-DOCS = ("docs/training.md", "docs/prior.md", "docs/lookaround.md")  # the files whose options tables are generated
 _MARKER = re.compile(r"^<!-- options: (\w+) -->\n\n(?:\|.*\n)*", re.M)
 
 
 def refresh_tables(markdown: str) -> str:
     """``markdown`` with the table after each ``<!-- options: FamilyName -->`` line regenerated."""
     return _MARKER.sub(lambda m: f"<!-- options: {m.group(1)} -->\n\n{options_table(FAMILIES[m.group(1)])}\n", markdown)
-
-
-def refresh_docs(root: str | Path = ".") -> None:
-    """Regenerate the options tables of :data:`DOCS` under the repository ``root``."""
-    for path in (Path(root) / doc for doc in DOCS):
-        write_text_atomic(path, refresh_tables(path.read_text(encoding="utf-8")))

@@ -1,0 +1,103 @@
+"""``lar docs refresh``: every generated table of the documentation, written from its source.
+
+Two kinds of table are generated, so that no number or default in README.md and docs/ is pasted
+by hand:
+
+- **Options tables** follow ``<!-- options: FamilyName -->`` and are written from the config
+  dataclasses (:func:`lar_cli.training.configs.refresh_tables`).
+- **Results tables** sit between ``<!-- results: PATH [task=T] [steps=1,2,3] [methods=a,b] -->``
+  and ``<!-- /results -->``, and are written from the records of the ``results.json`` at PATH
+  (relative to the repository), which ``lar reproduce`` wrote: the same tables it printed,
+  restricted to one task or some methods where the marker says so, with a line under them naming
+  the file and how it was made.
+
+A test refreshes every document in memory and fails when one differs from what is committed.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.provenance import write_text_atomic
+from lar_cli.evaluation.tables import render_tables
+from lar_cli.training.configs import refresh_tables
+
+DOCUMENTS = ("README.md", "docs/*.md")  # the files whose marked tables are generated
+RESULTS = re.compile(
+    r"^<!-- results: (?P<path>\S+)(?P<options>[^>]*?) -->\n(?P<body>.*?)^<!-- /results -->$", re.M | re.S
+)
+OPTIONS = ("task", "steps", "methods")
+
+
+def documents(root: str | Path = ".") -> list[Path]:
+    """The documents under the repository ``root`` whose tables are generated."""
+    return sorted(path for pattern in DOCUMENTS for path in Path(root).glob(pattern))
+
+
+def refresh_text(markdown: str, root: str | Path, where: str | Path = "document") -> str:
+    """``markdown`` with its options tables and results tables regenerated."""
+    return RESULTS.sub(lambda m: _results_block(m, Path(root), where), refresh_tables(markdown))
+
+
+def refresh_documents(root: str | Path = ".", check: bool = False) -> list[Path]:
+    """Regenerate every document's tables under ``root``; the documents that changed (with
+    ``check``, that would change: nothing is written)."""
+    changed = []
+    for path in documents(root):
+        text = path.read_text(encoding="utf-8")
+        fresh = refresh_text(text, root, path)
+        if fresh != text:
+            changed.append(path)
+            if not check:
+                write_text_atomic(path, fresh)
+    return changed
+
+
+def _results_block(match: re.Match[str], root: Path, where: str | Path) -> str:
+    options = _marker_options(match["options"], where)
+    source = root / match["path"]
+    results = _read_results(source)
+    records = results["records"]
+    if "task" in options:
+        records = [r for r in records if r.get("task", "recognition") == options["task"]]
+    if "methods" in options:
+        wanted = options["methods"].split(",")
+        records = [r for r in records if r["method"] in wanted]
+    if not records:
+        raise file_error(source, f"has no records for the table that {where} asks for ({match['options'].strip()})")
+    steps = [int(s) for s in options.get("steps", ",".join(map(str, results["settings"]["steps"]))).split(",")]
+    table = render_tables(records, steps, "md")
+    return f"<!-- results: {match['path']}{match['options']} -->\n{table}\n{_made_by(match['path'], results)}\n<!-- /results -->"
+
+
+def _marker_options(text: str, where: str | Path) -> dict[str, str]:
+    options = dict(part.split("=", 1) for part in text.split() if "=" in part)
+    unknown = sorted(set(options) - set(OPTIONS)) + [p for p in text.split() if "=" not in p]
+    if unknown:
+        raise LarError(f"{where}: a results marker has {', '.join(unknown)}; it takes {', '.join(OPTIONS)}")
+    return options
+
+
+def _read_results(path: Path) -> dict[str, Any]:
+    try:
+        results = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise file_error(path, "not found (a results marker names it)") from None
+    except json.JSONDecodeError as exc:
+        raise file_error(path, f"not JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(results, dict) or not {"records", "settings"} <= set(results):
+        raise file_error(path, "not a results.json of lar reproduce (no records and settings)")
+    return results
+
+
+def _made_by(path: str, results: dict[str, Any]) -> str:
+    settings = results["settings"]
+    commit = f" at commit {results['lar_commit']}" if results.get("lar_commit") else ""
+    return (
+        f"*Written by `lar docs refresh` from `{path}`: `lar reproduce` (lar {results.get('lar_version', '?')}{commit},"
+        f" {str(results.get('created', '?'))[:10]}), {settings.get('seeds', '?')} seeds.*\n"
+    )

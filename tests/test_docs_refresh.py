@@ -1,0 +1,70 @@
+"""Every generated table of the documentation is what its source gives (``lar docs refresh``)."""
+
+from __future__ import annotations
+
+import json
+
+from lar_cli.app.docs import refresh_documents
+from tests.conftest import REPO, run_cli
+
+
+def test_every_generated_table_of_readme_and_docs_is_up_to_date():
+    stale = refresh_documents(REPO, check=True)
+    assert not stale, f"out of date: {[str(p) for p in stale]}; run lar docs refresh"
+
+
+def _record(method, label, group, task, value, seed):
+    return {
+        "task": task,
+        "method": method,
+        "label": label,
+        "group": group,
+        "dataset": "d",
+        "data_sha256": "a" * 64,
+        "data_file": "d.h5",
+        "seed": seed,
+        "T": 2,
+        "per_step": [value, value + 10.0],
+        "run": f"r/{method}/{seed}",
+    }
+
+
+def _repository(tmp_path, marker_options=""):
+    """A repository with one results.json of two tasks and a document with a results marker."""
+    records = [
+        _record("look-around", "Learned", "lookaround", "completion", v, s) for s, v in enumerate((200.0, 210.0))
+    ] + [_record("active-rnn", "Active RNN", "ours", "recognition", v, s) for s, v in enumerate((40.0, 44.0))]
+    results = {"lar_version": "9.9", "lar_commit": "abc1234", "created": "2026-12-20T00:00:00+00:00"}
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "r.json").write_text(
+        json.dumps({**results, "settings": {"steps": [1, 2], "seeds": 2}, "records": records})
+    )
+    doc = tmp_path / "docs" / "x.md"
+    doc.write_text(f"# X\n\n<!-- results: docs/r.json{marker_options} -->\n<!-- /results -->\n\nafter\n")
+    return doc
+
+
+def test_a_results_table_is_written_from_its_results_json_and_a_stale_one_is_caught(tmp_path):
+    doc = _repository(tmp_path, " task=completion steps=2")
+    assert run_cli("docs", "refresh", "--root", tmp_path, "--check", expect=1).output.strip().endswith("out of date")
+    run_cli("docs", "refresh", "--root", tmp_path)
+    text = doc.read_text()
+    assert "| Look-around | Learned | **215.00±5.00** |" in text  # the mean ± s.e. of 210 and 220, at T=2
+    assert "Active RNN" not in text and text.endswith("<!-- /results -->\n\nafter\n")
+    assert "`lar reproduce` (lar 9.9 at commit abc1234, 2026-12-20), 2 seeds" in text
+    assert "up to date" in run_cli("docs", "refresh", "--root", tmp_path, "--check").output
+    doc.write_text(text.replace("215.00±5.00", "215.01±5.00"))  # a hand edit
+    assert refresh_documents(tmp_path, check=True) == [doc]
+
+
+def test_a_bad_marker_or_a_missing_results_file_is_one_line(tmp_path):
+    doc = _repository(tmp_path, " colour=red")
+    result = run_cli("docs", "refresh", "--root", tmp_path, expect=2)
+    assert result.output.strip().splitlines() == [
+        f"Error: {doc}: a results marker has colour; it takes task, steps, methods"
+    ]
+    doc.write_text("<!-- results: docs/none.json -->\n<!-- /results -->\n")
+    result = run_cli("docs", "refresh", "--root", tmp_path, expect=2)
+    assert result.output.strip().splitlines() == [
+        f"Error: {tmp_path / 'docs' / 'none.json'}: not found (a results marker names it)"
+    ]

@@ -9,6 +9,7 @@ import signal
 
 import pytest
 
+from lar_cli.core.errors import one_line
 from lar_cli.core.runs import RunDir
 from tests._train_data import FAST, tiny_benchmark
 from tests.conftest import kill_group, lar_subprocess, run_cli, wait_for
@@ -136,3 +137,13 @@ def test_an_output_that_cannot_be_written_is_one_line_naming_it(data, tmp_path, 
     assert not table.exists() and not list(tmp_path.glob(".table.md.tmp-*")), "no temporary file is left"
     result = run_cli("train", data, "--method", "chance", "--out", tmp_path / "run2", "--quiet", expect=2)
     assert _one_line(result).startswith(f"Error: {tmp_path / 'run2' / 'config.json'}: cannot be written (No space")
+
+
+def test_an_exception_in_one_line():
+    """A job's or a library's failure is reported by one line of it: the last (a traceback's
+    text ends with the error), or the first (a reason followed by details); its class without one."""
+    traceback = RuntimeError("Traceback (most recent call last):\n  File 'x.py'\nValueError: bad lr  \n\n")
+    assert one_line(traceback) == "ValueError: bad lr"
+    assert one_line(RuntimeError("  the reason\ndetail\n"), first=True) == "the reason"
+    assert one_line(KeyError(), first=True) == one_line(KeyError()) == "KeyError"
+    assert one_line(RuntimeError("x" * 200), limit=160) == "x" * 160

@@ -23,7 +23,7 @@ from typing import Any
 from lar_cli import __version__
 from lar_cli.app.slurm import SlurmOptions, slurm_executor
 from lar_cli.app.train import resolve_config, train_run
-from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.locks import writer_lock
 from lar_cli.core.processes import job_threads, worker_pool
 from lar_cli.core.progress import note, progress
@@ -252,8 +252,7 @@ def _record(job: Job, result: Callable[[], float], outcome: Outcome, quiet: bool
     try:
         outcome.done[job.name] = float(result())
     except Exception as exc:  # any error of a job is reported with the job's name, and kept going
-        message = str(exc).strip().splitlines()
-        outcome.failed[job.name] = message[-1] if message else exc.__class__.__name__
+        outcome.failed[job.name] = one_line(exc)
         return
     note(f"trained {job.name} in {outcome.done[job.name]:.0f}s", quiet)
 

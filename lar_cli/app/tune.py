@@ -43,7 +43,7 @@ from optuna.trial import TrialState
 from lar_cli import __version__
 from lar_cli.app.slurm import SlurmOptions, slurm_executor
 from lar_cli.app.train import TRAINING_SPLITS, check_T, read_config_file
-from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.locks import exclusive_lock
 from lar_cli.core.progress import progress_enabled
 from lar_cli.core.provenance import (
@@ -258,8 +258,7 @@ def open_storage(target: Target, url: str | None, create: bool) -> Any:
         try:
             return optuna.storages.RDBStorage(url)
         except Exception as exc:  # any driver's failure to connect or parse is the user's URL
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-            raise LarError(f"--storage {url}: cannot open it ({reason})") from None
+            raise LarError(f"--storage {url}: cannot open it ({one_line(exc, first=True)})") from None
     path = journal_path(target)
     if not path.is_file() and not create:
         return None
@@ -478,7 +477,7 @@ def run_one_trial(target: Target, study: optuna.Study, trial: optuna.Trial, seed
         requeue(study, trial.number, params)
         raise
     except Exception as exc:  # noqa: BLE001 - any error of a trial is recorded with it
-        error = (str(exc).strip().splitlines() or [exc.__class__.__name__])[-1]
+        error = one_line(exc)
         trial.set_user_attr("error", error)
         trial.set_user_attr("seconds", time.perf_counter() - began)
         study.tell(trial, state=TrialState.FAIL)
@@ -713,8 +712,7 @@ def wait_for_workers(handles: Sequence[Any], study: Any, n_trials: int, bar: Any
             except LarError:
                 raise
             except Exception as exc:  # a SLURM job's failure arrives as its traceback's text
-                lines = str(exc).strip().splitlines()
-                raise LarError(f"a worker failed: {lines[-1] if lines else exc.__class__.__name__}") from None
+                raise LarError(f"a worker failed: {one_line(exc)}") from None
         show_progress(bar, study, n_trials)
         if pending:
             time.sleep(POLL_S)

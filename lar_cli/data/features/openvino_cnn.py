@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from lar_cli.core.errors import one_line
 from lar_cli.data.features.base import PRECISIONS, BatchedExtractor
 from lar_cli.data.features.torch_cnn import TorchExtractor
 
@@ -49,11 +50,6 @@ def openvino_precision(precision: str, core: Any) -> str:
     return {"bf16": "bf16", "fp32": "f32"}[precision]
 
 
-def _one_line(exc: BaseException) -> str:
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    return (lines[0] if lines else type(exc).__name__)[:160]
-
-
 def convert(model: Any) -> Any:
     """The torch module as an OpenVINO model taking RGB uint8 views of any batch and size.
 
@@ -68,7 +64,7 @@ def convert(model: Any) -> Any:
             warnings.simplefilter("ignore")
             return ov.convert_model(model, example_input=example, input=[(-1, -1, -1, 3)])
     except Exception as exc:  # noqa: BLE001 - tracing and every frontend failure mean one thing
-        raise ConversionFailed(_one_line(exc)) from None
+        raise ConversionFailed(one_line(exc, first=True, limit=160)) from None
 
 
 class OpenVinoExtractor(BatchedExtractor):
@@ -99,7 +95,7 @@ class OpenVinoExtractor(BatchedExtractor):
         try:
             compiled = core.compile_model(model, "CPU", config)
         except Exception as exc:  # noqa: BLE001 - a plugin failure is reported, not a traceback
-            raise ConversionFailed(_one_line(exc)) from None
+            raise ConversionFailed(one_line(exc, first=True, limit=160)) from None
         self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").to_string()  # "bf16", "f32"
         self.runtime_label = f"openvino {importlib.metadata.version('openvino')} ({self.precision}, cpu)"
         count = int(compiled.get_property("OPTIMAL_NUMBER_OF_INFER_REQUESTS"))

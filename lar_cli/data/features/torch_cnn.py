@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from lar_cli.core.errors import LarError, file_error
+from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.provenance import sha256_file
 from lar_cli.data.features.base import IMAGENET_MEAN, IMAGENET_STD, PRECISIONS, BatchedExtractor
 from lar_cli.data.features.weights import check_model_name, check_torchvision_hash, find_weights
@@ -99,8 +99,8 @@ def build_torchvision_model(model_name: str, weight_path: Path | None, seed: int
         try:
             model.load_state_dict(state)
         except (RuntimeError, TypeError, AttributeError) as exc:
-            first = str(exc).strip().splitlines()[0][:160]
-            raise file_error(weight_path, f"does not hold {model_name} weights ({first})") from None
+            reason = one_line(exc, first=True, limit=160)
+            raise file_error(weight_path, f"does not hold {model_name} weights ({reason})") from None
     if hasattr(model, "aux_logits"):
         model.aux_logits = False
         model.aux1 = model.aux2 = model.AuxLogits = None

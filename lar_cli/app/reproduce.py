@@ -12,20 +12,21 @@ first chosen on validation by ``lar tune`` (its studies continue when rerun, too
 
 from __future__ import annotations
 
-import concurrent.futures as futures
 import json
 import time
 from collections.abc import Callable, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from lar_cli import __version__
-from lar_cli.app.slurm import SlurmOptions, slurm_executor
+from lar_cli.app.jobs import check_launcher, job_cpus, launch
+from lar_cli.app.slurm import SlurmOptions
 from lar_cli.app.train import resolve_config, train_run
 from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.locks import writer_lock
-from lar_cli.core.processes import job_threads, worker_pool
 from lar_cli.core.progress import note, progress
 from lar_cli.core.provenance import (
     make_folder,
@@ -227,26 +228,6 @@ class Outcome:
     failed: dict[str, str] = field(default_factory=dict)  # job name -> error message
 
 
-def _local(todo: list[Job], trainer: Trainer, n_jobs: int, outcome: Outcome, quiet: bool) -> None:
-    """Train the jobs in ``n_jobs`` worker processes; an interruption ends the runs in flight
-    (they resume from their last checkpoint) and keeps the finished ones."""
-    threads = job_threads(n_jobs)
-    with worker_pool(n_jobs) as pool:
-        pending = {pool.submit(_run_one, job, trainer, threads): job for job in todo}
-        for future in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):
-            _record(pending[future], future.result, outcome, quiet)
-
-
-def _slurm(
-    todo: list[Job], trainer: Trainer, folder: Path, options: SlurmOptions, outcome: Outcome, quiet: bool
-) -> None:
-    executor = slurm_executor(folder, options)
-    with executor.batch():
-        submitted = [(job, executor.submit(_run_one, job, trainer, options.cpus)) for job in todo]
-    for job, handle in progress(submitted, total=len(submitted), desc="runs", quiet=quiet):
-        _record(job, handle.result, outcome, quiet)
-
-
 def _record(job: Job, result: Callable[[], float], outcome: Outcome, quiet: bool) -> None:
     """Collect one job's outcome (seconds, or its error); one failure does not stop the others."""
     try:
@@ -266,12 +247,14 @@ def run_jobs(
     folder: Path | None = None,
     quiet: bool = False,
 ) -> Outcome:
-    """Train the jobs whose runs are not finished: inline (1 job), in processes, or via SLURM."""
+    """Train the jobs whose runs are not finished: inline (1 job), in processes, or via SLURM
+    (:func:`lar_cli.app.jobs.launch`); an interruption ends the runs in flight (they resume from
+    their last checkpoint) and keeps the finished ones."""
     trainer = trainer or train_job
     outcome = Outcome(skipped=[j for j in jobs if RunDir(j.run_dir).is_finished()])
     todo = [j for j in jobs if j not in outcome.skipped]
-    if launcher not in ("local", "slurm"):
-        raise LarError(f"unknown launcher '{launcher}' (choose local or slurm)")
+    check_launcher(launcher)
+    threads = job_cpus(n_jobs, launcher, slurm)
     # the runs other methods need first (Method.needs), then those methods
     for wave in (
         [j for j in todo if get_method(j.method).needs is None],
@@ -279,13 +262,10 @@ def run_jobs(
     ):
         if not wave:
             continue
-        if launcher == "slurm":
-            _slurm(wave, trainer, folder or Path("slurm"), slurm, outcome, quiet)
-        elif n_jobs <= 1:
-            for job in progress(wave, total=len(wave), desc="runs", quiet=quiet):
-                _record(job, lambda job=job: _run_one(job, trainer, job_threads(1)), outcome, quiet)
-        else:
-            _local(wave, trainer, n_jobs, outcome, quiet)
+        calls = [partial(_run_one, job, trainer, threads) for job in wave]
+        with closing(launch(calls, n_jobs, launcher, slurm, folder or Path("slurm"))) as ended:
+            for index, result in progress(ended, total=len(wave), desc="runs", quiet=quiet):
+                _record(wave[index], result, outcome, quiet)
     return outcome
 
 

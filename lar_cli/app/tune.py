@@ -26,8 +26,9 @@ import socket
 import time
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, closing
 from dataclasses import dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +42,8 @@ from optuna.distributions import (
 from optuna.trial import TrialState
 
 from lar_cli import __version__
-from lar_cli.app.slurm import SlurmOptions, slurm_executor
+from lar_cli.app.jobs import check_launcher, launch
+from lar_cli.app.slurm import SlurmOptions
 from lar_cli.app.train import TRAINING_SPLITS, check_T, read_config_file
 from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.locks import exclusive_lock
@@ -66,8 +68,6 @@ VAL_STARTS = 16  # validation starts per instance for methods whose training doe
 SPACE_SECTIONS = ("search", "fixed", "declared")
 RANGE_KINDS = {"log": LogUniform, "uniform": Uniform, "int": IntUniform, "choice": Choice}
 DONE_STATES = ("COMPLETE", "PRUNED")  # trials that count towards --trials
-LAUNCHERS = ("local", "slurm")
-POLL_S = 1.0  # how often the command looks at its workers and the study while they run
 
 
 # ------------------------------------------------------------------------------------- the space
@@ -621,8 +621,7 @@ class TuneResult:
 
 
 def _check_counts(n_trials: int, jobs: int, timeout_min: float | None, launcher: str) -> None:
-    if launcher not in LAUNCHERS:
-        raise LarError(f"unknown launcher '{launcher}' (choose from {', '.join(LAUNCHERS)})")
+    check_launcher(launcher)
     if n_trials < 1:
         raise LarError(f"--trials must be at least 1, not {n_trials}")
     if jobs < 1:
@@ -649,7 +648,13 @@ def tune(
     slurm: SlurmOptions = SlurmOptions(),
 ) -> TuneResult:
     """Run (or continue) the study of ``method`` on ``data`` until it has ``n_trials`` done:
-    in this process, in ``jobs`` local worker processes, or in ``jobs`` SLURM jobs."""
+    in this process, in ``jobs`` local worker processes, or in ``jobs`` SLURM jobs
+    (:func:`lar_cli.app.jobs.launch`).
+
+    Local workers die with this process (a kill -9 included), and their unfinished trials are
+    then failed and re-queued by the next run. SLURM jobs share the study through its journal
+    file (so TUNE_DIR must be on a filesystem every node mounts) or a ``--storage`` database; an
+    interrupted command leaves them running: they finish the study, a rerun waits less."""
     _check_counts(n_trials, jobs, timeout_min, launcher)
     make_sampler(sampler, seed)  # refuse an unknown sampler before anything is written
     target = plan_study(data, method, out, T, space_file)
@@ -666,14 +671,26 @@ def tune(
         leave=False,
         disable=not progress_enabled(quiet),
     )
-    worker_args = (target, storage, sampler, n_trials, seed, deadline, prune)
+    inline = launcher == "local" and jobs == 1  # this process: the study and the bar it has
+    workers = (
+        [partial(work, target, study, n_trials, seed, deadline, prune, bar)]
+        if inline
+        else [partial(_worker, *_portable((target, storage, sampler, n_trials, seed, deadline, prune)))] * jobs
+    )
     try:
-        if launcher == "slurm":
-            wait_for_workers(submit_slurm_workers(worker_args, jobs, slurm), study, n_trials, bar)
-        elif jobs == 1:
-            work(target, study, n_trials, seed, deadline, prune, bar)
-        else:
-            run_workers(worker_args, jobs, study, n_trials, bar)
+        with closing(
+            launch(
+                workers,
+                jobs,
+                launcher,
+                slurm,
+                target.folder / "slurm",
+                f"lar-tune-{target.method}",
+                on_wait=lambda: show_progress(bar, study, n_trials),
+            )
+        ) as ended:
+            for _, result in ended:
+                _worker_done(result, inline)
     finally:
         bar.close()
         paths = write_outputs(target, study, sampler)
@@ -700,44 +717,17 @@ def _portable(args: WorkerArgs) -> tuple[Any, ...]:
     return (*head, None if deadline is None else max(0.0, deadline - time.monotonic()), prune)
 
 
-def wait_for_workers(handles: Sequence[Any], study: Any, n_trials: int, bar: Any) -> None:
-    """Wait for workers (futures or submitit jobs: both answer ``done`` and ``result``), showing
-    the study's progress; a worker's error is raised here, in one line."""
-    pending = list(handles)
-    while pending:
-        for handle in [h for h in pending if h.done()]:
-            pending.remove(handle)
-            try:
-                handle.result()
-            except LarError:
-                raise
-            except Exception as exc:  # a SLURM job's failure arrives as its traceback's text
-                raise LarError(f"a worker failed: {one_line(exc)}") from None
-        show_progress(bar, study, n_trials)
-        if pending:
-            time.sleep(POLL_S)
-
-
-def run_workers(args: WorkerArgs, jobs: int, study: Any, n_trials: int, bar: Any) -> None:
-    """``jobs`` worker processes on one study; they die with this process (a kill -9 included),
-    and their unfinished trials are then failed and re-queued by the next run."""
-    from lar_cli.core.processes import worker_pool
-
-    with worker_pool(jobs) as pool:
-        wait_for_workers([pool.submit(_worker, *_portable(args)) for _ in range(jobs)], study, n_trials, bar)
-
-
-def submit_slurm_workers(args: WorkerArgs, jobs: int, options: SlurmOptions) -> list[Any]:
-    """``jobs`` SLURM jobs (one array), each a worker on the study, logs in the study's ``slurm/``.
-
-    With the default journal file the jobs share the study through the file, so TUNE_DIR must be
-    on a filesystem every node mounts; a ``--storage`` database needs no shared files. An
-    interrupted command leaves submitted jobs running: they finish the study, a rerun waits less.
-    """
-    executor = slurm_executor(args[0].folder / "slurm", options, name=f"lar-tune-{args[0].method}")
-    with executor.batch():
-        handles = [executor.submit(_worker, *_portable(args)) for _ in range(jobs)]
-    return handles
+def _worker_done(result: Callable[[], None], in_process: bool) -> None:
+    """A worker's end: its error is raised here, in one line where it comes from another
+    process (a SLURM job's arrives as its traceback's text); a LarError as it is."""
+    try:
+        result()
+    except LarError:
+        raise
+    except Exception as exc:
+        if in_process:
+            raise
+        raise LarError(f"a worker failed: {one_line(exc)}") from None
 
 
 # ------------------------------------------------------------------------------------- summary

@@ -416,7 +416,7 @@ def small_declared_space(monkeypatch):
         narrow = {"declared": False, "search": {"lr": {"log": [1e-3, 1e-1]}}, "fixed": SMALL}
         return original(defaults, narrow if spec is None else spec, where)
 
-    monkeypatch.setattr(tuning, "build_space", small)
+    monkeypatch.setattr(tuning.study, "build_space", small)  # where plan_study finds it
 
 
 def test_reproduce_tune_tunes_every_method_then_trains_the_chosen_configs_per_T(

@@ -25,6 +25,7 @@ from lar_cli import __version__
 from lar_cli.app.jobs import check_launcher, job_cpus, launch
 from lar_cli.app.slurm import SlurmOptions
 from lar_cli.app.train import resolve_config, train_run
+from lar_cli.app.tune import config_provenance, declared_space, mark_untuned, tune, tuned_config
 from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.locks import writer_lock
 from lar_cli.core.progress import note, progress
@@ -178,8 +179,6 @@ def plan(
         for method in names:
             config_file = None
             if tuned is not None:
-                from lar_cli.app.tune import tuned_config
-
                 config_file = tuned_config(tuned, data, data_sha, dataset, method, meta.default_T)
             for T in run_lengths(method, meta.default_T, steps, per_T):
                 folder = run_folder(out_dir, dataset, method, T)
@@ -359,8 +358,6 @@ def tune_methods(
     """``lar reproduce --tune N``: a study of N trials (``lar tune``'s defaults: random search,
     seed 0, at the file's T) for every method with hyper-parameters, on every file, into
     ``tune_dir``; a study that has its trials already costs nothing, so a rerun continues."""
-    from lar_cli.app.tune import declared_space, tune
-
     for data in files:
         for method in training_methods(methods):
             if not declared_space(get_method(method).config_class):
@@ -447,8 +444,6 @@ def reproduce(
         if not data_files:
             settings["benchmark_version"] = benchmark_version
         if tuned is not None:
-            from lar_cli.app.tune import config_provenance, mark_untuned
-
             settings["tuned"] = str(tuned)
             settings["configs"] = config_provenance(jobs)
             mark_untuned(records, settings["configs"])

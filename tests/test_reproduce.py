@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+from dataclasses import fields
 
 import pytest
 
@@ -96,7 +97,10 @@ def test_a_failed_job_is_reported_and_the_others_kept(tmp_path, two_datasets, to
     )
     with pytest.raises(LarError, match=r"1 of 2 runs failed \(first: toy-a/broken/seed0: the last line"):
         rep.reproduce(
-            two_datasets[:1], tmp_path / "out", seeds=1, methods="chance,broken", trainer=stand_in_trainer, quiet=True
+            two_datasets[:1],
+            tmp_path / "out",
+            rep.ReproduceOptions(seeds=1, methods="chance,broken", quiet=True),
+            trainer=stand_in_trainer,
         )
     assert RunDir(tmp_path / "out" / "runs" / "toy-a" / "chance" / "seed0").is_finished()
 
@@ -163,19 +167,33 @@ def test_slurm_launcher_through_submitit_local_executor(tmp_path, two_datasets, 
     outcome, paths = rep.reproduce(
         two_datasets[:1],
         tmp_path / "out",
-        seeds=1,
-        methods="chance",
-        launcher="slurm",
-        slurm=slurm,
+        rep.ReproduceOptions(seeds=1, methods="chance", launcher="slurm", slurm=slurm, steps=(2,), quiet=True),
         trainer=stand_in_trainer,
-        steps=(2,),
-        quiet=True,
     )
     assert list(outcome.done) == ["toy-a/chance/seed0"] and not outcome.failed
     job = rep.plan(two_datasets[:1], "chance", 1, tmp_path / "out")[0]
     assert _trained_by(job)["pid"] != os.getpid() and _trained_by(job)["threads"] == 1
     assert any((tmp_path / "out" / "slurm").iterdir())  # submitit's job folder
     assert "toy-a T=2" in paths[0].read_text()
+
+
+def test_the_options_are_the_commands_own():
+    """ReproduceOptions is lar reproduce's options but DATA and --out: a field per option, the
+    same name and default (as the command parses it)."""
+    from lar_cli.cli import reproduce as reproduce_command
+    from lar_cli.cli.eval import parse_steps
+    from lar_cli.evaluation import parse_starts
+
+    defaults = reproduce_command.command.make_context("lar", []).params  # as the command receives them
+    slurm = reproduce_command.slurm_from(
+        defaults.pop("slurm_partition"), defaults.pop("slurm_time"), defaults.pop("slurm_cpus")
+    )
+    parsed = {"steps": parse_steps, "starts": parse_starts, "benchmark_version": int}
+    options = rep.ReproduceOptions()
+    assert {f.name: getattr(options, f.name) for f in fields(options)} == {
+        **{k: parsed.get(k, lambda v: v)(v) for k, v in defaults.items() if k not in ("data", "out")},
+        "slurm": slurm,
+    }
 
 
 def test_builtin_benchmark_runs_the_real_preparation_pipeline(tmp_path):

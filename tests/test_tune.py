@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,11 @@ def space_file(folder: Path, spec: dict, name: str = "space.json") -> Path:
 def lr_only(folder: Path, low: float = 1e-6, high: float = 1e-1) -> Path:
     """Only the learning rate searched, every other option fixed small."""
     return space_file(folder, {"declared": False, "search": {"lr": {"log": [low, high]}}, "fixed": SMALL})
+
+
+def tune_into(data: Path, method: str, out: Path, **options) -> tuning.TuneResult:
+    """``tuning.tune`` of ``method`` on ``data`` into ``out``, with these options."""
+    return tuning.tune(data, method, tuning.TuneOptions(out=out, **options))
 
 
 def trials_csv(result: tuning.TuneResult) -> list[dict[str, str]]:
@@ -122,9 +128,7 @@ def test_a_bad_space_is_one_line_error(spec, message):
 
 
 def test_a_small_study_finds_the_planted_region_and_keeps_it(tmp_path, planted):
-    result = tuning.tune(
-        planted, "single-view", tmp_path / "tune", n_trials=6, space_file=lr_only(tmp_path), quiet=True
-    )
+    result = tune_into(planted, "single-view", tmp_path / "tune", trials=6, space_file=lr_only(tmp_path), quiet=True)
     rows = trials_csv(result)
     assert [r["state"] for r in rows] == ["COMPLETE"] * 6 and result.done == 6
     by_lr = sorted(rows, key=lambda r: float(r["lr"]))
@@ -154,10 +158,10 @@ def test_the_same_seed_gives_the_same_trials_and_a_rerun_continues(tmp_path, pla
     space = space_file(tmp_path, {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL})
     params = []
     for out, n in (("a", 3), ("b", 3), ("b", 5)):  # b's rerun asks for 5: it adds two
-        result = tuning.tune(planted, "single-view", tmp_path / out, n_trials=n, seed=7, space_file=space, quiet=True)
+        result = tune_into(planted, "single-view", tmp_path / out, trials=n, seed=7, space_file=space, quiet=True)
         params.append([{k: r[k] for k in ("trial", "lr", "dropout", "weight_decay")} for r in trials_csv(result)])
     assert params[0] == params[1] and params[2][:3] == params[0] and len(params[2]) == 5
-    other = tuning.tune(planted, "single-view", tmp_path / "c", n_trials=3, seed=8, space_file=space, quiet=True)
+    other = tune_into(planted, "single-view", tmp_path / "c", trials=3, seed=8, space_file=space, quiet=True)
     assert [r["lr"] for r in trials_csv(other)] != [r["lr"] for r in params[0]]
 
 
@@ -165,7 +169,7 @@ def test_a_prior_method_is_scored_on_validation_episodes(tmp_path, planted):
     space = space_file(
         tmp_path, {"declared": False, "search": {"l2": [1e-4, 1e-2]}, "fixed": {"epochs": 3, "mc_samples": 4}}
     )
-    result = tuning.tune(planted, "seqdp", tmp_path / "tune", n_trials=2, space_file=space, quiet=True)
+    result = tune_into(planted, "seqdp", tmp_path / "tune", trials=2, space_file=space, quiet=True)
     assert result.done == 2 and 0.0 <= result.best <= 1.0
 
 
@@ -179,11 +183,11 @@ def test_the_test_split_is_never_read(tmp_path, planted, monkeypatch):
         ("single-view", {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL}),
         ("seqdp", {"fixed": {"epochs": 2, "mc_samples": 4}}),
     ):
-        result = tuning.tune(
+        result = tune_into(
             planted,
             method,
             tmp_path / "tune",
-            n_trials=2,
+            trials=2,
             space_file=space_file(tmp_path, spec, f"{method}.json"),
             quiet=True,
         )
@@ -196,7 +200,7 @@ def test_the_test_split_is_never_read(tmp_path, planted, monkeypatch):
 
 def test_another_data_file_or_T_is_refused_and_nothing_written(tmp_path, planted):
     space = lr_only(tmp_path)
-    tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=1, space_file=space, quiet=True)
+    tune_into(planted, "single-view", tmp_path / "tune", trials=1, space_file=space, quiet=True)
     before = {p: p.stat().st_mtime_ns for p in files_under(tmp_path / "tune")}
     other = planted_grid(tmp_path / "other.h5", seed=3)  # the same dataset name, other contents
     result = run_cli(
@@ -268,7 +272,7 @@ def test_a_kill_9_mid_trial_fails_that_trial_and_the_rerun_finishes_the_study(tm
         )
     finally:
         kill_group(proc)
-    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=3, space_file=space, quiet=True)
+    result = tune_into(planted, "single-view", tmp_path / "tune", trials=3, space_file=space, quiet=True)
     rows = trials_csv(result)
     assert result.stale == [1] and result.done == 3
     assert [r["state"] for r in rows] == ["COMPLETE", "FAIL", "COMPLETE", "COMPLETE"]
@@ -279,7 +283,7 @@ def test_a_kill_9_mid_trial_fails_that_trial_and_the_rerun_finishes_the_study(tm
 @pytest.mark.slow
 def test_two_local_workers_share_one_study(tmp_path, planted):
     space = space_file(tmp_path, {"search": {"lr": [1e-3, 1e-1]}, "fixed": SMALL})
-    result = tuning.tune(planted, "single-view", tmp_path / "tune", n_trials=4, space_file=space, jobs=2, quiet=True)
+    result = tune_into(planted, "single-view", tmp_path / "tune", trials=4, space_file=space, jobs=2, quiet=True)
     assert result.done == 4 and [r["state"] for r in trials_csv(result)] == ["COMPLETE"] * 4
     storage = optuna.storages.JournalStorage(
         optuna.storages.journal.JournalFileBackend(str(tuning.journal_path(result.target)))
@@ -309,6 +313,21 @@ def test_lar_tune_end_to_end_and_summary(tmp_path, planted):
     assert "holds no tuned study" in run_cli("tune", "--summary", tmp_path, expect=2).output
 
 
+def test_the_options_are_the_commands_own():
+    """TuneOptions is lar tune's options: a field per option, the same name and default."""
+    from lar_cli.cli import tune as tune_command
+
+    defaults = tune_command.command.make_context("lar", []).params  # as the command receives them
+    slurm = tune_command.slurm_from(
+        defaults.pop("slurm_partition"), defaults.pop("slurm_time"), defaults.pop("slurm_cpus")
+    )
+    options = tuning.TuneOptions()
+    assert {f.name: getattr(options, f.name) for f in fields(options)} == {
+        **{k: v for k, v in defaults.items() if k not in ("data", "method", "summary_dir")},
+        "slurm": slurm,
+    }
+
+
 # ------------------------------------------------------------------------------------- lar reproduce --tuned
 
 
@@ -317,9 +336,7 @@ def test_reproduce_tuned_trains_the_chosen_configs_and_marks_the_defaults(tmp_pa
     from lar_cli.app import train_run
     from lar_cli.core.runs import RunDir
 
-    tuning.tune(
-        planted, "single-view", tmp_path / "tune", n_trials=2, space_file=lr_only(tmp_path, 1e-3, 1e-1), quiet=True
-    )
+    tune_into(planted, "single-view", tmp_path / "tune", trials=2, space_file=lr_only(tmp_path, 1e-3, 1e-1), quiet=True)
     small = space_file(tmp_path, SMALL, "small.json")
     real = rep.train_job
 
@@ -388,9 +405,7 @@ def test_prune_stops_trials_below_the_median(tmp_path, planted):
             "fixed": {**SMALL, "max_epochs": 6, "patience": 6},
         },
     )
-    result = tuning.tune(
-        planted, "single-view", tmp_path / "tune", n_trials=8, space_file=space, prune=True, quiet=True
-    )
+    result = tune_into(planted, "single-view", tmp_path / "tune", trials=8, space_file=space, prune=True, quiet=True)
     states = [r["state"] for r in trials_csv(result)]
     assert result.done == 8 and "PRUNED" in states and states[:3] == ["COMPLETE"] * 3  # 3 startup trials
 
@@ -398,9 +413,9 @@ def test_prune_stops_trials_below_the_median(tmp_path, planted):
 def test_a_database_storage_holds_the_study_and_a_rerun_continues_it(tmp_path, planted):
     url = f"sqlite:///{tmp_path / 'studies.db'}"
     space = lr_only(tmp_path, 1e-3, 1e-1)
-    first = tuning.tune(planted, "single-view", tmp_path / "a", n_trials=1, space_file=space, storage=url, quiet=True)
+    first = tune_into(planted, "single-view", tmp_path / "a", trials=1, space_file=space, storage=url, quiet=True)
     assert not tuning.journal_path(first.target).exists()  # the study is in the database
-    again = tuning.tune(planted, "single-view", tmp_path / "b", n_trials=2, space_file=space, storage=url, quiet=True)
+    again = tune_into(planted, "single-view", tmp_path / "b", trials=2, space_file=space, storage=url, quiet=True)
     assert again.done == 2 and [r["trial"] for r in trials_csv(again)] == ["0", "1"]
 
 
@@ -426,7 +441,7 @@ def test_reproduce_tune_tunes_every_method_then_trains_the_chosen_configs_per_T(
 
     out = tmp_path / "out"
     study = out / "tune" / "planted" / "single-view"
-    tuning.tune(planted, "single-view", out / "tune", n_trials=1, quiet=True)  # a study begun earlier
+    tune_into(planted, "single-view", out / "tune", trials=1, quiet=True)  # a study begun earlier
     first_trial = (study / "trials.csv").read_text().splitlines()[1]
     args = ["reproduce", planted, "--methods", "chance,single-view,random-recurrent", "--seeds", 1, "--out", out]
     lines = run_cli(*args, "--tune", 2, "--per-T", "--steps", "1,2", "--quiet").stdout.splitlines()

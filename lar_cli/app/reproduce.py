@@ -16,7 +16,7 @@ import json
 import time
 from collections.abc import Callable, Sequence
 from contextlib import closing
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -25,7 +25,15 @@ from lar_cli import __version__
 from lar_cli.app.jobs import check_launcher, job_cpus, launch
 from lar_cli.app.slurm import SlurmOptions
 from lar_cli.app.train import resolve_config, train_run
-from lar_cli.app.tune import config_provenance, declared_space, mark_untuned, tune, tuned_config
+from lar_cli.app.tune import (
+    TuneOptions,
+    config_provenance,
+    declared_space,
+    mark_untuned,
+    study_settings,
+    tune,
+    tuned_config,
+)
 from lar_cli.core.errors import LarError, file_error, one_line
 from lar_cli.core.locks import writer_lock
 from lar_cli.core.progress import note, progress
@@ -345,81 +353,119 @@ def prepare_builtin_benchmark(
     return [sun360, germs]
 
 
-def tune_methods(
-    files: Sequence[Path],
-    methods: str | Sequence[str],
-    n_trials: int,
-    tune_dir: Path,
-    n_jobs: int,
-    launcher: str,
-    slurm: SlurmOptions,
-    quiet: bool,
-) -> None:
-    """``lar reproduce --tune N``: a study of N trials (``lar tune``'s defaults: random search,
-    seed 0, at the file's T) for every method with hyper-parameters, on every file, into
-    ``tune_dir``; a study that has its trials already costs nothing, so a rerun continues."""
+def tune_methods(files: Sequence[Path], methods: str | Sequence[str], options: TuneOptions) -> None:
+    """``lar reproduce --tune N``: a study (``options``) for every method with hyper-parameters,
+    on every file; a study that has its trials already costs nothing, so a rerun continues."""
     for data in files:
         for method in training_methods(methods):
             if not declared_space(get_method(method).config_class):
                 continue  # nothing to search (chance)
-            result = tune(data, method, tune_dir, n_trials, jobs=n_jobs, launcher=launcher, slurm=slurm, quiet=quiet)
+            result = tune(data, method, options)
             best = "none complete" if result.best is None else f"{result.best:.4f}"
-            note(f"tuned {result.target.study_name}: {result.done} trials, best validation accuracy {best}", quiet)
+            note(
+                f"tuned {result.target.study_name}: {result.done} trials, best validation accuracy {best}",
+                options.quiet,
+            )
 
 
-def _check_tuning(tuned: str | Path | None, tune_trials: int | None, tune_dir: str | Path | None) -> None:
-    if tune_trials is None:
-        if tune_dir is not None:
+@dataclass(frozen=True)
+class ReproduceOptions:
+    """How ``lar reproduce`` trains, evaluates and tabulates: one field per option of the
+    command but DATA and ``--out``, the same name and default (tests/test_reproduce.py checks
+    that they agree); results.json's settings record the fields of :data:`RECORDED`."""
+
+    seeds: int = 5
+    """Training seeds per method (0..N-1)."""
+    methods: str | Sequence[str] = "all"
+    """'all' (Table 1) or methods and groups (transfer, lookaround), comma-separated or a list."""
+    benchmark_version: int = LATEST
+    """Without data files: the built-in benchmark's version."""
+    jobs: int = 1
+    """Runs trained at once (local launcher), and runs evaluated at once."""
+    launcher: str = "local"
+    """Where the runs train: ``local`` or ``slurm`` (a SLURM job each, through submitit)."""
+    slurm: SlurmOptions = SlurmOptions()
+    """What each SLURM job asks for."""
+    steps: Sequence[int] = (2, 3, 5)
+    """The table's columns: accuracy after these steps."""
+    starts: str | int = "all"
+    """Evaluation start poses: all, spread or K."""
+    tuned: str | Path | None = None
+    """A ``lar tune`` TUNE_DIR: every method trains with its config chosen on validation there
+    (defaults where it has no study: the table marks those rows)."""
+    tune_trials: int | None = None
+    """First run (or continue) a study of this many trials for every method with hyper-parameters."""
+    tune_dir: str | Path | None = None
+    """Where ``tune_trials`` puts its studies; None: OUT/tune."""
+    per_T: bool = False
+    """A run for every column's T (methods whose training depends on T) instead of reading the
+    shorter columns off the run trained for the file's T."""
+    wait: bool = False
+    """Wait for another ``lar reproduce`` writing the same OUT instead of stopping."""
+    quiet: bool = False
+    """No progress bars or messages, errors only."""
+
+    def tune_options(self, tune_dir: Path) -> TuneOptions:
+        """The studies of ``tune_trials``: ``lar tune``'s defaults (random search, seed 0, at the
+        file's T), into ``tune_dir``, on this command's workers."""
+        return TuneOptions(
+            out=tune_dir,
+            trials=self.tune_trials,
+            jobs=self.jobs,
+            launcher=self.launcher,
+            slurm=self.slurm,
+            quiet=self.quiet,
+        )
+
+
+RECORDED = ("seeds", "methods", "launcher", "jobs", "steps", "starts", "per_T")  # results.json's settings
+
+
+def _check_tuning(options: ReproduceOptions) -> None:
+    if options.tune_trials is None:
+        if options.tune_dir is not None:
             raise LarError("--tune-dir is where --tune N puts its studies: give --tune N too")
         return
-    if tune_trials < 1:
-        raise LarError(f"--tune must be at least 1 trial, not {tune_trials}")
-    if tuned is not None:
+    if options.tune_trials < 1:
+        raise LarError(f"--tune must be at least 1 trial, not {options.tune_trials}")
+    if options.tuned is not None:
         raise LarError("--tune N tunes into --tune-dir (default OUT/tune); --tuned reuses a TUNE_DIR: give one")
 
 
 def reproduce(
     data_files: Sequence[str | Path],
     out_dir: str | Path,
-    seeds: int = 5,
-    methods: str | Sequence[str] = "all",
-    n_jobs: int = 1,
-    launcher: str = "local",
-    slurm: SlurmOptions = SlurmOptions(),
-    steps: Sequence[int] = (2, 3, 5),
-    starts: str | int = "all",
+    options: ReproduceOptions = ReproduceOptions(),
     trainer: Trainer | None = None,
-    quiet: bool = False,
-    tuned: str | Path | None = None,
-    tune_trials: int | None = None,
-    tune_dir: str | Path | None = None,
-    per_T: bool = False,
-    benchmark_version: int = LATEST,
-    wait: bool = False,
 ) -> tuple[Outcome, list[Path]]:
     """Train what is missing, evaluate every run and write the results into ``out_dir``.
 
-    Without ``data_files``, on the built-in benchmark of ``benchmark_version``. With ``tuned``,
-    every method trains with its config chosen on validation by ``lar tune`` (defaults where it
-    has no study: the table marks those rows); with ``tune_trials``, those studies are run (or
-    continued) first, into ``tune_dir`` (default OUT/tune). With ``per_T``, the methods whose
-    training depends on T train a run for every column's T. One reproduction at a time writes
-    ``out_dir``: another one there makes this a one-line error, or, with ``wait``, waits for it."""
-    _check_tuning(tuned, tune_trials, tune_dir)
+    Without ``data_files``, on the built-in benchmark of ``options.benchmark_version``. With
+    ``tuned``, every method trains with its config chosen on validation by ``lar tune``; with
+    ``tune_trials``, those studies are run (or continued) first, into ``tune_dir``. With
+    ``per_T``, the methods whose training depends on T train a run for every column's T. One
+    reproduction at a time writes ``out_dir``: another one there makes this a one-line error,
+    or, with ``wait``, waits for it. ``trainer`` trains one :class:`Job` (the tests' stand-in;
+    default :func:`train_job`)."""
+    _check_tuning(options)
+    quiet, steps = options.quiet, options.steps
     out = Path(out_dir)
     make_folder(out, "an output folder")
-    with writer_lock(out / LOCK_NAME, f"output folder {out}", wait, on_wait=lambda message: note(message, quiet)):
+    with writer_lock(
+        out / LOCK_NAME, f"output folder {out}", options.wait, on_wait=lambda message: note(message, quiet)
+    ):
         files = [Path(f) for f in data_files] or prepare_builtin_benchmark(
-            out / "data", quiet=quiet, version=benchmark_version
+            out / "data", quiet=quiet, version=options.benchmark_version
         )
-        if tune_trials is not None:
-            tuned = Path(tune_dir) if tune_dir is not None else out / "tune"
+        tuned = options.tuned
+        if options.tune_trials is not None:
+            tuned = Path(options.tune_dir) if options.tune_dir is not None else out / "tune"
         # refuses bad input before any tuning (with --tune, against the configs its studies chose so far)
-        jobs = plan(files, methods, seeds, out, tuned, per_T, steps)
-        if tune_trials is not None:
-            tune_methods(files, methods, tune_trials, tuned, n_jobs, launcher, slurm, quiet)
-            jobs = plan(files, methods, seeds, out, tuned, per_T, steps)
-        outcome = run_jobs(jobs, trainer, n_jobs, launcher, slurm, out / "slurm", quiet)
+        jobs = plan(files, options.methods, options.seeds, out, tuned, options.per_T, steps)
+        if options.tune_trials is not None:
+            tune_methods(files, options.methods, options.tune_options(tuned))
+            jobs = plan(files, options.methods, options.seeds, out, tuned, options.per_T, steps)
+        outcome = run_jobs(jobs, trainer, options.jobs, options.launcher, options.slurm, out / "slurm", quiet)
         if outcome.failed:
             name, message = next(iter(outcome.failed.items()))
             job = next(j for j in jobs if j.name == name)
@@ -428,21 +474,17 @@ def reproduce(
                 f" are kept, rerun to resume; to see the failure: lar train {job.data} --method {job.method}"
                 f" --seed {job.seed}{'' if job.T is None else f' --T {job.T}'} --out {job.run_dir} --resume"
             )
-        records = evaluate_runs([j.run_dir for j in jobs], steps, starts, quiet=quiet, jobs=n_jobs)
+        records = evaluate_runs([j.run_dir for j in jobs], steps, options.starts, quiet=quiet, jobs=options.jobs)
+        recorded = asdict(options)
         settings = {
             "data": [str(f) for f in files],
-            "seeds": seeds,
-            "methods": training_methods(methods),
-            "launcher": launcher,
-            "jobs": n_jobs,
-            "steps": list(steps),
-            "starts": starts,
-            "per_T": per_T,  # True: a run for every column's T (where training depends on T)
+            **{key: recorded[key] for key in RECORDED},
+            "methods": training_methods(options.methods),  # every word of the option, expanded
         }
-        if tune_trials is not None:
-            settings["tune"] = {"trials": tune_trials, "sampler": "random", "seed": 0, "chosen_on": "validation"}
+        if options.tune_trials is not None:
+            settings["tune"] = study_settings(options.tune_options(tuned))
         if not data_files:
-            settings["benchmark_version"] = benchmark_version
+            settings["benchmark_version"] = options.benchmark_version
         if tuned is not None:
             settings["tuned"] = str(tuned)
             settings["configs"] = config_provenance(jobs)

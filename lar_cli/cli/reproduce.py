@@ -37,7 +37,6 @@ from lar_cli.data.synthetic import LATEST, VERSIONS
 )
 @click.option(
     "--jobs",
-    "n_jobs",
     default=1,
     show_default=True,
     help="Runs trained at once (local launcher), and runs evaluated at once.",
@@ -81,7 +80,7 @@ def command(
     methods: str,
     out: str,
     benchmark_version: str,
-    n_jobs: int,
+    jobs: int,
     launcher: str,
     slurm_partition: str | None,
     slurm_time: int,
@@ -110,28 +109,26 @@ def command(
       lar reproduce sun360.h5 --tune 20 --jobs 2       # tune every method first, then train
       lar reproduce sun360.h5 --per-T                  # a run for each column's T
     """
-    from lar_cli.app.reproduce import reproduce  # torch: only when run
+    from lar_cli.app.reproduce import ReproduceOptions, reproduce  # torch: only when run
     from lar_cli.evaluation import parse_starts
 
-    slurm = slurm_from(slurm_partition, slurm_time, slurm_cpus)
-    outcome, paths = reproduce(
-        data,
-        out,
-        seeds,
-        methods,
-        n_jobs,
-        launcher,
-        slurm,
-        parse_steps(steps),
-        parse_starts(starts),
-        quiet=quiet,
+    options = ReproduceOptions(
+        seeds=seeds,
+        methods=methods,
+        benchmark_version=int(benchmark_version),
+        jobs=jobs,
+        launcher=launcher,
+        slurm=slurm_from(slurm_partition, slurm_time, slurm_cpus),
+        steps=parse_steps(steps),
+        starts=parse_starts(starts),
         tuned=tuned,
         tune_trials=tune_trials,
         tune_dir=tune_dir,
         per_T=per_T,
-        benchmark_version=int(benchmark_version),
         wait=wait,
+        quiet=quiet,
     )
+    outcome, paths = reproduce(data, out, options)
     if not quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)
     click.echo(paths[0].read_text(encoding="utf-8"), nl=False)

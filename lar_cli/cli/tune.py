@@ -13,7 +13,6 @@ from lar_cli.core.errors import LarError
 @click.option("--method", default=None, help="The method whose hyper-parameters are searched.")
 @click.option(
     "--trials",
-    "n_trials",
     type=int,
     default=20,
     show_default=True,
@@ -69,7 +68,7 @@ from lar_cli.core.errors import LarError
 def command(
     data: str | None,
     method: str | None,
-    n_trials: int,
+    trials: int,
     T: int | None,
     seed: int,
     out: str,
@@ -106,24 +105,22 @@ def command(
         return
     if data is None or method is None:
         raise LarError("lar tune needs DATA.h5 and --method (or --summary TUNE_DIR)")
-    slurm = slurm_from(slurm_partition, slurm_time, slurm_cpus)
-    result = tuning.tune(
-        data,
-        method,
-        out,
-        n_trials,
-        T,
-        seed,
-        space_file,
-        sampler,
-        timeout_min,
-        storage,
-        prune,
-        jobs,
-        quiet,
-        launcher,
-        slurm,
+    options = tuning.TuneOptions(
+        out=out,
+        trials=trials,
+        T=T,
+        seed=seed,
+        space_file=space_file,
+        sampler=sampler,
+        timeout_min=timeout_min,
+        storage=storage,
+        prune=prune,
+        jobs=jobs,
+        launcher=launcher,
+        slurm=slurm_from(slurm_partition, slurm_time, slurm_cpus),
+        quiet=quiet,
     )
+    result = tuning.tune(data, method, options)
     if quiet:
         return
     if result.stale:

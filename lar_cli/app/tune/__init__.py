@@ -14,7 +14,7 @@ killed is marked failed instead of poisoning the study, and why ``tpe`` is one w
 workers are local processes (``--jobs``) or SLURM jobs through submitit (``--launcher slurm``).
 """
 
-from lar_cli.app.tune.command import TuneResult, tune
+from lar_cli.app.tune.command import STUDY_SETTINGS, TuneOptions, TuneResult, study_settings, tune
 from lar_cli.app.tune.outputs import best_config, find_studies, read_best, summary_table, write_outputs
 from lar_cli.app.tune.space import SearchSpace, build_space, declared_space, read_space_file
 from lar_cli.app.tune.study import (
@@ -34,10 +34,12 @@ from lar_cli.app.tune.tuned import config_provenance, mark_untuned, tuned_config
 __all__ = [
     "JOURNAL",
     "SAMPLERS",
+    "STUDY_SETTINGS",
     "TUNING_SPLITS",
     "SearchSpace",
     "Target",
     "TrialSeededSampler",
+    "TuneOptions",
     "TuneResult",
     "best_config",
     "build_space",
@@ -52,6 +54,7 @@ __all__ = [
     "read_best",
     "read_space_file",
     "run_one_trial",
+    "study_settings",
     "summary_table",
     "train_trial",
     "tune",

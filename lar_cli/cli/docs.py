@@ -6,8 +6,6 @@ import sys
 
 import click
 
-from lar_cli.app.docs import DOCUMENTS, refresh_documents
-
 
 @click.group("docs")
 def group() -> None:
@@ -26,6 +24,8 @@ def refresh(root: str, check: bool) -> None:
       lar docs refresh            # after changing an option, or a results.json
       lar docs refresh --check    # what CI asks: is every table what its source gives?
     """
+    from lar_cli.app.docs import DOCUMENTS, refresh_documents  # torch: only when run
+
     changed = refresh_documents(root, check)
     for path in changed:
         click.echo(f"{path}: {'out of date' if check else 'rewritten'}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import click
 
 from lar_cli.cli.common import quiet_option, slurm_from, slurm_options
@@ -76,23 +78,14 @@ from lar_cli.data.synthetic import LATEST, VERSIONS
 @quiet_option
 def command(
     data: tuple[str, ...],
-    seeds: int,
-    methods: str,
     out: str,
     benchmark_version: str,
-    jobs: int,
-    launcher: str,
     slurm_partition: str | None,
     slurm_time: int,
     slurm_cpus: int,
     steps: str,
     starts: str,
-    tuned: str | None,
-    tune_trials: int | None,
-    tune_dir: str | None,
-    per_T: bool,
-    wait: bool,
-    quiet: bool,
+    **given: Any,
 ) -> None:
     """Reproduce Table 1 on the view-grid files DATA (the built-in benchmark without DATA).
 
@@ -112,25 +105,16 @@ def command(
     from lar_cli.app.reproduce import ReproduceOptions, reproduce  # torch: only when run
     from lar_cli.evaluation import parse_starts
 
-    options = ReproduceOptions(
-        seeds=seeds,
-        methods=methods,
-        benchmark_version=int(benchmark_version),
-        jobs=jobs,
-        launcher=launcher,
+    options = ReproduceOptions(  # every other option is a field of ReproduceOptions, of the same name
+        **given,
         slurm=slurm_from(slurm_partition, slurm_time, slurm_cpus),
         steps=parse_steps(steps),
         starts=parse_starts(starts),
-        tuned=tuned,
-        tune_trials=tune_trials,
-        tune_dir=tune_dir,
-        per_T=per_T,
-        wait=wait,
-        quiet=quiet,
+        benchmark_version=int(benchmark_version),
     )
     outcome, paths = reproduce(data, out, options)
-    if not quiet:
+    if not options.quiet:
         click.echo(f"{len(outcome.done)} runs trained, {len(outcome.skipped)} already finished", err=True)
     click.echo(paths[0].read_text(encoding="utf-8"), nl=False)
-    if not quiet:
+    if not options.quiet:
         click.echo("wrote " + ", ".join(str(p) for p in paths), err=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import click
 
 from lar_cli.cli.common import quiet_option, slurm_from, slurm_options
@@ -68,22 +70,11 @@ from lar_cli.core.errors import LarError
 def command(
     data: str | None,
     method: str | None,
-    trials: int,
-    T: int | None,
-    seed: int,
-    out: str,
-    space_file: str | None,
-    sampler: str,
-    timeout_min: float | None,
-    jobs: int,
-    storage: str | None,
-    prune: bool,
     summary_dir: str | None,
-    launcher: str,
     slurm_partition: str | None,
     slurm_time: int,
     slurm_cpus: int,
-    quiet: bool,
+    **given: Any,
 ) -> None:
     """Search METHOD's hyper-parameters on DATA's validation split; the test split is never read.
 
@@ -105,23 +96,10 @@ def command(
         return
     if data is None or method is None:
         raise LarError("lar tune needs DATA.h5 and --method (or --summary TUNE_DIR)")
-    options = tuning.TuneOptions(
-        out=out,
-        trials=trials,
-        T=T,
-        seed=seed,
-        space_file=space_file,
-        sampler=sampler,
-        timeout_min=timeout_min,
-        storage=storage,
-        prune=prune,
-        jobs=jobs,
-        launcher=launcher,
-        slurm=slurm_from(slurm_partition, slurm_time, slurm_cpus),
-        quiet=quiet,
-    )
+    # every other option is a field of TuneOptions, of the same name
+    options = tuning.TuneOptions(**given, slurm=slurm_from(slurm_partition, slurm_time, slurm_cpus))
     result = tuning.tune(data, method, options)
-    if quiet:
+    if options.quiet:
         return
     if result.stale:
         click.echo(f"requeued {len(result.stale)} trials whose worker had died: {result.stale}", err=True)

@@ -74,6 +74,13 @@ class CompletionAgent:
             self._targets = (env, grid_targets(self.model.decoder, env, thumbnails))
         return self._targets[1]
 
+    def _episodes(self, env: ViewGridEnv, T: int, generator: torch.Generator | None) -> tuple[torch.Generator, int]:
+        """The model on ``env``'s device, the episodes' generator (seed 0 unless given) and how
+        many steps it looks (the one-view control: one, whatever T)."""
+        self.model.to(env.device)
+        steps = T if self.steps is None else min(self.steps, T)
+        return generator or torch.Generator(env.device).manual_seed(0), steps
+
     def completed_grid(
         self,
         env: ViewGridEnv,
@@ -85,9 +92,7 @@ class CompletionAgent:
     ) -> torch.Tensor:
         """(B, V, D): the grid as completed after the last step (seen views pasted in), in the
         grid's own cells; the episodes of :meth:`complete` from a generator in the same state."""
-        generator = generator or torch.Generator(env.device).manual_seed(0)
-        self.model.to(env.device)
-        steps = T if self.steps is None else min(self.steps, T)
+        generator, steps = self._episodes(env, T, generator)
         grid, _ = completed_grid(
             self.model, env, self.targets(env), instances, starts, steps, greedy, generator, self.policy
         )
@@ -102,9 +107,7 @@ class CompletionAgent:
         greedy: bool = True,
         generator: torch.Generator | None = None,
     ) -> Completion:
-        generator = generator or torch.Generator(env.device).manual_seed(0)
-        self.model.to(env.device)
-        steps = T if self.steps is None else min(self.steps, T)
+        generator, steps = self._episodes(env, T, generator)
         errors, poses = completion_error_per_step(
             self.model, env, self.targets(env), instances, starts, steps, greedy, generator, self.policy
         )

@@ -237,6 +237,28 @@ def pasted(completion: torch.Tensor, truth: Truth, seen: torch.Tensor) -> torch.
 
 
 @torch.no_grad()
+def pasted_completions(
+    model: ActiveRecognizer,
+    env: ViewGridEnv,
+    targets: torch.Tensor,
+    instances: torch.Tensor,
+    starts: torch.Tensor,
+    T: int,
+    greedy: bool,
+    generator: torch.Generator,
+    policy: Any = None,
+) -> tuple[torch.Tensor, Truth, torch.Tensor]:
+    """A batch of evaluation episodes: the completion after each step with the views seen so far
+    pasted in (the papers' metric), (B, T, V, D), what it is compared with, and the poses visited,
+    (B, T, 2). What both the error and the drawn grid are made of, so they are of the same
+    episodes from a generator in the same state."""
+    with evaluation_mode(model):
+        traj = model.rollout(env, instances, starts, T, greedy, generator, policy)
+        truth = episode_truth(env, targets, instances, starts)
+        completion = pasted(model.complete(traj), truth, seen_views(env.cell(traj.poses), truth.frame))
+    return completion, truth, traj.poses
+
+
 def completed_grid(
     model: ActiveRecognizer,
     env: ViewGridEnv,
@@ -249,15 +271,12 @@ def completed_grid(
     policy: Any = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The completion of each episode after its last step, seen views pasted in, in the grid's own
-    cells (the episode's frame undone), (B, V, D), and the poses visited, (B, T, 2): the same
-    episodes as :func:`completion_error_per_step`'s from the same generator (what ``lar show``
-    draws)."""
-    with evaluation_mode(model):
-        traj = model.rollout(env, instances, starts, T, greedy, generator, policy)
-        truth = episode_truth(env, targets, instances, starts)
-        last = pasted(model.complete(traj), truth, seen_views(env.cell(traj.poses), truth.frame))[:, -1]
+    cells (the episode's frame undone), (B, V, D), and the poses visited, (B, T, 2) (what ``lar
+    show`` draws)."""
+    completion, truth, poses = pasted_completions(model, env, targets, instances, starts, T, greedy, generator, policy)
+    last = completion[:, -1]
     grid = torch.empty_like(last).scatter_(1, truth.frame[..., None].expand_as(last), last)
-    return grid, traj.poses
+    return grid, poses
 
 
 # ---------------------------------------------------------------------------------------- loss
@@ -427,14 +446,11 @@ def completion_error_per_step(
     """The error x 1000 after each step of every episode, seen views pasted in, (E, T), and the
     poses visited, (E, T, 2)."""
     errors, poses = [], []
-    with evaluation_mode(model):
-        for lo in range(0, len(instances), EVAL_BATCH):
-            idx, pose = instances[lo : lo + EVAL_BATCH], starts[lo : lo + EVAL_BATCH]
-            traj = model.rollout(env, idx, pose, T, greedy, generator, policy)
-            truth = episode_truth(env, targets, idx, pose)
-            completion = pasted(model.complete(traj), truth, seen_views(env.cell(traj.poses), truth.frame))
-            errors.append(completion_errors(completion, truth) * 1000)
-            poses.append(traj.poses)
+    for lo in range(0, len(instances), EVAL_BATCH):
+        idx, pose = instances[lo : lo + EVAL_BATCH], starts[lo : lo + EVAL_BATCH]
+        completion, truth, visited = pasted_completions(model, env, targets, idx, pose, T, greedy, generator, policy)
+        errors.append(completion_errors(completion, truth) * 1000)
+        poses.append(visited)
     if not errors:
         return torch.zeros((0, T), device=env.device), torch.zeros((0, T, 2), dtype=torch.long, device=env.device)
     return torch.cat(errors), torch.cat(poses)

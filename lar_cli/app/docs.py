@@ -70,14 +70,8 @@ def _results_block(match: re.Match[str], root: Path, where: str | Path) -> str:
     if not records:
         raise file_error(source, f"has no records for the table that {where} asks for ({match['options'].strip()})")
     steps = [int(s) for s in options.get("steps", ",".join(map(str, results["settings"]["steps"]))).split(",")]
-    table = _without_provenance(render_tables(records, steps, "md"))
+    table = render_tables(records, steps, "md", provenance=False)  # the line under it names the source
     return f"<!-- results: {match['path']}{match['options']} -->\n{table}\n{_made_by(match['path'], results)}\n<!-- /results -->"
-
-
-def _without_provenance(table: str) -> str:
-    """The table without ``lar eval``'s provenance comment, which carries the time it was made:
-    the line under it names the source instead, so a refresh of the same records is the same text."""
-    return "\n".join(line for line in table.splitlines() if not line.startswith("<!-- made by lar eval:")) + "\n"
 
 
 def _marker_options(text: str, where: str | Path) -> dict[str, str]:

@@ -372,11 +372,12 @@ def _provenance_line(table: Table) -> str:
     )
 
 
-def to_markdown(table: Table) -> str:
-    """A GitHub Markdown table; the group is named on its first row; best values in bold."""
+def to_markdown(table: Table, provenance: bool = True) -> str:
+    """A GitHub Markdown table; the group is named on its first row; best values in bold;
+    ``provenance``: a comment above it saying how and when it was made."""
     header = ["group", "method"] + [f"{d} T={t}" for d, t in table.columns]
-    lines = [
-        f"<!-- made by lar eval: {_provenance_line(table)} -->",
+    lines = [f"<!-- made by lar eval: {_provenance_line(table)} -->"] if provenance else []
+    lines += [
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
     ]
@@ -426,12 +427,13 @@ def latex_escape(text: str) -> str:
     return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in text).replace("--", "-{}-")
 
 
-def to_latex(table: Table) -> str:
-    """A booktabs tabular with a multirow group column, ready to paste (needs booktabs, multirow)."""
+def to_latex(table: Table, provenance: bool = True) -> str:
+    """A booktabs tabular with a multirow group column, ready to paste (needs booktabs, multirow);
+    ``provenance``: a comment above it saying how and when it was made."""
     datasets = list(dict.fromkeys(d for d, _ in table.columns))
     spans = [(d, sum(1 for c in table.columns if c[0] == d)) for d in datasets]
-    lines = [
-        f"% made by lar eval: {_provenance_line(table)}",
+    lines = [f"% made by lar eval: {_provenance_line(table)}"] if provenance else []
+    lines += [
         r"% needs \usepackage{booktabs} and \usepackage{multirow}",
         r"\begin{tabular}{ll" + "c" * len(table.columns) + "}",
         r"\toprule",
@@ -522,10 +524,11 @@ def to_json(tables: Sequence[Table]) -> str:
     return json.dumps([cell for table in tables for cell in table_cells(table)], indent=2) + "\n"
 
 
-def render_tables(records: Sequence[dict[str, Any]], steps: Sequence[int], fmt: str) -> str:
+def render_tables(records: Sequence[dict[str, Any]], steps: Sequence[int], fmt: str, provenance: bool = True) -> str:
     """Every task's table of ``records`` (recognition, then look-around), one after the other;
     each but a lone recognition table says above it what its cells measure (csv and json: one
-    table or list holding every task's, each row or object naming its task)."""
+    table or list holding every task's, each row or object naming its task). ``provenance``
+    False leaves out the comment that says when each was made (a document names its source)."""
     grouped = by_task(records)
     if not grouped:
         raise LarError("no evaluation results to tabulate")
@@ -534,7 +537,7 @@ def render_tables(records: Sequence[dict[str, Any]], steps: Sequence[int], fmt: 
         return to_csv(tables) if fmt == "csv" else to_json(tables)
     texts = []
     for task, task_records in grouped.items():
-        text = render(build_table(task_records, steps), fmt)
+        text = render(build_table(task_records, steps), fmt, provenance)
         if len(grouped) > 1 or task != "recognition":
             caption = f"{TASKS[task].caption}: {TASKS[task].unit}"
             text = (f"**{caption}**\n\n" if fmt == "md" else f"% {caption}\n") + text
@@ -542,12 +545,13 @@ def render_tables(records: Sequence[dict[str, Any]], steps: Sequence[int], fmt: 
     return "\n".join(texts)
 
 
-def render(table: Table, fmt: str) -> str:
-    """The table as 'md', 'latex', 'csv' or 'json' text."""
+def render(table: Table, fmt: str, provenance: bool = True) -> str:
+    """The table as 'md', 'latex', 'csv' or 'json' text (md and latex: with a ``provenance``
+    comment above it)."""
     if fmt == "md":
-        return to_markdown(table)
+        return to_markdown(table, provenance)
     if fmt == "latex":
-        return to_latex(table)
+        return to_latex(table, provenance)
     if fmt == "csv":
         return to_csv([table])
     if fmt == "json":

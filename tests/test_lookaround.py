@@ -95,6 +95,26 @@ def test_the_baseline_of_each_episode_is_the_mean_of_the_others():
     assert leave_one_out_mean(gains)[:, 0].tolist() == [4.0, 3.5, 1.5]
 
 
+def test_a_decoded_sample_of_views_is_the_whole_grids_decoding_at_those_views():
+    torch.manual_seed(0)
+    decoder = Decoder(hidden=8, proprio_dim=1, n_views=12, view_dim=3, feature_dim=5, width=16)
+    a, proprio, views = torch.randn(2, 3, 8), torch.randn(2, 3, 1), torch.tensor([4, 0, 11])
+    assert torch.allclose(decoder(a, proprio, views), decoder(a, proprio)[:, :, views], atol=1e-6)
+
+
+def test_the_error_of_a_sample_of_views_estimates_the_whole_grids_without_bias():
+    """A batch that decodes ``decoded_views`` of the grid scores an unbiased estimate of the
+    whole grid's error (each draw alone is not the whole grid's)."""
+    torch.manual_seed(0)
+    completion = torch.randn(2, 3, 12, 4)
+    truth = Truth(torch.randn(2, 12, 4), None, torch.arange(12).expand(2, -1))
+    whole = completion_errors(completion, truth)
+    draws = [torch.randperm(12)[:4] for _ in range(4000)]
+    errors = [completion_errors(completion[:, :, views], truth.of_views(views)) for views in draws]
+    assert torch.allclose(torch.stack(errors).mean(dim=0), whole, rtol=0.02)
+    assert not torch.allclose(errors[0], whole, rtol=0.02)
+
+
 # ------------------------------------------------------------------------------- end to end
 
 
@@ -107,7 +127,7 @@ def test_the_decoder_completes_a_grid_it_memorised(memorised, tmp_path):
         "patience=40",
         "hidden=64",
         "motion_dim=8",
-        "lr=0.05",
+        "lr=0.01",
         "batch_size=8",
         "min_epoch_episodes=256",
     )

@@ -343,10 +343,18 @@ class Decoder(nn.Module):
             self.register_buffer("target_basis", torch.eye(feature_dim, view_dim))
             self.register_buffer("target_norm", torch.ones(()))
 
-    def forward(self, a: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        """(B, T, V, D) completions from aggregates (B, T, H) and proprioception (B, T, P)."""
-        out = self.net(torch.cat([a, proprio], dim=-1))
-        return out.view(*a.shape[:-1], self.n_views, self.view_dim)
+    def forward(self, a: torch.Tensor, proprio: torch.Tensor, views: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, V, D) completions from aggregates (B, T, H) and proprioception (B, T, P); with
+        ``views`` (K indices of the frame), only those views', (B, T, K, D): the rows of W_2 that
+        predict them, so a training batch can decode a sample of the grid at K / V of the cost."""
+        if views is None:
+            out = self.net(torch.cat([a, proprio], dim=-1))
+            return out.view(*a.shape[:-1], self.n_views, self.view_dim)
+        hidden = self.net[1](self.net[0](torch.cat([a, proprio], dim=-1)))
+        last = self.net[2]
+        weight = last.weight.view(self.n_views, self.view_dim, -1)[views].flatten(0, 1)
+        out = F.linear(hidden, weight, last.bias.view(self.n_views, -1)[views].flatten())
+        return out.view(*a.shape[:-1], len(views), self.view_dim)
 
     def targets(self, views: torch.Tensor) -> torch.Tensor:
         """The targets (..., D) of views: feature vectors (..., F) standardised, projected and

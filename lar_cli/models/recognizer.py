@@ -395,11 +395,12 @@ class ActiveRecognizer(nn.Module):
         """Class scores after every step, (B, T, C), each from its own classifier."""
         return self.classifier(trajectory.aggregates)
 
-    def complete(self, trajectory: Trajectory) -> torch.Tensor:
-        """DECODER's completion of the whole grid after every step, (B, T, V, D)."""
+    def complete(self, trajectory: Trajectory, views: torch.Tensor | None = None) -> torch.Tensor:
+        """DECODER's completion of the whole grid after every step, (B, T, V, D), or of the
+        frame's ``views`` alone, (B, T, K, D)."""
         if self.decoder is None:
             raise ValueError("this model has no decoder (it is not a look-around model)")
-        return self.decoder(trajectory.aggregates, trajectory.proprio)
+        return self.decoder(trajectory.aggregates, trajectory.proprio, views)
 
     def forecast(self, trajectory: Trajectory, aggregates: torch.Tensor | None = None) -> torch.Tensor:
         """LOOKAHEAD's forecasts of a_2..a_T from a_1..a_{T-1} and the moves taken, (B, T-1, H).

@@ -209,6 +209,11 @@ class Truth:
     valid: torch.Tensor | None  # (B, V): which exist (None: all)
     frame: torch.Tensor  # (B, V): the cell of each view of the frame
 
+    def of_views(self, views: torch.Tensor) -> Truth:
+        """The truth of the frame's ``views`` (K indices) alone."""
+        valid = None if self.valid is None else self.valid[:, views]
+        return Truth(self.targets[:, views], valid, self.frame[:, views])
+
 
 def episode_truth(env: ViewGridEnv, targets: torch.Tensor, instances: torch.Tensor, starts: torch.Tensor) -> Truth:
     frame = episode_frame(env, starts)
@@ -309,11 +314,16 @@ def completion_loss(
     teacher: float = 0.0,
     teacher_moves: torch.Tensor | None = None,
     bonus: torch.Tensor | None = None,
+    views: torch.Tensor | None = None,
 ) -> CompletionLosses:
     """Reconstruction + REINFORCE (+ entropy bonus, + the teacher's cross-entropy) for one batch;
     the REINFORCE baseline is the CRITIC's value where the model has one, else the batch's mean.
-    ``bonus`` (B, T-1): a reward sidekick's extra reward for views 2..T (:func:`view_bonus`)."""
-    errors = completion_errors(model.complete(traj), truth)  # (B, T)
+    ``bonus`` (B, T-1): a reward sidekick's extra reward for views 2..T (:func:`view_bonus`).
+    ``views`` (K indices of the frame): the errors are those of these views alone (a sample of
+    the grid, :func:`decoded_views`)."""
+    if views is not None:
+        truth = truth.of_views(views)
+    errors = completion_errors(model.complete(traj, views), truth)  # (B, T)
     reconstruction = errors.sum(dim=1).mean()
     total, reinforce, imitation, reward, critic = reconstruction, 0.0, 0.0, 0.0, 0.0
     if traj.move_log_probs is not None and traj.move_log_probs.shape[1]:
@@ -375,6 +385,16 @@ def sidekick_weight(config: LookAroundConfig, epoch: int) -> float:
 # ------------------------------------------------------------------------------ epochs, validation
 
 
+def decoded_views(config: CompletionConfig, env: ViewGridEnv, generator: torch.Generator) -> torch.Tensor | None:
+    """The frame's views a training batch decodes: ``decoded_views`` of them drawn uniformly
+    without replacement, the same for every episode and step of the batch (so each episode's
+    error reductions compare the same views); None (every view, nothing drawn) at 0 or >= V."""
+    n_views = env.n_elev * env.n_azim
+    if not 0 < config.decoded_views < n_views:
+        return None
+    return torch.randperm(n_views, generator=generator, device=env.device)[: config.decoded_views]
+
+
 def policy_options(policy: LookAroundConfig | None, teaching: bool) -> dict[str, float]:
     """The options of :func:`completion_loss` a learned policy's config sets (a walk: none)."""
     if policy is None:
@@ -411,12 +431,13 @@ def completion_epoch(
     for instances, starts in training_batches(env, config, generator):
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
         truth = episode_truth(env, targets, instances, starts)
+        views = decoded_views(config, env, generator)
         taught = teacher_moves(model, env, instances, traj, completion_score(model, env, truth)) if teaching else None
         bonus = None
         if informativeness is not None and bonus_weight > 0 and T > 1:
             bonus = bonus_weight * view_bonus(informativeness, env, instances, traj.poses)
         losses = completion_loss(
-            model, traj, truth, **policy_options(policy, teaching), teacher_moves=taught, bonus=bonus
+            model, traj, truth, **policy_options(policy, teaching), teacher_moves=taught, bonus=bonus, views=views
         )
         sums["loss"] += sgd_step(optimizer, losses.total, actor, clip, n_batches + 1)
         n_batches += 1

@@ -332,6 +332,13 @@ class CompletionConfig(MemoryConfig):
         "width of the DECODER's hidden layer (its output layer, width x views x target size, is most of its cost)",
         bound=POSITIVE,
     )
+    decoded_views: int = option(
+        0,
+        "views of the grid a training batch decodes and scores, drawn afresh each batch (the loss and the"
+        " reward are then unbiased estimates of the whole grid's); 0: every view. Validation and evaluation"
+        " always score every view",
+        bound=NON_NEGATIVE,
+    )
     target_dim: int = option(
         32,
         "features: size of each view's completion target, its standardised features' leading principal components",

@@ -287,6 +287,22 @@ def evaluate_run(
     return record
 
 
+def score_per_step(
+    method: Method,
+    agent: Any,
+    env: ViewGridEnv,
+    T: int,
+    protocol: Protocol,
+    quiet: bool = False,
+    split: str = "test",
+) -> tuple[list[float], int]:
+    """``agent``'s score after each step 1..T on the protocol's episodes of ``env``, by its
+    method's task (accuracy in percent, or the look-around task's completion error x 1000), and
+    the episode count: what ``lar eval`` records (and the Python API's ``evaluate`` returns)."""
+    score = error_per_step if method.task == "completion" else accuracy_per_step
+    return score(agent, env, T, protocol, method.name, quiet, split)
+
+
 def _evaluate(
     run: RunDir,
     config: dict[str, Any],
@@ -307,8 +323,7 @@ def _evaluate(
     agent = method.load_agent(run, device=device)
     if moves == "random":
         agent = with_random_moves(agent, method)
-    score = error_per_step if method.task == "completion" else accuracy_per_step
-    per_step, n_episodes = score(agent, env, int(config["T"]), protocol, method.name, quiet, split)
+    per_step, n_episodes = score_per_step(method, agent, env, int(config["T"]), protocol, quiet, split)
     return {
         "key": key,
         "task": method.task,

@@ -23,6 +23,8 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.evaluate import check_applies, load_test, method_reading, run_config, run_data_path
 from lar_cli.evaluation.plots import pyplot
 
+UNLABELLED = "unlabelled"  # the truth of an episode whose class nobody gave: its beliefs are drawn black
+
 
 def pick_instances(n_total: int, n: int, seed: int) -> np.ndarray:
     """``n`` distinct test instances drawn with ``seed``, sorted (all of them when fewer)."""
@@ -56,7 +58,7 @@ class Episodes:
     title: str
     instances: np.ndarray  # (N,) test indices
     ids: list[str]
-    truths: list[str]
+    truths: list[str]  # class names, or UNLABELLED
     poses: np.ndarray  # (N, T, 2)
     beliefs: list[list[str]]  # (N, T) class names; a look-around run: the completion error after each step
     views: np.ndarray  # (N, T, h, w, 3) the thumbnail seen at each step
@@ -151,7 +153,7 @@ def _mosaic(views: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
 def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Path:
     """One row per instance; each step a panel: the view (left) and its place on the pose grid
     (right, as in the paper's figure); the label believed after the step is its title, green when
-    right and red when wrong. The grid keeps its true proportions (square for 12 x 12). A look-around
+    right and red when wrong (black where no truth is known: UNLABELLED). The grid keeps its true proportions (square for 12 x 12). A look-around
     run that completes pixels gets two more panels a row: the grid it completed after the last
     step (the views seen pasted in, as the error counts them) and the true grid."""
     n, T = episodes.poses.shape[:2]
@@ -169,9 +171,9 @@ def draw(episodes: Episodes, out: str | Path, provenance: dict[str, Any]) -> Pat
             ax.imshow(episodes.views[r, t])
             ax.set_xticks([])
             ax.set_yticks([])
-            guess = episodes.beliefs[r][t]
-            right = guess == episodes.truths[r]
-            colour = "black" if guess.startswith("error ") else "tab:green" if right else "tab:red"
+            guess, truth = episodes.beliefs[r][t], episodes.truths[r]
+            judged = truth != UNLABELLED and not guess.startswith("error ")
+            colour = ("tab:green" if guess == truth else "tab:red") if judged else "black"
             ax.set_title(f"t={t + 1}: {guess}", fontsize=9, color=colour)
             if t == 0:
                 ax.set_ylabel(f"{episodes.ids[r]}\n({episodes.truths[r]})", fontsize=9)

@@ -2,7 +2,8 @@
 
 A module may import its own layer and the layers below it, never one above: so a change at the
 bottom (a data format, an error) never needs code at the top. Inside a layer the rule says
-nothing, so the import graph of all modules is checked for cycles too.
+nothing, so the import graph of all modules is checked for cycles too. The Python API
+(``lar_cli/api.py``) composes the layers below it beside the CLI, and nothing imports it.
 """
 
 from __future__ import annotations
@@ -13,12 +14,14 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "lar_cli"
-# Top to bottom. `lar_cli` itself (the version) may be imported from anywhere.
-LAYERS = ("cli", "app", "evaluation", "methods", "training", "models", "env", "data", "core")
+# Top to bottom. `lar_cli` itself (the version) may be imported from anywhere. `api` may import
+# `app` and below, but not `cli`; and no module imports `api` (test_nothing_imports_the_api).
+LAYERS = ("cli", "api", "app", "evaluation", "methods", "training", "models", "env", "data", "core")
+TOP_LEVEL_FILES = {"__init__.py", "__main__.py", "api.py"}  # the version, `python -m lar_cli`, the API
 
 
 def layer_of(module: str) -> str:
-    """The layer of ``lar_cli.X.…`` (``__main__`` runs the CLI)."""
+    """The layer of ``lar_cli.X.…`` (``__main__`` runs the CLI; ``lar_cli.api`` is the API)."""
     top = module.split(".")[1]
     return "cli" if top == "__main__" else top
 
@@ -38,17 +41,15 @@ def modules() -> list[tuple[str, Path]]:
     out = []
     for path in sorted(PACKAGE.rglob("*.py")):
         parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
-        if len(parts) > 2 or parts[1] == "__main__":  # files directly in lar_cli/ are the version only
+        if len(parts) > 2 or parts[1] in ("__main__", "api"):  # lar_cli/__init__.py is the version only
             out.append((".".join(parts), path))
     return out
 
 
 def test_every_module_belongs_to_a_layer():
     assert {layer_of(m) for m, _ in modules()} <= set(LAYERS)
-    assert [p.name for p in PACKAGE.glob("*.py")] and {p.name for p in PACKAGE.glob("*.py")} <= {
-        "__init__.py",
-        "__main__.py",
-    }
+    assert [p.name for p in PACKAGE.glob("*.py")] and {p.name for p in PACKAGE.glob("*.py")} <= TOP_LEVEL_FILES
+    assert "lar_cli.api" in dict(modules()) and layer_of("lar_cli.api") == "api"
 
 
 @pytest.mark.parametrize("module,path", modules(), ids=[m for m, _ in modules()])
@@ -168,6 +169,35 @@ def test_the_rule_catches_a_planted_cycle(tmp_path):
         },
     )
     assert find_cycle(import_graph(package)) == ["lar_cli.data.a", "lar_cli.data.b", "lar_cli.data.c", "lar_cli.data.a"]
+
+
+def api_importers(package: Path = PACKAGE) -> list[str]:
+    """The modules of ``package`` that import its ``api`` module, in any form
+    (``from lar_cli import api`` included, which the layer rule's scan does not see)."""
+    api = f"{package.name}.api"
+    return sorted(module for module, targets in import_graph(package).items() if api in targets)
+
+
+def test_nothing_imports_the_api():
+    """``lar_cli.api`` is a facade for scripts over every layer, beside the CLI: a module of the
+    package importing it would make the layers it composes depend on it (and the CLI is not
+    built on it: each command composes the library itself)."""
+    assert not api_importers()
+
+
+def test_the_rule_catches_an_import_of_the_api(tmp_path):
+    package = _plant(
+        tmp_path,
+        {
+            "__init__.py": "",
+            "api.py": "from lar_cli.app import train\n",
+            "app/__init__.py": "",
+            "app/train.py": "",
+            "cli/__init__.py": "",
+            "cli/main.py": "def main():\n    from lar_cli import api\n",
+        },
+    )
+    assert api_importers(package) == ["lar_cli.cli.main"]
 
 
 def test_only_the_cli_imports_click():

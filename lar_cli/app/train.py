@@ -9,6 +9,7 @@ finished.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import note
 from lar_cli.core.provenance import read_json, sha256_file_cached, utc_now
 from lar_cli.core.runs import RunDir
+from lar_cli.core.tensorboard import require_tensorboard
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.methods import get_method
 from lar_cli.training.configs import C, dataset_kind
@@ -130,14 +132,19 @@ def train_run(
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
     shared_dir: str | Path | None = None,
     wait: bool = False,
+    tensorboard: bool = False,
 ) -> RunDir:
     """Train ``method`` on the view grid ``data_path`` into a run directory and return it.
 
     ``on_epoch`` hears every epoch's metrics record of a method trained by epochs;
     ``shared_dir`` is where runs of one reproduction share identical work (see TrainContext).
     One process at a time trains a run directory: another one training it makes this a
-    one-line error, or, with ``wait``, waits for it to finish.
+    one-line error, or, with ``wait``, waits for it to finish. ``tensorboard`` writes the
+    metrics as TensorBoard events too (RUN/tensorboard); it is how the run is watched, not what
+    it learns, so it is no part of config.json: a run resumes with or without it.
     """
+    if tensorboard:
+        require_tensorboard()  # a missing package, before anything is read or written
     impl = get_method(method)
     method = impl.name
     device = resolve_device(device)
@@ -187,6 +194,7 @@ def train_run(
             data_sha256=run_config["data_sha256"],
             shared_dir=None if shared_dir is None else Path(shared_dir),
         )
-        impl.train(context)
+        with run.tensorboard() if tensorboard else nullcontext():
+            impl.train(context)
         run.mark_finished(_summary(run))
     return run

@@ -108,6 +108,17 @@ def device_option(what: str):
     )
 
 
+def tensorboard_option(where: str):
+    """``--tensorboard``: each epoch's metrics as TensorBoard events too, in ``where``; checked
+    for the optional package before the command starts (lar_cli.core.tensorboard)."""
+    return click.option(
+        "--tensorboard",
+        is_flag=True,
+        help=f"Also write every epoch's metrics as TensorBoard events into {where};"
+        " needs pip install 'lar[tensorboard]'.",
+    )
+
+
 overwrite_option = click.option(
     "--overwrite",
     is_flag=True,

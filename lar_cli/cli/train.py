@@ -6,7 +6,7 @@ import json
 
 import click
 
-from lar_cli.cli.common import device_option, quiet_option
+from lar_cli.cli.common import device_option, quiet_option, tensorboard_option
 from lar_cli.core.errors import LarError
 from lar_cli.data.viewgrid import open_viewgrid
 
@@ -92,6 +92,7 @@ class TrainCommand(click.Command):
 @click.option("--resume", is_flag=True, help="Continue an interrupted run from its last checkpoint.")
 @click.option("--overwrite", is_flag=True, help="Delete an existing run in --out and start again.")
 @click.option("--wait", is_flag=True, help="If another process is training --out, wait for it instead of stopping.")
+@tensorboard_option("DIR/tensorboard (watch: tensorboard --logdir DIR)")
 @device_option("training")
 @quiet_option
 def command(
@@ -108,6 +109,7 @@ def command(
     resume: bool,
     overwrite: bool,
     wait: bool,
+    tensorboard: bool,
     device: str,
     quiet: bool,
 ) -> None:
@@ -120,6 +122,7 @@ def command(
       lar train sun360.h5 --method active-rnn --set lr=0.01 --set baseline=majority
       lar train sun360.h5 --method active-rnn --out runs/a0 --resume   # after an interruption
       lar train sun360.h5 --method active-rnn --epochs 3 --set min_epoch_episodes=256   # a quick look
+      lar train sun360.h5 --method active-rnn --out runs/a0 --tensorboard   # watch: tensorboard --logdir runs/a0
       lar train sun360.h5 --method look-around --out runs/look0                  # complete the grid
       lar train sun360.h5 --method transferred-look-around --policy-from runs/look0 --out runs/tr0
     """
@@ -141,6 +144,7 @@ def command(
         device=device,
         quiet=quiet,
         wait=wait,
+        tensorboard=tensorboard,
     )
     if quiet:
         return

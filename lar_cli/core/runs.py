@@ -5,6 +5,7 @@
     RUN_DIR/
       config.json      resolved config: method, data file and its sha256, seed, T, hyper-parameters
       metrics.jsonl    one JSON record per epoch (losses, accuracies, seconds)
+      tensorboard/     those records as TensorBoard event files (--tensorboard: core/tensorboard.py)
       best.pt / last.pt checkpoints (tensors and plain containers only: loaded weights_only)
       finished.json    written last; its presence means the run is complete
       eval.json        cached evaluation (written by ``lar eval``)
@@ -15,8 +16,8 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Callable
-from contextlib import AbstractContextManager
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ import torch
 from lar_cli.core.errors import file_error
 from lar_cli.core.locks import writer_lock
 from lar_cli.core.provenance import atomic_path, make_folder, read_json, write_json_atomic
+from lar_cli.core.tensorboard import EventLog
 
 LOCK_NAME = ".lock"
 
@@ -34,6 +36,7 @@ class RunDir:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self._events: EventLog | None = None  # inside tensorboard(): where appended records go too
 
     @property
     def config_path(self) -> Path:
@@ -42,6 +45,10 @@ class RunDir:
     @property
     def metrics_path(self) -> Path:
         return self.path / "metrics.jsonl"
+
+    @property
+    def tensorboard_path(self) -> Path:
+        return self.path / "tensorboard"
 
     @property
     def finished_path(self) -> Path:
@@ -94,6 +101,19 @@ class RunDir:
         self.path.mkdir(parents=True, exist_ok=True)
         with open(self.metrics_path, "a", encoding="utf-8") as handle:
             handle.write(json.dumps(record, sort_keys=True) + "\n")
+        if self._events is not None:
+            self._events.add(record, self.read_metrics)
+
+    @contextmanager
+    def tensorboard(self) -> Iterator[None]:
+        """While inside, every record appended goes to TensorBoard event files in
+        ``tensorboard_path`` too: here, where every method's records pass, so each gets them."""
+        self._events = EventLog(self.tensorboard_path)
+        try:
+            yield
+        finally:
+            self._events.close()
+            self._events = None
 
     def read_metrics(self) -> list[dict[str, Any]]:
         """Every epoch's record. A last line that is not whole JSON was torn by a kill during its

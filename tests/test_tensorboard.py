@@ -1,9 +1,10 @@
 """``--tensorboard``: every epoch's metrics.jsonl record as TensorBoard events, read back equal;
 a run that writes them learns bit for bit what one without does; a resumed run's events are its
-whole log; without the package, a one-line error."""
+whole log; lar reproduce and lar tune pass it on; without the package, a one-line error."""
 
 from __future__ import annotations
 
+import json
 import sys
 
 import numpy as np
@@ -18,6 +19,7 @@ from tests.conftest import run_cli
 
 SHORT = (*FAST, "max_epochs=3")  # what the neural runs train with here
 PER_METHOD = {"active-rnn": SHORT, "look-around": SHORT, "seqdp": ("epochs=2",)}
+SMALL = {"max_epochs": 2, "hidden": 16, "batch_size": 8, "val_starts": 2, "min_epoch_episodes": 1}  # a tune trial
 
 
 @pytest.fixture(scope="module")
@@ -140,12 +142,35 @@ def test_a_resumed_run_writes_its_whole_log_once(data, tmp_path, read_events, fi
     assert_events_are_the_log(read_events(run.tensorboard_path), run)
 
 
+def test_reproduce_passes_it_to_every_run(data, tmp_path, read_events, monkeypatch):
+    from lar_cli.app import reproduce as rep
+
+    real = rep.train_run  # the runs as reproduce launches them, made short
+    monkeypatch.setattr(rep, "train_run", lambda *a, overrides=(), **k: real(*a, overrides=(*overrides, *FAST), **k))
+    out = tmp_path / "out"
+    run_cli("reproduce", data, "--methods", "single-view", "--seeds", "1", "--out", out, "--tensorboard", "--quiet")
+    run = RunDir(out / "runs" / open_viewgrid(data).meta.dataset / "single-view" / "seed0")
+    assert_events_are_the_log(read_events(run.tensorboard_path), run)
+
+
+def test_tune_passes_it_to_every_trial(data, tmp_path, read_events):
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"declared": False, "search": {"lr": {"log": [1e-3, 1e-1]}}, "fixed": SMALL}))
+    tune = tmp_path / "tune"
+    options = ["--method", "single-view", "--trials", "1", "--space", space, "--out", tune, "--quiet"]
+    run_cli("tune", data, *options, "--tensorboard")
+    (trial,) = (tune / open_viewgrid(data).meta.dataset / "single-view" / "trials").iterdir()
+    assert_events_are_the_log(read_events(RunDir(trial).tensorboard_path), RunDir(trial))
+
+
 @pytest.mark.parametrize(
     "command",
     [
         ["train", "--method", "active-rnn", "--out"],
+        ["reproduce", "--methods", "single-view", "--out"],
+        ["tune", "--method", "single-view", "--out"],
     ],
-    ids=["train"],
+    ids=["train", "reproduce", "tune"],
 )
 def test_without_the_package_the_flag_is_a_one_line_error(data, tmp_path, monkeypatch, command):
     """Needs no tensorboard: its import is made to fail, as where the package is not installed."""

@@ -46,6 +46,7 @@ from lar_cli.core.provenance import (
     write_text_atomic,
 )
 from lar_cli.core.runs import LOCK_NAME, RunDir
+from lar_cli.core.tensorboard import require_tensorboard
 from lar_cli.data.synthetic import BUILTIN_SCALES, LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation import evaluate_runs, render_tables
@@ -66,6 +67,7 @@ class Job:
     T: int | None = None  # the episode length of a --per-T run; None: the data file's default_T
     shared_dir: Path | None = None  # where the dataset's runs share identical work (per-pose banks)
     overrides: tuple[str, ...] = ()  # key=value options of this job alone (the run a method needs)
+    tensorboard: bool = False  # its metrics as TensorBoard events too: how it is watched, not what it trains
 
     @property
     def name(self) -> str:
@@ -88,6 +90,7 @@ def train_job(job: Job) -> None:
         resume=True,
         quiet=True,
         shared_dir=job.shared_dir,
+        tensorboard=job.tensorboard,
     )
 
 
@@ -166,12 +169,14 @@ def plan(
     tuned: str | Path | None = None,
     per_T: bool = False,
     steps: Sequence[int] = (),
+    tensorboard: bool = False,
 ) -> list[Job]:
     """Every job of the reproduction, with run directories OUT/runs/DATASET/METHOD/seedN (and
     OUT/runs/DATASET/METHOD-T<t>/seedN for the ``per_T`` runs of the ``steps`` below the file's T);
     with ``tuned`` (a ``lar tune`` TUNE_DIR), each method's chosen config where it has one: the
     one chosen at the file's T, for the per-T runs as well. The runs of a dataset share
-    OUT/runs/DATASET/shared, where work that is the same for several of them is done once."""
+    OUT/runs/DATASET/shared, where work that is the same for several of them is done once.
+    With ``tensorboard``, every job writes its metrics as TensorBoard events too."""
     if seeds < 1:
         raise LarError(f"--seeds must be at least 1, not {seeds}")
     names = training_methods(methods)
@@ -193,7 +198,16 @@ def plan(
                 for seed in range(seeds):
                     overrides = needed_run(method, out_dir, dataset, seed)
                     job = Job(
-                        data.resolve(), dataset, method, seed, folder / f"seed{seed}", config_file, T, shared, overrides
+                        data.resolve(),
+                        dataset,
+                        method,
+                        seed,
+                        folder / f"seed{seed}",
+                        config_file,
+                        T,
+                        shared,
+                        overrides,
+                        tensorboard,
                     )
                     _check_resumable(job, data_sha, meta.default_T if T is None else T, kind)
                     jobs.append(job)
@@ -402,6 +416,9 @@ class ReproduceOptions:
     shorter columns off the run trained for the file's T."""
     wait: bool = False
     """Wait for another ``lar reproduce`` writing the same OUT instead of stopping."""
+    tensorboard: bool = False
+    """Every run (and tuning trial) also writes its metrics as TensorBoard events into its
+    RUN_DIR/tensorboard; not a setting of the runs, so they resume with or without it."""
     quiet: bool = False
     """No progress bars or messages, errors only."""
 
@@ -414,6 +431,7 @@ class ReproduceOptions:
             jobs=self.jobs,
             launcher=self.launcher,
             slurm=self.slurm,
+            tensorboard=self.tensorboard,
             quiet=self.quiet,
         )
 
@@ -448,6 +466,8 @@ def reproduce(
     or, with ``wait``, waits for it. ``trainer`` trains one :class:`Job` (the tests' stand-in;
     default :func:`train_job`)."""
     _check_tuning(options)
+    if options.tensorboard:
+        require_tensorboard()  # a missing package, before any run starts
     quiet, steps = options.quiet, options.steps
     out = Path(out_dir)
     make_folder(out, "an output folder")
@@ -461,10 +481,10 @@ def reproduce(
         if options.tune_trials is not None:
             tuned = Path(options.tune_dir) if options.tune_dir is not None else out / "tune"
         # refuses bad input before any tuning (with --tune, against the configs its studies chose so far)
-        jobs = plan(files, options.methods, options.seeds, out, tuned, options.per_T, steps)
+        jobs = plan(files, options.methods, options.seeds, out, tuned, options.per_T, steps, options.tensorboard)
         if options.tune_trials is not None:
             tune_methods(files, options.methods, options.tune_options(tuned))
-            jobs = plan(files, options.methods, options.seeds, out, tuned, options.per_T, steps)
+            jobs = plan(files, options.methods, options.seeds, out, tuned, options.per_T, steps, options.tensorboard)
         outcome = run_jobs(jobs, trainer, options.jobs, options.launcher, options.slurm, out / "slurm", quiet)
         if outcome.failed:
             name, message = next(iter(outcome.failed.items()))

@@ -6,7 +6,7 @@ from typing import Any
 
 import click
 
-from lar_cli.cli.common import quiet_option, slurm_from, slurm_options
+from lar_cli.cli.common import quiet_option, slurm_from, slurm_options, tensorboard_option
 from lar_cli.cli.eval import parse_steps
 from lar_cli.data.synthetic import LATEST, VERSIONS
 
@@ -75,6 +75,7 @@ from lar_cli.data.synthetic import LATEST, VERSIONS
     " the shorter columns off the run trained for the dataset's T.",
 )
 @click.option("--wait", is_flag=True, help="If another lar reproduce is writing OUT, wait for it instead of stopping.")
+@tensorboard_option("each run's folder (watch them all: tensorboard --logdir OUT/runs)")
 @quiet_option
 def command(
     data: tuple[str, ...],

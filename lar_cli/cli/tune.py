@@ -6,7 +6,7 @@ from typing import Any
 
 import click
 
-from lar_cli.cli.common import quiet_option, slurm_from, slurm_options
+from lar_cli.cli.common import quiet_option, slurm_from, slurm_options, tensorboard_option
 from lar_cli.core.errors import LarError
 
 
@@ -66,6 +66,7 @@ from lar_cli.core.errors import LarError
     help="Print the chosen configs under this TUNE_DIR as a Markdown table, then exit.",
 )
 @slurm_options
+@tensorboard_option("each trial's folder (watch them all: tensorboard --logdir TUNE_DIR)")
 @quiet_option
 def command(
     data: str | None,

@@ -19,6 +19,7 @@ from lar_cli.app.tune.study import Target, existing_study, fail_stale_trials, ma
 from lar_cli.app.tune.trials import best_value, counts, show_progress, work
 from lar_cli.core.errors import LarError, one_line
 from lar_cli.core.progress import progress_enabled
+from lar_cli.core.tensorboard import require_tensorboard
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,9 @@ class TuneOptions:
     """Where the workers run: ``local`` or ``slurm`` (through submitit)."""
     slurm: SlurmOptions = SlurmOptions()
     """What each SLURM job asks for."""
+    tensorboard: bool = False
+    """Every trial's run also writes its metrics as TensorBoard events into its tensorboard/
+    folder; not a setting of the trials, so the study is the same with or without it."""
     quiet: bool = False
     """No progress bar."""
 
@@ -81,6 +85,8 @@ def _check_options(options: TuneOptions) -> None:
         raise LarError(f"--jobs must be at least 1, not {options.jobs}")
     if options.timeout_min is not None and options.timeout_min <= 0:
         raise LarError(f"--timeout must be a positive number of minutes, not {options.timeout_min:g}")
+    if options.tensorboard:
+        require_tensorboard()
 
 
 def tune(data: str | Path, method: str, options: TuneOptions = TuneOptions()) -> TuneResult:
@@ -113,7 +119,7 @@ def tune(data: str | Path, method: str, options: TuneOptions = TuneOptions()) ->
     # elsewhere, the deadline as seconds left: another process (or machine) has another monotonic clock
     seconds_left = None if deadline is None else max(0.0, deadline - time.monotonic())
     workers = (
-        [partial(work, target, study, n_trials, seed, deadline, prune, bar)]
+        [partial(work, target, study, n_trials, seed, deadline, prune, bar, options.tensorboard)]
         if inline
         else [partial(_worker, target, options, seconds_left)] * options.jobs
     )
@@ -142,7 +148,7 @@ def _worker(target: Target, options: TuneOptions, seconds_left: float | None) ->
     same loop."""
     study = open_study(target, options.storage, options.sampler, options.seed, options.prune)
     deadline = None if seconds_left is None else time.monotonic() + seconds_left
-    work(target, study, options.trials, options.seed, deadline, options.prune)
+    work(target, study, options.trials, options.seed, deadline, options.prune, tensorboard=options.tensorboard)
 
 
 def _worker_done(result: Callable[[], None], in_process: bool) -> None:

@@ -55,9 +55,15 @@ EpochHook = Callable[[dict[str, Any]], None]
 
 
 def train_trial(
-    target: Target, params: Mapping[str, Any], run_dir: Path, seed: int, on_epoch: EpochHook | None = None
+    target: Target,
+    params: Mapping[str, Any],
+    run_dir: Path,
+    seed: int,
+    on_epoch: EpochHook | None = None,
+    tensorboard: bool = False,
 ) -> float:
-    """Train one config through ``train_run`` (as ``lar train`` would) and score it on validation."""
+    """Train one config through ``train_run`` (as ``lar train`` would, ``tensorboard`` as
+    ``--tensorboard``) and score it on validation."""
     config = target.config_for(params)
     overrides = [f"{k}={as_text(v)}" for k, v in config.to_dict().items()]
     train_run(
@@ -70,6 +76,7 @@ def train_trial(
         overwrite=True,
         quiet=True,
         on_epoch=on_epoch,
+        tensorboard=tensorboard,
     )
     return validation_accuracy(run_dir, target, seed)
 
@@ -91,7 +98,9 @@ def best_value(study: Any) -> float | None:
     return max(values) if values else None
 
 
-def run_one_trial(target: Target, study: optuna.Study, trial: optuna.Trial, seed: int, prune: bool) -> str:
+def run_one_trial(
+    target: Target, study: optuna.Study, trial: optuna.Trial, seed: int, prune: bool, tensorboard: bool = False
+) -> str:
     """Draw, train, score and tell one trial; returns the error of a failed one ("" otherwise).
 
     A config that cannot train fails its trial, not the study. An interruption (Ctrl-C,
@@ -109,7 +118,7 @@ def run_one_trial(target: Target, study: optuna.Study, trial: optuna.Trial, seed
             raise optuna.TrialPruned()
 
     try:
-        value = train_trial(target, params, run_dir, seed, report if prune else None)
+        value = train_trial(target, params, run_dir, seed, report if prune else None, tensorboard)
     except optuna.TrialPruned:
         trial.set_user_attr("seconds", time.perf_counter() - began)
         study.tell(trial, state=TrialState.PRUNED)
@@ -129,9 +138,17 @@ def run_one_trial(target: Target, study: optuna.Study, trial: optuna.Trial, seed
 
 
 def work(
-    target: Target, study: Any, n_trials: int, seed: int, deadline: float | None, prune: bool, bar: Any = None
+    target: Target,
+    study: Any,
+    n_trials: int,
+    seed: int,
+    deadline: float | None,
+    prune: bool,
+    bar: Any = None,
+    tensorboard: bool = False,
 ) -> None:
-    """Run trials until the study has ``n_trials`` done (counting other workers') or the deadline.
+    """Run trials until the study has ``n_trials`` done (counting other workers') or the deadline
+    (``tensorboard``: every trial's metrics as TensorBoard events too).
 
     More failures in this call than trials asked for mean something is wrong with every
     config (not one unlucky draw): stop and say what the last one was.
@@ -143,7 +160,7 @@ def work(
             if done + running >= n_trials:
                 break
             trial = study.ask()
-        error = run_one_trial(target, study, trial, seed, prune)
+        error = run_one_trial(target, study, trial, seed, prune, tensorboard)
         if error:
             failures += 1
             if failures > n_trials:

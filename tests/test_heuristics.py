@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -16,6 +18,7 @@ from lar_cli.evaluation.pictures import chosen_views
 from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.models.walks import OpenLoop, large_moves, nearest_allowed
+from lar_cli.training.completion import completion_error_per_step, completion_judge, grid_targets
 from lar_cli.training.open_loop import best_of, choose_open_loop, searches_after
 from tests._train_data import BUDGET, FAST, one_row_benchmark, tiny_benchmark
 from tests.conftest import run_cli
@@ -234,6 +237,39 @@ def test_the_search_chooses_the_table_that_rolling_out_every_candidate_chooses()
     instances, starts = episodes_from_column_zero(env)
     expected = rollout_search(model, env, instances, starts, 4)
     assert torch.equal(choose_open_loop(model, env, instances, starts, 4), expected)
+    assert len({tuple(row) for row in expected.tolist()}) > 1  # the start value matters: not a trivial table
+
+
+def completion_rollout_search(model, env, targets, instances, starts, T):
+    """The look-around table chosen by rolling every candidate out from the start and scoring
+    its pasted completion error after the candidate's view (what the branched search must equal)."""
+    table = torch.full_like(model.open_loop, -1)
+    bins, n_bins = env.proprio_index_cells(env.cell(starts)), table.shape[0]
+    seen = torch.bincount(bins, minlength=n_bins) > 0
+    for t in range(T - 1):
+        error = torch.zeros(env.n_moves, n_bins)
+        for move in range(env.n_moves):
+            candidate = table.clone()
+            candidate[:, t] = move
+            errors, _ = completion_error_per_step(
+                model, env, targets, instances, starts, t + 2, True, torch.Generator(), OpenLoop(candidate)
+            )
+            error[move] = torch.bincount(bins, errors[:, -1].double(), n_bins).float()
+        table[:, t] = torch.where(seen, best_of(-error, -error), -1)
+    return table
+
+
+@pytest.mark.parametrize("masked", [True, False])
+def test_the_look_around_search_chooses_what_rolling_out_every_candidate_chooses(masked):
+    env, _ = random_view_env(masked=masked)
+    torch.manual_seed(0)
+    spec = ModelSpec(5, env.n_moves, 0, 1, 4, hidden=8, motion_dim=3, policy="open-loop", open_loop_bins=4)
+    model = ActiveRecognizer(replace(spec, n_views=24, view_dim=5, decoder_width=16))
+    targets = grid_targets(model.decoder, env)
+    instances, starts = episodes_from_column_zero(env)
+    expected = completion_rollout_search(model, env, targets, instances, starts, 4)
+    judge = completion_judge(model, env, targets)
+    assert torch.equal(choose_open_loop(model, env, instances, starts, 4, judge), expected)
     assert len({tuple(row) for row in expected.tolist()}) > 1  # the start value matters: not a trivial table
 
 

@@ -167,6 +167,24 @@ def test_the_learned_policy_completes_better_than_random_and_large_moves(scenes,
     )
 
 
+def test_the_best_open_loop_control_moves_every_start_row_to_the_row_that_tells_the_scene(scenes, tmp_path):
+    """The scene is told by row 0, one move away from every row: the table chosen on validation
+    takes that move from every start elevation, and completes better than random moves."""
+    errors = {}
+    for method in ("look-around-best-open-loop", "look-around-random"):
+        out = tmp_path / method
+        run_cli("train", scenes, "--method", method, "--T", "2", "--out", out, "--quiet", *_sets(*LEARN))
+        run_cli("eval", out, "--quiet")
+        errors[method] = json.loads((out / "eval.json").read_text())["per_step"][-1]
+    model = load_model(RunDir(tmp_path / "look-around-best-open-loop"))
+    grid = open_viewgrid(scenes)
+    env = ViewGridEnv(grid.load_split("test"), grid.meta)
+    starts = torch.stack([torch.arange(env.n_elev), torch.zeros(env.n_elev, dtype=torch.long)], dim=1)
+    first = model.open_loop[env.proprio_index_cells(env.cell(starts)), 0]
+    assert env.pose(env.move_cells(env.cell(starts), first))[1:, 0].tolist() == [0] * (env.n_elev - 1)
+    assert errors["look-around-best-open-loop"] < errors["look-around-random"] - 40, errors
+
+
 def test_random_moves_complete_better_with_every_step(scenes, tmp_path):
     out = tmp_path / "run"
     pairs = [p for p in LEARN if not p.startswith("max_epochs")] + ["max_epochs=4"]

@@ -280,7 +280,7 @@ def test_a_method_that_needs_another_run_brings_it_and_trains_after_it(tmp_path)
     everything = rep.training_methods("all,transfer,lookaround")
     assert set(everything) == set(rep.training_methods("all")) | {
         "transferred-look-around", "fine-tuned-look-around", "look-around", "look-around-one-view",
-        "look-around-random", "look-around-large-moves",
+        "look-around-random", "look-around-large-moves", "look-around-best-open-loop",
     }  # fmt: skip
     assert rep.training_methods("transferred-look-around") == ["transferred-look-around", "look-around"]
     jobs = rep.plan([data], "transferred-look-around", 2, tmp_path / "out")

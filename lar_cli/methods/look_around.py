@@ -156,6 +156,17 @@ class LookAroundLargeMoves(LookAroundMethod):
 
 
 @register
+class LookAroundBestOpenLoop(LookAroundMethod):
+    """Best open-loop for completion: a fixed move per start value and step, chosen greedily on
+    validation by the completion error it leaves, epoch by epoch with the decoder trained on
+    the table's episodes (as recognition's ``best-open-loop``, :mod:`lar_cli.training.open_loop`)."""
+
+    name = "look-around-best-open-loop"
+    label = "Best open-loop"
+    recipe = Recipe(policy="open-loop", memory=True, lookahead=False)
+
+
+@register
 class LookAroundPeekSaliency(LookAroundMethod):
     """Peek-saliency: the decoder of a look-around-random run, shown the views
     :class:`~lar_cli.models.walks.PeekSaliency` picks (a control that peeks, not an agent)."""

@@ -46,6 +46,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, Trajectory
 from lar_cli.models.parts import Decoder
 from lar_cli.models.recognizer import evaluation_mode
+from lar_cli.models.walks import OpenLoop
 from lar_cli.training.configs import ActorConfig, CompletionConfig, LookAroundConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import (
@@ -61,11 +62,13 @@ from lar_cli.training.loop import (
     validation_episodes,
 )
 from lar_cli.training.objective import imitation_loss
+from lar_cli.training.open_loop import Judge, choose_open_loop, searches_after
 from lar_cli.training.teacher import BranchScore, teacher_moves
 
 ERROR = Score("val_error", "val error x1000", higher_is_better=False)
 EVAL_BATCH = 1024  # episodes per pass when measuring the error (each decodes the whole grid T times)
 ROWS = 4096  # views per block when fitting or computing targets (bounded memory)
+BRANCH_NUMBERS = 1 << 25  # numbers of branched completions per pass of the open-loop search (bounded memory)
 
 
 # ------------------------------------------------------------------------------------ targets
@@ -382,6 +385,52 @@ def sidekick_weight(config: LookAroundConfig, epoch: int) -> float:
     return config.sidekick * max(0.0, 1.0 - epoch / config.sidekick_epochs)
 
 
+def completion_judge(model: ActiveRecognizer, env: ViewGridEnv, targets: torch.Tensor) -> Judge:
+    """The look-around judge of the best open-loop search (:func:`~lar_cli.training.open_loop.
+    choose_open_loop`): minus the error of the completion after the move's view, the views seen
+    so far pasted in (the metric), for score and tie-break alike."""
+
+    def judge(
+        instances: torch.Tensor, starts: torch.Tensor, T: int, walk: OpenLoop
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        per_pass = max(1, BRANCH_NUMBERS // (env.n_moves * model.decoder.n_views * model.decoder.view_dim))
+        parts = [
+            _branched_errors(model, env, targets, instances[lo : lo + per_pass], starts[lo : lo + per_pass], T, walk)
+            for lo in range(0, len(instances), per_pass)
+        ]
+        errors = -torch.cat(parts) if parts else torch.zeros((0, env.n_moves), device=env.device)
+        return errors, errors
+
+    return judge
+
+
+def _branched_errors(
+    model: ActiveRecognizer,
+    env: ViewGridEnv,
+    targets: torch.Tensor,
+    instances: torch.Tensor,
+    starts: torch.Tensor,
+    T: int,
+    walk: OpenLoop,
+) -> torch.Tensor:
+    """(N, M): the pasted completion error after view T of the episodes that follow ``walk`` to
+    view T-1 and then take each move (:meth:`ActiveRecognizer.branch_states`); the M branches
+    stand where a trajectory's steps stand in :func:`completion_errors`."""
+    aggregates, cells = model.branch_states(env, instances, starts, T, walk)  # (N, M, H), (N, M)
+    generator = torch.Generator(env.device).manual_seed(0)  # as branch_states walks: no move is undecided
+    moves = walk(env, instances, env.cell(starts), T - 1, generator)
+    walked = [env.cell(starts)]
+    for t in range(moves.shape[1]):
+        walked.append(env.move_cells(walked[-1], moves[:, t]))
+    truth = episode_truth(env, targets, instances, starts)
+    before = seen_views(torch.stack(walked, dim=1), truth.frame)[:, -1:]  # (N, 1, V)
+    seen = before | (truth.frame[:, None, :] == cells[:, :, None])
+    proprio = env.proprio_cells(cells)[..., : model.spec.proprio_dim]
+    with evaluation_mode(model):
+        completion = model.decoder(aggregates, proprio)  # (N, M, V, D)
+    return completion_errors(pasted(completion, truth, seen), truth)
+
+
 # ------------------------------------------------------------------------------ epochs, validation
 
 
@@ -534,7 +583,10 @@ def fit_completion(
         record = completion_epoch(model, optimizer, env, train_targets, config, T, generator, informativeness, weight)
         return record if informativeness is None else {**record, "sidekick_weight": weight}
 
-    def validate(record: dict[str, Any], _epoch: int) -> None:
+    def validate(record: dict[str, Any], epoch: int) -> None:
+        if recipe.policy == "open-loop" and searches_after(epoch + 1):  # the next epochs train on it
+            judge = completion_judge(model, val_env, val_targets)
+            record["open_loop"] = choose_open_loop(model, val_env, val_instances, val_starts, T, judge).tolist()
         episode_generator = torch.Generator(context.device).manual_seed(context.seed)
         errors, _ = completion_error_per_step(
             model, val_env, val_targets, val_instances, val_starts, T, True, episode_generator

@@ -2,9 +2,12 @@
 
 The search is greedy, step by step: the move before view 2 is chosen for every start value b
 at once (each b's episodes are scored apart), then, with it fixed, the move before view 3, and
-so on. A move's score is the number of validation episodes the model classifies right after
-the view it leads to (that step's own classifier); equal counts are broken by the summed
-log-probability of the true class, then by the motion set's order. A start value that no
+so on. A *judge* scores each move of each episode by two numbers, the second breaking ties of
+the first (then the motion set's order breaks ties), summed over a start value's episodes.
+For recognition (:func:`recognition_judge`) they are whether the model classifies the episode
+right after the view the move leads to (that step's own classifier) and the log-probability
+of the true class; the look-around task has its own judge (its completion error,
+``lar_cli.training.completion.completion_judge``). A start value that no
 validation episode has keeps random moves. The M candidates of a step share every view before
 it, so each step costs one greedy rollout of the validation episodes up to the view before,
 then one step of every (episode, move) pair (:meth:`ActiveRecognizer.branch`): about
@@ -13,6 +16,8 @@ candidate out from the start would cost about M x T / 2 (~90).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 
@@ -34,6 +39,11 @@ def searches_after(epoch: int) -> bool:
     return epoch >= 1 and epoch & (epoch - 1) == 0
 
 
+# judge(instances, starts, T, walk): per episode and move (N, M), a score and its tie-break
+# (higher is better) of the episodes that follow ``walk`` up to view T-1 and then take the move.
+Judge = Callable[[torch.Tensor, torch.Tensor, int, OpenLoop], tuple[torch.Tensor, torch.Tensor]]
+
+
 def _last_move_log_probs(
     model: ActiveRecognizer, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, T: int, walk: OpenLoop
 ) -> torch.Tensor:
@@ -47,33 +57,53 @@ def _last_move_log_probs(
     return torch.log_softmax(torch.cat(parts), dim=2)
 
 
+def recognition_judge(model: ActiveRecognizer, env: ViewGridEnv) -> Judge:
+    """Recognition's judge: whether the episode is classified right after the move's view, and
+    the log-probability of its true class."""
+
+    def judge(
+        instances: torch.Tensor, starts: torch.Tensor, T: int, walk: OpenLoop
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        log_probs = _last_move_log_probs(model, env, instances, starts, T, walk)
+        labels = env.labels[instances]
+        truth = log_probs.gather(2, labels[:, None, None].expand(-1, env.n_moves, 1))[..., 0]  # (N, M)
+        return (log_probs.argmax(dim=2) == labels[:, None]).float(), truth
+
+    return judge
+
+
 def _per_start_value(values: torch.Tensor, bins: torch.Tensor, n_bins: int) -> torch.Tensor:
     """Per move and start value, the sum of ``values`` (N, M) over the episodes of that start
     value (``bins``, N): (M, bins)."""
     return values.new_zeros((n_bins, values.shape[1])).index_add_(0, bins, values).t()
 
 
-def best_of(correct: torch.Tensor, loglik: torch.Tensor) -> torch.Tensor:
-    """Per column (a start value), the row (a move) of most ``correct``, of those the highest
-    ``loglik``, of those the first: both (M, bins)."""
-    most = correct == correct.max(dim=0, keepdim=True).values
-    return loglik.masked_fill(~most, float("-inf")).argmax(dim=0)
+def best_of(score: torch.Tensor, tie_break: torch.Tensor) -> torch.Tensor:
+    """Per column (a start value), the row (a move) of highest ``score``, of those the highest
+    ``tie_break``, of those the first: both (M, bins)."""
+    most = score == score.max(dim=0, keepdim=True).values
+    return tie_break.masked_fill(~most, float("-inf")).argmax(dim=0)
 
 
 @torch.no_grad()
 def choose_open_loop(
-    model: ActiveRecognizer, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, T: int
+    model: ActiveRecognizer,
+    env: ViewGridEnv,
+    instances: torch.Tensor,
+    starts: torch.Tensor,
+    T: int,
+    judge: Judge | None = None,
 ) -> torch.Tensor:
-    """Choose ``model.open_loop`` greedily on these (validation) episodes; return the table."""
+    """Choose ``model.open_loop`` greedily on these (validation) episodes by ``judge``
+    (recognition's unless given); return the table."""
+    judge = judge or recognition_judge(model, env)
     table = torch.full_like(model.open_loop, -1)
     bins = env.proprio_index_cells(env.cell(starts))
-    n_bins, labels = table.shape[0], env.labels[instances]
+    n_bins = table.shape[0]
     seen = torch.bincount(bins, minlength=n_bins) > 0
     for t in range(min(T - 1, table.shape[1])):
-        log_probs = _last_move_log_probs(model, env, instances, starts, t + 2, OpenLoop(table))
-        truth = log_probs.gather(2, labels[:, None, None].expand(-1, env.n_moves, 1))[..., 0]  # (N, M)
-        hits = (log_probs.argmax(dim=2) == labels[:, None]).float()
-        correct, loglik = _per_start_value(hits, bins, n_bins), _per_start_value(truth, bins, n_bins)
-        table[:, t] = torch.where(seen, best_of(correct, loglik), -1)
+        score, tie_break = judge(instances, starts, t + 2, OpenLoop(table))
+        chosen = best_of(_per_start_value(score, bins, n_bins), _per_start_value(tie_break, bins, n_bins))
+        table[:, t] = torch.where(seen, chosen, -1)
     model.open_loop.copy_(table)
     return table

@@ -8,6 +8,7 @@ alternating their epochs so both see the same load on a shared machine. Prints t
 seconds per epoch of each and the ratio.
 
     PYTHONPATH=$PWD python benchmarks/lookaround_cost.py [--epochs 3] [--threads 1] [--decoder-width 256 --target-dim 16]
+        [--decoded-views 16]
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--decoder-width", type=int, default=256, help="the smaller decoder's hidden layer")
     parser.add_argument("--target-dim", type=int, default=16, help="the smaller decoder's target size")
+    parser.add_argument("--decoded-views", type=int, default=16, help="views a batch decodes in the sampled row")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     split, meta = random_panorama_grid(args.scenes, 388, 10, 5)
@@ -68,6 +70,7 @@ def main() -> None:
             "recognition": recognition(env),
             "look-around": look_around(env, split),
             "smaller": look_around(env, split, **smaller),
+            "sampled": look_around(env, split, decoded_views=args.decoded_views),
         },
         args.epochs,
     )
@@ -76,6 +79,7 @@ def main() -> None:
         "recognition, random-recurrent (baseline)": medians["recognition"],
         "look-around on random moves (look-around-random)": medians["look-around"],
         f"the same, decoder_width={args.decoder_width}, target_dim={args.target_dim}": medians["smaller"],
+        f"the same, decoded_views={args.decoded_views} of 144 a batch": medians["sampled"],
     }
     print(ratio_table("training epoch", rows))
 

@@ -38,7 +38,6 @@ from lar_cli.training.loop import (
     build_spec,
     episode_accuracy,
     fixed_episodes,
-    loss_options,
     make_optimizer,
     train_epoch,
 )
@@ -78,7 +77,7 @@ def step_flops(model, env, config, batch: int, majority: int) -> int:
     inst = torch.arange(batch) % env.n_instances
     with FlopCounterMode(display=False) as counter:
         traj = model.rollout(env, inst, env.random_starts(inst, gen), 5, False, gen)
-        hybrid_loss(model, traj, env.labels[inst], majority, **loss_options(config)).total.backward()
+        hybrid_loss(model, traj, env.labels[inst], majority, config).total.backward()
     model.zero_grad(set_to_none=True)
     return counter.get_total_flops()
 

@@ -11,6 +11,7 @@ from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, Actor, Aggregator, ClassifierBank, ModelSpec, answer
 from lar_cli.models.reference import reference_rollout
+from lar_cli.training.configs import LookaheadConfig, MemoryConfig, PolicyConfig
 from lar_cli.training.objective import hybrid_loss, scale_grad
 
 
@@ -150,7 +151,7 @@ def test_gradients_of_two_rollouts_accumulate(policy):
         torch.manual_seed(seed)
         starts = env.random_starts(inst, torch.Generator().manual_seed(seed))
         traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(seed))
-        return hybrid_loss(model, traj, env.labels[inst], 0).total
+        return hybrid_loss(model, traj, env.labels[inst], 0, PolicyConfig()).total
 
     def gradients(*losses: torch.Tensor) -> dict[str, torch.Tensor]:
         model.zero_grad()
@@ -266,7 +267,7 @@ def _grads(model, lam, env, part):
     inst = torch.arange(6)
     starts = torch.zeros(6, 2, dtype=torch.long)
     traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
-    losses = hybrid_loss(model, traj, env.labels, majority=0, lam=lam)
+    losses = hybrid_loss(model, traj, env.labels, 0, LookaheadConfig(lam=lam))
     model.zero_grad()
     losses.total.backward()
     return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None and n.startswith(part)}
@@ -291,7 +292,7 @@ def test_reinforce_sums_over_steps_and_reaches_actor_and_sensor():
     model = toy_model(env)
     inst, starts = torch.arange(6), torch.zeros(6, 2, dtype=torch.long)
     traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
-    losses = hybrid_loss(model, traj, env.labels, majority=0)
+    losses = hybrid_loss(model, traj, env.labels, 0, PolicyConfig())
     correct_T = losses.correct[:, -1].float()
     reward = correct_T - (env.labels == 0).float()
     expected = -(traj.move_log_probs.sum(dim=1) * reward).mean()
@@ -304,6 +305,14 @@ def test_reinforce_sums_over_steps_and_reaches_actor_and_sensor():
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.classifier.parameters())
 
 
+def test_a_term_of_the_loss_reads_its_options_from_the_config_of_its_family():
+    env = toy_env()
+    model = toy_model(env)  # a learned policy: the REINFORCE term needs a PolicyConfig's options
+    traj = model.rollout(env, torch.arange(6), torch.zeros(6, 2, dtype=torch.long), 3, False, torch.Generator())
+    with pytest.raises(TypeError, match="REINFORCE term needs a PolicyConfig, not a MemoryConfig"):
+        hybrid_loss(model, traj, env.labels, 0, MemoryConfig())
+
+
 @pytest.mark.parametrize("detach", [True, False])
 def test_detached_lookahead_target_gets_no_lookahead_gradient(detach):
     env = toy_env()
@@ -313,7 +322,7 @@ def test_detached_lookahead_target_gets_no_lookahead_gradient(detach):
     def grad_at_last_aggregate(lam: float) -> torch.Tensor:
         traj = model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
         traj.aggregates.retain_grad()
-        hybrid_loss(model, traj, env.labels, 0, lam=lam, detach_target=detach).total.backward()
+        hybrid_loss(model, traj, env.labels, 0, LookaheadConfig(lam=lam, detach_target=detach)).total.backward()
         return traj.aggregates.grad[:, -1].clone()
 
     # a_T is only ever a forecast target, so the look-ahead part of its gradient shows detaching
@@ -330,8 +339,8 @@ def test_the_entropy_bonus_adds_the_summed_entropy_and_flattens_the_policy():
         return model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
 
     plain, bonus = (
-        hybrid_loss(model, rollout(), env.labels, 0),
-        hybrid_loss(model, rollout(), env.labels, 0, entropy=0.5),
+        hybrid_loss(model, rollout(), env.labels, 0, PolicyConfig()),
+        hybrid_loss(model, rollout(), env.labels, 0, PolicyConfig(entropy=0.5)),
     )
     traj = rollout()
     torch.testing.assert_close(bonus.total, plain.total - 0.5 * traj.entropy.sum(dim=1).mean())
@@ -401,7 +410,7 @@ def test_replayed_gradients_equal_those_of_the_step_by_step_graph(cell, dropout,
 
     def gradients(trajectory) -> dict[str, torch.Tensor]:
         model.zero_grad()
-        hybrid_loss(model, trajectory, env.labels[inst], 0, lam=1.5, baseline="batch").total.backward()
+        hybrid_loss(model, trajectory, env.labels[inst], 0, LookaheadConfig(baseline="batch")).total.backward()
         return {name: p.grad.clone() for name, p in model.named_parameters()}
 
     before = {k: v.clone() for k, v in model.state_dict().items()}

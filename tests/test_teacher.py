@@ -7,6 +7,7 @@ import torch
 from lar_cli.evaluation.evaluate import evaluate_run
 from lar_cli.models import answer
 from lar_cli.models.walks import Replay
+from lar_cli.training.configs import PolicyConfig
 from lar_cli.training.objective import hybrid_loss
 from lar_cli.training.teacher import recognition_score, teacher_moves, true_class_log_odds
 from tests._train_data import BUDGET, pointer_benchmark
@@ -65,8 +66,8 @@ def test_the_teacher_term_adds_the_weighted_cross_entropy_and_teaches_the_moves(
     def rollout():
         return model.rollout(env, inst, starts, 3, False, torch.Generator().manual_seed(0))
 
-    plain = hybrid_loss(model, rollout(), env.labels, 0)
-    taught = hybrid_loss(model, rollout(), env.labels, 0, teacher=0.5, teacher_moves=wanted)
+    plain = hybrid_loss(model, rollout(), env.labels, 0, PolicyConfig())
+    taught = hybrid_loss(model, rollout(), env.labels, 0, PolicyConfig(teacher=0.5), teacher_moves=wanted)
     traj = rollout()
     ce = -traj.choice_log_probs.gather(2, wanted[..., None]).sum() / 6
     torch.testing.assert_close(taught.total, plain.total + 0.5 * ce)

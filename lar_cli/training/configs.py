@@ -29,11 +29,11 @@ from typing import Any, ClassVar, TypeVar, get_type_hints
 from lar_cli.core.errors import LarError, did_you_mean
 from lar_cli.data.viewgrid import ViewGridMeta
 from lar_cli.models.parts import ACTOR_HEADS, CELLS
-from lar_cli.training.objective import BASELINES
 from lar_cli.training.space import Choice, LogUniform, Range, Uniform
 
 KINDS = ("sun360", "germs")
 OPTIMIZERS = ("sgd", "adam")
+BASELINES = ("majority", "batch")  # of recognition's 0/1 reward (lar_cli.training.objective)
 LOOK_AROUND_BASELINES = ("batch", "critic")
 COMPLETION_TARGETS = ("auto", "features", "pixels")
 TRUE_WORDS = ("true", "1", "yes", "on")

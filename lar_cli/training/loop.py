@@ -24,7 +24,6 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.training.configs import (
     ActorConfig,
-    LookaheadConfig,
     MemoryConfig,
     NeuralConfig,
     PolicyConfig,
@@ -93,19 +92,6 @@ def build_spec(
         open_loop_bins=env.n_proprio_values if recipe.policy == "open-loop" else 0,
         guide=guide,
     )
-
-
-def loss_options(config: NeuralConfig) -> dict[str, Any]:
-    """The options of :func:`hybrid_loss` that ``config`` has; a method without an actor or a
-    LOOKAHEAD has no REINFORCE or look-ahead term, so the loss's own defaults are never used."""
-    options: dict[str, Any] = {}
-    if isinstance(config, PolicyConfig):
-        options.update(
-            reward_scale=config.reward_scale, baseline=config.baseline, entropy=config.entropy, teacher=config.teacher
-        )
-    if isinstance(config, LookaheadConfig):
-        options.update(lam=config.lam, detach_target=config.detach_target)
-    return options
 
 
 def starts_per_instance(n_instances: int, most: int, budget: int) -> int:
@@ -209,7 +195,7 @@ def train_epoch(
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
         labels = env.labels[instances]
         taught = teacher_moves(model, env, instances, traj, recognition_score(model, labels)) if teaching else None
-        losses = hybrid_loss(model, traj, labels, majority, teacher_moves=taught, **loss_options(config))
+        losses = hybrid_loss(model, traj, labels, majority, config, teacher_moves=taught)
         loss = sgd_step(optimizer, losses.total, actor, clip, n_batches + 1)
         n_batches += 1
         sums["loss"] += loss

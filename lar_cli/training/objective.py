@@ -12,11 +12,13 @@ can reach it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
 
 from lar_cli.models import ActiveRecognizer, Trajectory
+from lar_cli.training.configs import BASELINES, LookaheadConfig, NeuralConfig, PolicyConfig
 
 
 def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
@@ -25,9 +27,6 @@ def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
     ``x - x.detach()`` is exactly zero but carries the gradient, so the value is exactly ``x``.
     """
     return x.detach() + scale * (x - x.detach())
-
-
-BASELINES = ("majority", "batch")
 
 
 def imitation_loss(traj: Trajectory, moves: torch.Tensor | None) -> torch.Tensor:
@@ -48,6 +47,17 @@ def reward_baseline(correct: torch.Tensor, labels: torch.Tensor, majority: int, 
     raise ValueError(f"baseline must be one of {BASELINES}, not {baseline!r}")
 
 
+Family = TypeVar("Family", bound=NeuralConfig)
+
+
+def _options(config: NeuralConfig, family: type[Family], term: str) -> Family:
+    """``config`` as the family whose options a term of the loss reads: a model has the part
+    (an ACTOR, a LOOKAHEAD) only when its method's recipe has that family's config."""
+    if not isinstance(config, family):
+        raise TypeError(f"{term} needs a {family.__name__}, not a {type(config).__name__}")
+    return config
+
+
 @dataclass
 class Losses:
     """One batch's losses (the total is what is back-propagated) and per-step correctness."""
@@ -66,12 +76,7 @@ def hybrid_loss(
     traj: Trajectory,
     labels: torch.Tensor,
     majority: int,
-    lam: float = 0.0,
-    reward_scale: float = 1.0,
-    baseline: str = "majority",
-    detach_target: bool = True,
-    entropy: float = 0.0,
-    teacher: float = 0.0,
+    config: NeuralConfig,
     teacher_moves: torch.Tensor | None = None,
 ) -> Losses:
     """SM + RL + lambda * LA for one batch of training episodes.
@@ -79,8 +84,9 @@ def hybrid_loss(
     - SM: cross-entropy of each step's own classifier, summed over the T steps.
     - RL (learned policy only): R = R_c(y_T) - b per episode, the loss
       -sum_t log pi(m_t | a_{t-1}) * R; through a_{t-1} it also trains AGGREGATOR and SENSOR.
-      ``baseline`` "majority" is the paper's b = R_c(majority class); "batch" is the mean
-      reward of the *other* episodes of the batch (leave-one-out, so still unbiased), which
+      Its options are ``config``'s (a :class:`PolicyConfig`): ``baseline`` "majority" is the
+      paper's b = R_c(majority class); "batch" is the mean reward of the *other* episodes of the
+      batch (leave-one-out, so still unbiased), which
       keeps R centred once the agent is far better than the majority class (see
       docs/training.md: with the fixed baseline nearly every sampled move is reinforced).
       ``entropy`` > 0 adds -entropy * sum_t H(pi_t), the usual entropy bonus of policy-gradient
@@ -93,7 +99,8 @@ def hybrid_loss(
     - LA (look-ahead only): cosine distance between LOOKAHEAD's forecast of a_{t+1} and the
       actual a_{t+1}, t = 1..T-1, summed. LOOKAHEAD learns from it at full weight, while
       AGGREGATOR and SENSOR receive it scaled by lambda (the paper's Delta W = ... + lambda
-      Delta W^LA), done with a gradient-scaling op rather than by scaling the loss.
+      Delta W^LA), done with a gradient-scaling op rather than by scaling the loss. Its options
+      are ``config``'s (a :class:`LookaheadConfig`: ``lam``, ``detach_target``).
       ``detach_target`` stops the gradient at the target a_{t+1}. The group's later code did
       not, but then the cheapest way to lower the loss is to make every aggregate point the
       same way (a self-prediction collapse, as in BYOL without its stop-gradient): on the
@@ -108,20 +115,23 @@ def hybrid_loss(
     total = softmax
     reinforce = lookahead = imitation = reward_mean = 0.0
     if traj.move_log_probs is not None:
-        reward = (correct[:, -1].float() - reward_baseline(correct[:, -1], labels, majority, baseline)) * reward_scale
+        policy_config = _options(config, PolicyConfig, "a learned policy's REINFORCE term")
+        baseline = reward_baseline(correct[:, -1], labels, majority, policy_config.baseline)
+        reward = (correct[:, -1].float() - baseline) * policy_config.reward_scale
         rl = -(traj.move_log_probs.sum(dim=1) * reward).mean()
         total = total + rl
-        if entropy:
-            total = total - entropy * traj.entropy.sum(dim=1).mean()
+        if policy_config.entropy:
+            total = total - policy_config.entropy * traj.entropy.sum(dim=1).mean()
         reinforce, reward_mean = float(rl.detach()), float(reward.mean())
-        if teacher:
+        if policy_config.teacher:
             ce = imitation_loss(traj, teacher_moves)
-            total = total + teacher * ce
+            total = total + policy_config.teacher * ce
             imitation = float(ce.detach())
     if model.lookahead is not None and steps > 1:
-        trunk = scale_grad(traj.aggregates, lam)
+        lookahead_config = _options(config, LookaheadConfig, "LOOKAHEAD's forecast term")
+        trunk = scale_grad(traj.aggregates, lookahead_config.lam)
         forecast = model.forecast(traj, trunk)
-        target = traj.aggregates[:, 1:].detach() if detach_target else trunk[:, 1:]
+        target = traj.aggregates[:, 1:].detach() if lookahead_config.detach_target else trunk[:, 1:]
         la = (1.0 - F.cosine_similarity(forecast, target, dim=-1)).sum(dim=1).mean()
         total = total + la
         lookahead = float(la.detach())

@@ -108,24 +108,24 @@ def test_fusion_equals_the_closed_form_product_of_posteriors_over_the_prior(trai
         first_visit[:, t] = (cells[:, :t] != cells[:, t : t + 1]).all(1)
     for t in range(4):
         used = first_visit[:, : t + 1, None].float()
-        closed = torch.log_softmax((per_view[:, : t + 1] * used).sum(1) - (used.sum(1) - 1) * agent.log_prior, dim=1)
+        closed = torch.log_softmax((per_view[:, : t + 1] * used).sum(1) - (used.sum(1) - 1) * agent.log_freq, dim=1)
         torch.testing.assert_close(rollout.log_probs[:, t], closed, atol=1e-4, rtol=1e-4)
 
 
 def test_fuse_is_bayes_rule_with_independent_views():
-    log_prior = torch.log(torch.tensor([0.5, 0.25, 0.25]))
+    log_freq = torch.log(torch.tensor([0.5, 0.25, 0.25]))
     a = torch.log(torch.tensor([[0.2, 0.3, 0.5]]))
     b = torch.log(torch.tensor([[0.6, 0.2, 0.2]]))
     expected = torch.tensor([0.2 * 0.6 / 0.5, 0.3 * 0.2 / 0.25, 0.5 * 0.2 / 0.25])
-    torch.testing.assert_close(fuse(a, b, log_prior).exp()[0], expected / expected.sum())
+    torch.testing.assert_close(fuse(a, b, log_freq).exp()[0], expected / expected.sum())
 
 
 def test_information_gain_prefers_evidence_that_separates_the_believed_classes():
     log_belief = torch.log(torch.tensor([[0.5, 0.5, 1e-9]]))
-    log_prior = torch.log(torch.full((3,), 1 / 3))
+    log_freq = torch.log(torch.full((3,), 1 / 3))
     sharp = torch.log(torch.tensor([[0.98, 0.01, 0.01], [0.01, 0.98, 0.01]]))
     flat = torch.log(torch.full((2, 3), 1 / 3))
-    terms = likelihood_terms(torch.stack([flat, sharp])[None], log_prior)  # (1, M=2, S=2, 2C)
+    terms = likelihood_terms(torch.stack([flat, sharp])[None], log_freq)  # (1, M=2, S=2, 2C)
     weight = torch.ones((1, 2, 2))
     gain = expected_information_gain(log_belief, terms, weight)[0]
     assert gain[0].abs() < 1e-5 and gain[1] > 0.5  # uninformative view: no gain
@@ -135,11 +135,11 @@ def test_information_gain_prefers_evidence_that_separates_the_believed_classes()
 
 def test_fused_entropies_shortcut_equals_fusing_then_taking_the_entropy():
     gen = torch.Generator().manual_seed(0)
-    log_prior = torch.log_softmax(torch.randn(5, generator=gen), 0)
+    log_freq = torch.log_softmax(torch.randn(5, generator=gen), 0)
     log_belief = torch.log_softmax(3 * torch.randn((4, 5), generator=gen), 1)
     log_post = torch.log_softmax(4 * torch.randn((4, 7, 5), generator=gen), 2)
-    direct = entropy(fuse(log_belief[:, None, :], log_post, log_prior))
-    shortcut = fused_entropies(log_belief, likelihood_terms(log_post, log_prior))
+    direct = entropy(fuse(log_belief[:, None, :], log_post, log_freq))
+    shortcut = fused_entropies(log_belief, likelihood_terms(log_post, log_freq))
     torch.testing.assert_close(shortcut, direct, atol=1e-4, rtol=1e-4)
 
 

@@ -15,11 +15,11 @@ from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
 
 
-class PriorAgent:
-    """Ignores every view and answers with fixed class log-probabilities."""
+class FixedBeliefAgent:
+    """Ignores every view and answers every episode with one fixed belief (class log-probabilities)."""
 
-    def __init__(self, log_prior: torch.Tensor):
-        self.log_prior = log_prior
+    def __init__(self, log_belief: torch.Tensor):
+        self.log_belief = log_belief
 
     def rollout(
         self,
@@ -31,13 +31,16 @@ class PriorAgent:
         generator: torch.Generator | None = None,
     ) -> Rollout:
         batch = len(instances)
-        log_probs = self.log_prior.to(env.device).expand(batch, T, -1).clone()
+        log_probs = self.log_belief.to(env.device).expand(batch, T, -1).clone()
         return Rollout(log_probs=log_probs, poses=starts[:, None, :].expand(batch, T, 2).clone())
 
 
-def class_prior(labels: torch.Tensor, n_classes: int) -> torch.Tensor:
-    """Class frequencies of a label vector, (C,)."""
+def class_frequencies(labels: torch.Tensor, n_classes: int) -> torch.Tensor:
+    """Each class's share of a label vector, (C,)."""
     return torch.bincount(labels, minlength=n_classes).float() / max(len(labels), 1)
+
+
+FREQUENCIES_KEY = "prior"  # the checkpoint's key of the class frequencies, the one every run has saved them under
 
 
 @register
@@ -49,12 +52,12 @@ class Chance(Method):
     depends_on_T = False  # the training set's class frequencies
 
     def train(self, context: TrainContext) -> None:
-        prior = class_prior(torch.from_numpy(context.train.labs), len(context.meta.classes))
-        context.run.save_checkpoint("best", {"prior": prior})
-        context.run.save_checkpoint("last", {"prior": prior})
+        frequencies = class_frequencies(torch.from_numpy(context.train.labs), len(context.meta.classes))
+        context.run.save_checkpoint("best", {FREQUENCIES_KEY: frequencies})
+        context.run.save_checkpoint("last", {FREQUENCIES_KEY: frequencies})
 
-    def load_agent(self, run: RunDir, device: str = "cpu") -> PriorAgent:
-        prior = run.load_checkpoint("best")["prior"]
-        majority = torch.full_like(prior, -1e9)
-        majority[prior.argmax()] = 0.0  # all mass on the majority class
-        return PriorAgent(torch.log_softmax(majority, dim=0))
+    def load_agent(self, run: RunDir, device: str = "cpu") -> FixedBeliefAgent:
+        frequencies = run.load_checkpoint("best")[FREQUENCIES_KEY]
+        majority = torch.full_like(frequencies, -1e9)
+        majority[frequencies.argmax()] = 0.0  # all mass on the majority class
+        return FixedBeliefAgent(torch.log_softmax(majority, dim=0))

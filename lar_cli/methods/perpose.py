@@ -135,10 +135,10 @@ def evaluate_bank(bank: PerPoseBank, split: SplitData, device: torch.device) -> 
     return nll / count, correct / count
 
 
-def _class_log_prior(labels: np.ndarray, valid: np.ndarray, n_classes: int) -> torch.Tensor:
+def _class_log_frequencies(labels: np.ndarray, valid: np.ndarray, n_classes: int) -> torch.Tensor:
     """(P, C) log class frequencies among each pose's existing views: the bias a classifier
     starts from. A pose without training views keeps the (Laplace-smoothed) overall frequencies,
-    so it answers with the prior and adds no evidence when fused."""
+    so it answers with them and adds no evidence when fused."""
     onehot = np.eye(n_classes)[labels]  # (N, C)
     overall = (onehot.sum(0) + 1.0) / (len(labels) + n_classes)
     counts = valid.T.astype(np.float64) @ onehot + 1e-3 * overall  # (P, C)
@@ -175,7 +175,7 @@ def train_bank(
             "epoch": 0,
             "stale": 0,
             "weight": torch.zeros((n_poses, feat_dim, n_classes)),
-            "bias": _class_log_prior(train.labs, train_valid, n_classes),
+            "bias": _class_log_frequencies(train.labs, train_valid, n_classes),
             "mean": mean,
             "std": std.clamp_min(1e-6),
             "best_nll": torch.full((n_poses,), math.inf),

@@ -13,8 +13,9 @@ differs only by two switches:
 
 The next view is chosen greedily among the moves the environment allows, maximising the
 expected information gain about the class: the mutual information between the class and the
-view at the candidate pose, taking the current belief as the class prior,
-``H(b) - E[H(b')]`` with ``b' ∝ b · p(c | x', pose') / p(c)``. The expectation is estimated by
+view at the candidate pose, the class distributed as the current belief b,
+``H(b) - E[H(b')]`` with ``b' ∝ b · p(c | x', pose') / p(c)`` (p(c): the training set's class
+frequencies). The expectation is estimated by
 Monte Carlo: draw training instances in proportion to the belief (a class from b, then an
 instance of it), read their posteriors at the candidate pose (the instance's own coordinates as
 world coordinates), average the entropy after the update. The same draws serve every candidate
@@ -32,7 +33,7 @@ import torch
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods.base import Method, Rollout
-from lar_cli.methods.chance import class_prior
+from lar_cli.methods.chance import class_frequencies
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, shared_bank
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import PriorConfig
@@ -44,18 +45,19 @@ def entropy(log_p: torch.Tensor) -> torch.Tensor:
     return -(log_p.exp() * log_p).sum(-1)
 
 
-def fuse(log_belief: torch.Tensor, log_view: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
-    """Bayesian fusion of one more view: log of b · p(c | view) / p(c), renormalised."""
-    return torch.log_softmax(log_belief + log_view - log_prior, dim=-1)
+def fuse(log_belief: torch.Tensor, log_view: torch.Tensor, log_freq: torch.Tensor) -> torch.Tensor:
+    """Bayesian fusion of one more view: log of b · p(c | view) / p(c), renormalised (``log_freq``:
+    log p(c), the class frequencies every view's posterior holds once)."""
+    return torch.log_softmax(log_belief + log_view - log_freq, dim=-1)
 
 
-def likelihood_terms(log_post: torch.Tensor, log_prior: torch.Tensor) -> torch.Tensor:
+def likelihood_terms(log_post: torch.Tensor, log_freq: torch.Tensor) -> torch.Tensor:
     """(..., C) log-posteriors -> (..., 2C): the ratio r = p(c | x) / p(c) and r · log r.
 
     These are all :func:`fused_entropies` needs of a piece of evidence, so the evidence pool is
     turned into them once, not at every step of every episode.
     """
-    log_ratio = log_post - log_prior
+    log_ratio = log_post - log_freq
     ratio = log_ratio.exp()
     return torch.cat([ratio, ratio * log_ratio], dim=-1)
 
@@ -100,15 +102,15 @@ class InformationGainAgent:
         self,
         bank: PerPoseBank,
         pool: EvidencePool,
-        log_prior: torch.Tensor,
+        log_freq: torch.Tensor,
         fuse_views: bool,
         early_stop: bool,
         mc_samples: int,
         chunk: int = 256,
         seed: int = 0,
     ):
-        self.bank, self.pool, self.log_prior = bank, pool, log_prior
-        self.terms = likelihood_terms(pool.log_post, log_prior).flatten(0, 1)  # (N * P, 2C)
+        self.bank, self.pool, self.log_freq = bank, pool, log_freq
+        self.terms = likelihood_terms(pool.log_post, log_freq).flatten(0, 1)  # (N * P, 2C)
         self.valid = pool.valid.flatten().to(self.terms.dtype)  # (N * P,)
         self.fuse_views, self.early_stop = fuse_views, early_stop
         self.mc_samples, self.chunk, self.seed = mc_samples, chunk, seed
@@ -185,7 +187,7 @@ class InformationGainAgent:
                 view = self.bank.log_posteriors(env.observe_cells(instances[idx], new_cells), new_cells)
                 if self.fuse_views:
                     fresh = ~visited[idx, new_cells]
-                    view = torch.where(fresh[:, None], fuse(old, view, self.log_prior), old)
+                    view = torch.where(fresh[:, None], fuse(old, view, self.log_freq), old)
                 if self.early_stop:
                     running[idx] = view.argmax(1) != old.argmax(1)
                 visited[idx, new_cells] = True
@@ -194,6 +196,9 @@ class InformationGainAgent:
             beliefs.append(belief)
             path.append(cells)
         return Rollout(log_probs=torch.stack(beliefs, dim=1), poses=env.pose(torch.stack(path, dim=1)))
+
+
+LOG_FREQ_KEY = "log_prior"  # the checkpoint's key of log p(c), the one every run has saved it under
 
 
 class PriorActiveMethod(Method):
@@ -211,14 +216,14 @@ class PriorActiveMethod(Method):
         bank = shared_bank(context, config)
         rows = choose_pool(context.train.labs, config.mc_pool_per_class, context.seed)
         pool = build_pool(bank, context.train, rows, n_classes)
-        prior = class_prior(torch.from_numpy(context.train.labs), n_classes).clamp(min=1e-6)
+        frequencies = class_frequencies(torch.from_numpy(context.train.labs), n_classes).clamp(min=1e-6)
         context.run.save_checkpoint(
             "best",
             {
                 "bank": {k: v.cpu() for k, v in bank.state().items()},
                 "pool": {k: v.cpu() for k, v in pool.state().items()},
                 "pool_train_rows": torch.from_numpy(rows),
-                "log_prior": torch.log(prior / prior.sum()),
+                LOG_FREQ_KEY: torch.log(frequencies / frequencies.sum()),
             },
         )
 
@@ -228,11 +233,11 @@ class PriorActiveMethod(Method):
             run_config.get("hparams", {}), str(run.config_path)
         )
         state = run.load_checkpoint("best", device=device)
-        log_prior = state["log_prior"].float()
+        log_freq = state[LOG_FREQ_KEY].float()
         return InformationGainAgent(
             bank=PerPoseBank.from_state(state["bank"], device),
-            pool=EvidencePool.from_state(state["pool"], len(log_prior), device),
-            log_prior=log_prior,
+            pool=EvidencePool.from_state(state["pool"], len(log_freq), device),
+            log_freq=log_freq,
             fuse_views=self.fuse_views,
             early_stop=self.early_stop,
             mc_samples=config.mc_samples,

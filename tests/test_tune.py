@@ -13,6 +13,7 @@ import optuna
 import pytest
 
 from lar_cli.app import tune as tuning
+from lar_cli.app.train import resolve_config
 from lar_cli.core.errors import LarError
 from lar_cli.data.motions import block_motions
 from lar_cli.data.viewgrid import (
@@ -77,12 +78,29 @@ def test_each_family_declares_its_search_space_beside_its_fields():
     space = tuning.declared_space(LookaheadConfig)
     assert isinstance(space["lr"], LogUniform) and isinstance(space["weight_decay"], LogUniform)
     assert isinstance(space["dropout"], Uniform) and isinstance(space["lambda"], Uniform)
-    assert space["detach_target"] == Choice((True, False)) and isinstance(space["cell"], Choice)
-    assert {"actor_head", "baseline", "batch_size", "view_dropout"} <= set(space)
+    assert isinstance(space["cell"], Choice) and {"batch_size", "view_dropout", "actor_lr", "teacher"} <= set(space)
     assert set(tuning.declared_space(PriorConfig)) == {"lr", "l2", "mc_samples", "mc_pool_per_class"}
     assert "cell" not in tuning.declared_space(NeuralConfig)  # the single-view net has no memory
     for config_class in (LookaheadConfig, PriorConfig):  # every declared range is valid for its field
         tuning.build_space(config_class())
+
+
+REJECTED = {"actor_head": "clamp", "actor_norm": True, "baseline": "batch", "detach_target": False}
+
+
+def test_what_validation_rejected_is_an_option_but_not_searched(tmp_path):
+    """docs/tune.md: out of the declared space, but an old run's config.json, a best.json that
+    chose them (both read as lar train --config reads them) and a --space file still take them."""
+    assert not set(REJECTED) & set(tuning.declared_space(LookaheadConfig))
+    for name, content in (
+        ("config.json", {"method": "lookahead-active-rnn", "hparams": REJECTED}),
+        ("best.json", REJECTED),
+    ):
+        (tmp_path / name).write_text(json.dumps(content))
+        loaded = resolve_config(LookaheadConfig(), tmp_path / name, []).to_dict()
+        assert {key: loaded[key] for key in REJECTED} == REJECTED
+    searched = tuning.build_space(LookaheadConfig(), {"search": {"detach_target": {"choice": [True, False]}}})
+    assert searched.ranges["detach_target"] == Choice((True, False))
 
 
 def test_a_space_file_narrows_replaces_and_fixes():

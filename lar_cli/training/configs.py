@@ -248,11 +248,12 @@ class MemoryConfig(NeuralConfig):
 class ActorConfig(MemoryConfig):
     """Neural methods with a learned policy (ACTOR trained by REINFORCE), whatever their task."""
 
+    # actor_head, actor_norm, PolicyConfig.baseline and LookaheadConfig.detach_target stay options
+    # but lar tune does not search them: validation rejected what they change (docs/tune.md)
     actor_head: str = option(
         "softmax",
         "the actor's output: softmax, or clamp (the paper figure's clamp + L1 normalisation)",
         choices=ACTOR_HEADS,
-        space=Choice(ACTOR_HEADS),
     )
     actor_norm: bool = option(False, "LayerNorm on the actor's input (false: the paper's plain linear actor)")
     actor_lr: float = option(
@@ -290,7 +291,6 @@ class PolicyConfig(ActorConfig):
         "majority",
         "REINFORCE baseline: majority (the paper's) or batch (leave-one-out batch mean)",
         choices=BASELINES,
-        space=Choice(BASELINES),
     )
 
 
@@ -376,7 +376,7 @@ class LookaheadConfig(PolicyConfig):
         key="lambda",
         space=Uniform(0.0, 3.0),
     )
-    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}", space=Choice((True, False)))
+    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}")
 
 
 @dataclass(frozen=True)

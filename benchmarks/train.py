@@ -42,7 +42,7 @@ from lar_cli.training.loop import (
     train_epoch,
 )
 
-RECIPE = Recipe(policy="learned", memory=True, lookahead=True)  # the look-ahead active RNN
+RECIPE = Recipe(LookaheadConfig)  # the look-ahead active RNN
 
 
 def matmul_rate(size: int = 1024, seconds: float = 0.5) -> float:

@@ -36,10 +36,19 @@ from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.viewgrid import SplitData, open_viewgrid
 from lar_cli.training import configs, loop
 
-RECIPES = {
+RECIPES = {  # as checkouts before the recipe named its config spell them
     "lookahead": {"policy": "learned", "memory": True, "lookahead": True},
     "random-recurrent": {"policy": "random", "memory": True, "lookahead": False},
 }
+
+
+def recipe_of(code: ModuleType, recipe: str, hp: object) -> object:
+    """A checkout's Recipe of the look-ahead or random-recurrent method: this one's names the
+    config ``hp`` is of (the network's parts follow from it), older ones take the parts as flags."""
+    flags = RECIPES[recipe]
+    if "config" in code.Recipe.__dataclass_fields__:
+        return code.Recipe(type(hp), moves=None if flags["policy"] == "learned" else flags["policy"])
+    return code.Recipe(**flags)
 
 
 Options = Callable[[str, int, int], object]  # (recipe, batch size, episodes per epoch) -> the loop's options
@@ -104,11 +113,11 @@ class Contender:
     """One code's model and optimizer, trained chunk by chunk. Each code steps episodes with its
     own ``ViewGridEnv`` (the environment's interface changes between checkouts)."""
 
-    def __init__(self, code: ModuleType, recipe: dict, hp: object, split: SplitData, meta, statistics_: tuple):
+    def __init__(self, code: ModuleType, recipe: str, hp: object, split: SplitData, meta, statistics_: tuple):
         torch.manual_seed(0)
         self.code, self.hp, self.meta = code, hp, meta
         env = code.ViewGridEnv(split, meta)
-        self.model = code.ActiveRecognizer(code.build_spec(code.Recipe(**recipe), hp, env, 5))
+        self.model = code.ActiveRecognizer(code.build_spec(recipe_of(code, recipe, hp), hp, env, 5))
         self.model.sensor.set_standardisation(*statistics_)
         self.optimizer = code.make_optimizer(self.model, hp)
         self.generator = torch.Generator().manual_seed(0)
@@ -198,9 +207,7 @@ def main() -> None:
         threads, batch, recipe = config.split(":")
         torch.set_num_threads(int(threads))
         contenders = [
-            Contender(
-                code, RECIPES[recipe], options(recipe, int(batch), args.episodes), train, grid.meta, statistics_of_views
-            )
+            Contender(code, recipe, options(recipe, int(batch), args.episodes), train, grid.meta, statistics_of_views)
             for code, options in ((loop, our_options), (other_code, other_options))
         ]
         if recipe == "lookahead" and evaluated is None:

@@ -21,6 +21,7 @@ from lar_cli.training.configs import (
     PolicyConfig,
     refresh_tables,
 )
+from lar_cli.training.loop import Recipe
 from tests._train_data import FAST, tiny_benchmark
 from tests.conftest import REPO, run_cli
 
@@ -79,14 +80,27 @@ def test_every_method_keeps_its_documented_defaults():
     assert all(_defaults(m, kind) == prior for m in ("transinformation", "seqdp") for kind in ("sun360", "germs"))
 
 
-def test_each_neural_method_has_the_config_family_of_its_recipe():
+def test_a_recipe_is_a_methods_options_and_its_networks_parts():
+    """The config a recipe names is the method's config_class, and its family the parts."""
     for name in method_names():
         impl = get_method(name)
-        if isinstance(impl, NeuralMethod):
-            cls, recipe = impl.config_class, impl.recipe
-            assert issubclass(cls, MemoryConfig) == recipe.memory, name
-            assert issubclass(cls, PolicyConfig) == (recipe.policy == "learned"), name
-            assert issubclass(cls, LookaheadConfig) == recipe.lookahead, name
+        if impl.recipe is not None:
+            assert impl.config_class is impl.recipe.config, name
+    assert (Recipe(NeuralConfig, moves="random").memory, Recipe(MemoryConfig, moves="random").memory) == (False, True)
+    assert (Recipe(PolicyConfig).policy, Recipe(PolicyConfig).lookahead) == ("learned", False)
+    assert (Recipe(LookaheadConfig).policy, Recipe(LookaheadConfig).lookahead) == ("learned", True)
+    assert Recipe(MemoryConfig, moves="large-moves").policy == "large-moves"
+
+
+@pytest.mark.parametrize("config, moves", [(PolicyConfig, "random"), (MemoryConfig, None)])
+def test_a_recipe_learns_its_moves_exactly_when_its_config_has_an_actor(config, moves):
+    with pytest.raises(ValueError, match="a config with an actor's options learns its moves, one without names them"):
+        Recipe(config, moves=moves)
+
+
+def test_a_method_with_a_recipe_declares_no_other_options():
+    with pytest.raises(TypeError, match="its options are its recipe's config; declare them once"):
+        type("Twice", (NeuralMethod,), {"recipe": Recipe(PolicyConfig), "config_class": LookaheadConfig})
 
 
 def test_values_are_parsed_by_the_option_type():

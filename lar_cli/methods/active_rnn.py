@@ -11,5 +11,4 @@ class ActiveRNN(NeuralMethod):
     name = "active-rnn"
     label = "Active RNN"
     group = "ours"
-    recipe = Recipe(policy="learned", memory=True, lookahead=False)
-    config_class = PolicyConfig
+    recipe = Recipe(PolicyConfig)

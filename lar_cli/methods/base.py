@@ -10,7 +10,7 @@ and the prior information-theoretic methods alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 import torch
 
@@ -19,6 +19,7 @@ from lar_cli.data.viewgrid import ViewGridMeta
 from lar_cli.env import ViewGridEnv
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
+from lar_cli.training.loop import Recipe
 
 
 @dataclass
@@ -67,6 +68,16 @@ class Method:
     # Its options: ``config_class.for_kind(kind)`` are the defaults, and building one validates
     # it, so a bad --set is refused before the driver writes anything.
     config_class: ClassVar[type[Config]]
+    # A method trained on the shared network declares its recipe instead: the recipe's config is
+    # its config_class (and the parts of its network), so the two cannot disagree.
+    recipe: ClassVar[Recipe | None] = None
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "recipe" in vars(cls):
+            if "config_class" in vars(cls):
+                raise TypeError(f"{cls.__name__}: its options are its recipe's config; declare them once, there")
+            cls.config_class = cls.recipe.config
 
     def train(self, context: TrainContext) -> None:
         """Train into ``context.run``, resumable from its last checkpoint."""

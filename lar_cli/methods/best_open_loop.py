@@ -25,5 +25,4 @@ class BestOpenLoop(NeuralMethod):
     name = "best-open-loop"
     label = "Best open-loop"
     group = "heuristic"
-    recipe = Recipe(policy="open-loop", memory=True, lookahead=False)
-    config_class = MemoryConfig
+    recipe = Recipe(MemoryConfig, moves="open-loop")

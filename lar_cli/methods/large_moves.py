@@ -21,5 +21,4 @@ class LargeMoves(NeuralMethod):
     name = "large-moves"
     label = "Large moves"
     group = "heuristic"
-    recipe = Recipe(policy="large-moves", memory=True, lookahead=False)
-    config_class = MemoryConfig
+    recipe = Recipe(MemoryConfig, moves="large-moves")

@@ -28,7 +28,7 @@ from lar_cli.training.completion import (
     fit_completion,
     grid_targets,
 )
-from lar_cli.training.configs import CompletionConfig, Config, LookAroundConfig
+from lar_cli.training.configs import CompletionConfig, LookAroundConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import Recipe, load_model
 from lar_cli.training.sidekick import load_sidekick, view_informativeness
@@ -122,7 +122,6 @@ class LookAroundMethod(Method):
     task = "completion"
     group = "lookaround"
     recipe: ClassVar[Recipe]
-    config_class: ClassVar[type[Config]] = CompletionConfig
     steps: ClassVar[int | None] = None  # train (and look) for this many steps instead of T
 
     def train(self, context: TrainContext) -> None:
@@ -136,7 +135,7 @@ class LookAroundMethod(Method):
 class LookAroundOneView(LookAroundMethod):
     name = "look-around-one-view"
     label = "One view"
-    recipe = Recipe(policy="random", memory=True, lookahead=False)
+    recipe = Recipe(CompletionConfig, moves="random")
     steps = 1
     depends_on_T = False
 
@@ -145,14 +144,14 @@ class LookAroundOneView(LookAroundMethod):
 class LookAroundRandom(LookAroundMethod):
     name = "look-around-random"
     label = "Random moves"
-    recipe = Recipe(policy="random", memory=True, lookahead=False)
+    recipe = Recipe(CompletionConfig, moves="random")
 
 
 @register
 class LookAroundLargeMoves(LookAroundMethod):
     name = "look-around-large-moves"
     label = "Large moves"
-    recipe = Recipe(policy="large-moves", memory=True, lookahead=False)
+    recipe = Recipe(CompletionConfig, moves="large-moves")
 
 
 @register
@@ -163,7 +162,7 @@ class LookAroundPeekSaliency(LookAroundMethod):
     name = "look-around-peek-saliency"
     label = "Peek-saliency (random moves' decoder)"
     readout_of = "look-around-random"
-    recipe = Recipe(policy="random", memory=True, lookahead=False)
+    recipe = Recipe(CompletionConfig, moves="random")
 
     def load_agent(self, run: RunDir, device: str = "cpu") -> CompletionAgent:
         model = load_model(run, "best", device)
@@ -175,8 +174,7 @@ class LookAroundPeekSaliency(LookAroundMethod):
 class LookAround(LookAroundMethod):
     name = "look-around"
     label = "Look-around policy (learned)"
-    recipe = Recipe(policy="learned", memory=True, lookahead=False)
-    config_class = LookAroundConfig
+    recipe = Recipe(LookAroundConfig)
 
     def train(self, context: TrainContext) -> None:
         """As every look-around row, with the reward sidekick where ``sidekick_from`` names one."""

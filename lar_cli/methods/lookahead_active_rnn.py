@@ -11,5 +11,4 @@ class LookaheadActiveRNN(NeuralMethod):
     name = "lookahead-active-rnn"
     label = "Look-ahead active RNN"
     group = "ours"
-    recipe = Recipe(policy="learned", memory=True, lookahead=True)
-    config_class = LookaheadConfig
+    recipe = Recipe(LookaheadConfig)

@@ -12,5 +12,4 @@ class LookaheadActiveRNNAverage(NeuralMethod):
     label = "Look-ahead active RNN + average"
     group = "ours"
     readout_of = "lookahead-active-rnn"
-    recipe = Recipe(policy="learned", memory=True, lookahead=True, readout="average")
-    config_class = LookaheadConfig
+    recipe = Recipe(LookaheadConfig, readout="average")

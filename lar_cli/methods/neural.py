@@ -17,7 +17,6 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.methods.base import Method, Rollout
 from lar_cli.models import ActiveRecognizer, answer
 from lar_cli.models.walks import Walk
-from lar_cli.training.configs import NeuralConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import Recipe, fit, load_model
 
@@ -50,14 +49,10 @@ class RecognizerAgent:
 
 
 class NeuralMethod(Method):
-    """A row of the table produced by the shared network; subclasses set the recipe and its config.
-
-    The config class must match the recipe: MemoryConfig for a memory, PolicyConfig for a
-    learned policy, LookaheadConfig for look-ahead (tests/test_configs.py checks every method).
-    """
+    """A row of the table produced by the shared network; subclasses set the recipe (whose
+    config is the method's options)."""
 
     recipe: ClassVar[Recipe]
-    config_class: ClassVar[type[NeuralConfig]]
     policy_override: ClassVar[str | None] = None  # e.g. random moves for a single-view net
 
     def train(self, context: TrainContext) -> None:

@@ -53,8 +53,7 @@ class OracleMoves(NeuralMethod):
     label = "Oracle moves (random-recurrent's recogniser)"
     group = "reference"
     readout_of = "random-recurrent"
-    recipe = Recipe(policy="random", memory=True, lookahead=False)
-    config_class = MemoryConfig
+    recipe = Recipe(MemoryConfig, moves="random")
     requires = "the scene layouts only the built-in benchmark (version 2) records"
 
     def applies_to(self, meta: ViewGridMeta) -> bool:

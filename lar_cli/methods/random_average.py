@@ -16,6 +16,5 @@ class RandomAverage(NeuralMethod):
     label = "Random views (average)"
     group = "random"
     readout_of = "single-view"
-    recipe = Recipe(policy="random", memory=False, lookahead=False, readout="average")
-    config_class = NeuralConfig
+    recipe = Recipe(NeuralConfig, moves="random", readout="average")
     policy_override = "random"

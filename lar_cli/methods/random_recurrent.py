@@ -11,5 +11,4 @@ class RandomRecurrent(NeuralMethod):
     name = "random-recurrent"
     label = "Random views (recurrent)"
     group = "random"
-    recipe = Recipe(policy="random", memory=True, lookahead=False)
-    config_class = MemoryConfig
+    recipe = Recipe(MemoryConfig, moves="random")

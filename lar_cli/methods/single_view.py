@@ -15,8 +15,7 @@ class SingleView(NeuralMethod):
     name = "single-view"
     label = "Single view (neural net)"
     group = "passive"
-    recipe = Recipe(policy="random", memory=False, lookahead=False, readout="first")
-    config_class = NeuralConfig
+    recipe = Recipe(NeuralConfig, moves="random", readout="first")
     depends_on_T = (
         False  # learns from single views (T only sets how many an episode gives); kept on the first's accuracy
     )

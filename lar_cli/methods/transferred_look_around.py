@@ -15,8 +15,7 @@ class TransferredLookAround(NeuralMethod):
     name = "transferred-look-around"
     label = "Look-around policy, frozen"
     group = "transfer"
-    recipe = Recipe(policy="transferred", memory=True, lookahead=False)
-    config_class = TransferConfig
+    recipe = Recipe(TransferConfig, moves="transferred")
     needs = "look-around"
 
 
@@ -25,6 +24,5 @@ class FineTunedLookAround(NeuralMethod):
     name = "fine-tuned-look-around"
     label = "Look-around policy, fine-tuned"
     group = "transfer"
-    recipe = Recipe(policy="learned", memory=True, lookahead=False)
-    config_class = FineTuneConfig
+    recipe = Recipe(FineTuneConfig)
     needs = "look-around"

@@ -24,6 +24,7 @@ from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.training.configs import (
     ActorConfig,
+    LookaheadConfig,
     MemoryConfig,
     NeuralConfig,
     PolicyConfig,
@@ -53,14 +54,41 @@ class NonFiniteLoss(LarError):
 
 @dataclass(frozen=True)
 class Recipe:
-    """What distinguishes one neural method from another; fixed by the method, not by --set."""
+    """What distinguishes one method on the shared network from another; fixed by the method,
+    not by --set.
 
-    # "learned" (ACTOR + REINFORCE), or a content-blind walk (lar_cli.models.walks): "random"
-    # (uniform random moves), "large-moves", "open-loop" (a table chosen on validation)
-    policy: str
-    memory: bool  # a recurrent AGGREGATOR; False is the pose-agnostic single-view net
-    lookahead: bool  # train a LOOKAHEAD module with the look-ahead loss
+    ``config`` is the method's options, and its family says which parts the network has: a
+    MemoryConfig a recurrent AGGREGATOR (without one, the pose-agnostic single-view net), an
+    ActorConfig an ACTOR whose moves REINFORCE learns, a LookaheadConfig a LOOKAHEAD module and
+    its loss. So the options a method offers and the parts it trains are one declaration.
+    """
+
+    config: type[NeuralConfig]
+    # The moves of a network without an ACTOR (None: the ACTOR's): a content-blind walk
+    # (lar_cli.models.walks) "random", "large-moves" or "open-loop" (a table chosen on
+    # validation), or "transferred" (a frozen look-around policy's)
+    moves: str | None = None
     readout: str = "step"  # how the agent reads per-step outputs (see lar_cli.models.answer)
+
+    def __post_init__(self) -> None:
+        if (self.moves is None) != issubclass(self.config, ActorConfig):
+            raise ValueError(
+                f"Recipe({self.config.__name__}, moves={self.moves!r}): a config with an actor's options"
+                " learns its moves, one without names them"
+            )
+
+    @property
+    def policy(self) -> str:
+        """ "learned" (the ACTOR), or the walk the moves follow."""
+        return self.moves or "learned"
+
+    @property
+    def memory(self) -> bool:
+        return issubclass(self.config, MemoryConfig)
+
+    @property
+    def lookahead(self) -> bool:
+        return issubclass(self.config, LookaheadConfig)
 
 
 def build_spec(

@@ -23,7 +23,7 @@ from lar_cli.data.motions import axis_motions
 from lar_cli.data.viewgrid import GridSpec, SplitData, ViewGridMeta, write_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import registry
-from lar_cli.methods.base import Method, Rollout
+from lar_cli.methods.base import Group, Method, Rollout
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
 
@@ -112,7 +112,7 @@ class FirstViewAgent:
 class Template(Method):
     name = "template"
     label = "Template (test)"
-    group = "ours"
+    group = Group.OURS
     config_class = Config
 
     def train(self, context: TrainContext) -> None:
@@ -133,7 +133,7 @@ class Template(Method):
 class TemplateFirst(Method):
     name = "template-first"
     label = "Template first view (test)"
-    group = "ours"
+    group = Group.OURS
     readout_of = "template"
     config_class = Config
 

@@ -12,7 +12,7 @@ import re
 import pytest
 
 from lar_cli.evaluation import build_table, evaluate_runs, render_tables
-from lar_cli.evaluation.tables import GROUPS
+from lar_cli.methods import Group
 from tests.conftest import run_cli
 from tests.evalkit import make_run, toy_grid
 
@@ -45,7 +45,7 @@ def test_csv_has_the_md_headings_and_numbers(runs, tmp_path):
     assert reader.fieldnames == ["task", "group", "method", *(n for h in columns for n in (h, f"{h} s.e."))]
     rows = list(reader)
     assert [r["method"] for r in rows] == list(md_rows)
-    assert {r["group"] for r in rows} == {GROUPS["passive"], GROUPS["ours"]} and {r["task"] for r in rows} == {
+    assert {r["group"] for r in rows} == {Group.PASSIVE.label, Group.OURS.label} and {r["task"] for r in rows} == {
         "recognition"
     }
     for row in rows:

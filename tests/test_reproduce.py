@@ -15,7 +15,7 @@ from lar_cli.core.errors import LarError
 from lar_cli.core.processes import job_threads
 from lar_cli.core.runs import RunDir
 from lar_cli.methods import registry
-from lar_cli.methods.base import Method
+from lar_cli.methods.base import Group, Method
 from tests.conftest import (
     needs_proc,
     run_cli,
@@ -93,7 +93,7 @@ def test_a_failed_job_is_reported_and_the_others_kept(tmp_path, two_datasets, to
     monkeypatch.setitem(
         registry._REGISTRY,
         "broken",
-        type("Broken", (Method,), {"name": "broken", "label": "Broken", "group": "ours"}),
+        type("Broken", (Method,), {"name": "broken", "label": "Broken", "group": Group.OURS}),
     )
     with pytest.raises(LarError, match=r"1 of 2 runs failed \(first: toy-a/broken/seed0: the last line"):
         rep.reproduce(

@@ -10,6 +10,7 @@ import pytest
 
 from lar_cli.core.errors import LarError
 from lar_cli.evaluation.tables import build_table, mean_se, to_latex, to_markdown
+from lar_cli.methods import Group
 from tests.conftest import run_cli
 from tests.evalkit import expected_template_accuracy, make_run, toy_grid
 
@@ -69,6 +70,25 @@ def test_layout_groups_columns_bold_and_missing_cells():
     assert rows["Prior X"] == ["**52.00**", "60.00", "41.00", "–", "–"]  # a tie shares the bold; no germs run
     assert rows["Chance"][0] == "14.00"
     assert md.splitlines()[0].startswith("<!-- made by lar eval:") and '"n_runs": 6, "runs_under": "runs"' in md
+
+
+def test_a_group_is_headed_ordered_and_ranked_as_its_declaration_says():
+    """Group (lar_cli.methods) is the one declaration; a key no Group has any more (an old
+    record's) is headed by itself, comes last and is ranked."""
+    records = [
+        _record("retired", 0, [90.0, 90.0], group="gone", label="Retired"),
+        _record("oracle", 0, [99.0, 99.0], group=Group.REFERENCE.value, label="Oracle"),
+        _record("template", 0, [50.0, 60.0]),
+        _record("chance", 0, [14.0, 14.0], group=Group.PASSIVE.value, label="Chance"),
+    ]
+    md = to_markdown(build_table(records, steps=(2,)), provenance=False)
+    body = [[c.strip() for c in line.strip("|").split("|")] for line in md.splitlines()[2:] if line.startswith("|")]
+    assert body == [
+        [Group.PASSIVE.label, "Chance", "14.00"],
+        [Group.OURS.label, "Template", "60.00"],
+        [Group.REFERENCE.label, "Oracle", "99.00"],  # never the best: no method could run it
+        ["gone", "Retired", "**90.00**"],
+    ]
 
 
 def test_columns_stop_at_the_dataset_T_and_duplicates_are_refused():

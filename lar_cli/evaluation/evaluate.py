@@ -314,7 +314,7 @@ def _evaluate(
         "task": method.task,
         "method": method.name,
         "label": method.label + (RANDOM_MOVES_LABEL if moves == "random" else ""),
-        "group": method.group,
+        "group": method.group.value,
         "split": split,
         "moves": moves,
         "run_method": config["method"],

@@ -9,7 +9,8 @@ from typing import Any
 
 from lar_cli import __version__
 from lar_cli.core.provenance import atomic_path, utc_now
-from lar_cli.evaluation.tables import GROUPS, TASKS, Curve, by_task, curves, rank
+from lar_cli.evaluation.tables import TASKS, Curve, by_task, curves, rank
+from lar_cli.methods import Group
 
 
 def pyplot() -> Any:
@@ -29,14 +30,14 @@ def pyplot() -> Any:
 # One line style per group, so the paper's four families and the content-blind controls read
 # apart even in grey print.
 _STYLE = {
-    "passive": ("s", ":"),
-    "random": ("^", "--"),
-    "heuristic": ("v", (0, (6, 2))),  # long dashes
-    "prior": ("D", "-."),
-    "ours": ("o", "-"),
-    "transfer": ("P", "-"),
-    "reference": ("*", (0, (1, 3))),  # sparse dots
-    "lookaround": ("o", "-"),
+    Group.PASSIVE: ("s", ":"),
+    Group.RANDOM: ("^", "--"),
+    Group.HEURISTIC: ("v", (0, (6, 2))),  # long dashes
+    Group.PRIOR: ("D", "-."),
+    Group.OURS: ("o", "-"),
+    Group.TRANSFER: ("P", "-"),
+    Group.REFERENCE: ("*", (0, (1, 3))),  # sparse dots
+    Group.LOOKAROUND: ("o", "-"),
 }
 
 
@@ -53,7 +54,7 @@ def _panel(ax: Any, dataset: str, dataset_curves: list[Curve], colours: dict[str
             linestyle=line,
             color=colours[curve.row],
             capsize=3,
-            linewidth=1.6 if curve.group == "ours" else 1.1,
+            linewidth=1.6 if curve.group == Group.OURS else 1.1,
             markersize=5,
         )
     longest = max(len(c.cells) for c in dataset_curves)
@@ -123,7 +124,7 @@ def _save_figure(records: Sequence[dict[str, Any]], out: Path) -> Path:
     runs = sorted({r["run"] for r in records})
     meta = {
         "Software": f"lar {__version__}",
-        "Description": json.dumps({"created": utc_now(), "groups": list(GROUPS), "runs": runs}),
+        "Description": json.dumps({"created": utc_now(), "groups": [group.value for group in Group], "runs": runs}),
     }
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=DPI, metadata=meta, bbox_inches="tight")

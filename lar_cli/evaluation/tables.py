@@ -2,9 +2,9 @@
 
 Records are grouped by data file (its sha256) and method; a cell is the mean over the seeds with
 its standard error (sample standard deviation / sqrt(n), shown when there are two or more seeds).
-Rows come in the registry's order inside the paper's four groups and the content-blind controls
-(Heuristic); one column per data file and T, only for T up to the longest episode trained on
-that file; the best value of each column is bold. A column is headed by the file's dataset name;
+Rows come in the registry's order inside the groups the methods declare, in their order
+(:class:`~lar_cli.methods.Group`: the paper's four, the content-blind controls, ...); one column
+per data file and T, only for T up to the longest episode trained on that file; the best value of each column is bold. A column is headed by the file's dataset name;
 where two files share that name (``lar prepare sun360`` names every file ``sun360``: other
 features or another test set), by ``name (file name)`` too, so they are neither averaged nor
 mistaken for one another (:func:`data_headings`).
@@ -36,19 +36,28 @@ from typing import Any
 from lar_cli import __version__
 from lar_cli.core.errors import LarError
 from lar_cli.core.provenance import utc_now
-from lar_cli.methods import method_names
+from lar_cli.methods import Group, method_names
 
-GROUPS = {
-    "passive": "Passive",
-    "random": "Random views",
-    "heuristic": "Heuristic",
-    "prior": "Prior active",
-    "ours": "Ours",
-    "transfer": "Look-around policy (transferred)",
-    "reference": "Reference (not a method: knows the scene)",
-    "lookaround": "Look-around",
-}
-UNRANKED = {"reference"}  # rows shown for comparison, never the column's best
+
+def known_group(key: str) -> Group | None:
+    """The :class:`~lar_cli.methods.Group` a record's group key names, or None (a group no
+    method has any more: its rows come last, headed by the key, and may be a column's best)."""
+    try:
+        return Group(key)
+    except ValueError:
+        return None
+
+
+def group_label(key: str) -> str:
+    """How the table heads a record's group."""
+    group = known_group(key)
+    return group.label if group else key
+
+
+def ranked(key: str) -> bool:
+    """Whether a row of the group can be its column's best (a reference row is shown, never ranked)."""
+    group = known_group(key)
+    return group is None or group.ranked
 
 
 @dataclass(frozen=True)
@@ -191,8 +200,8 @@ def column_headings(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], 
 def rank(group: str, method: str, moves: str = "policy") -> tuple[int, int, str, bool]:
     """Table order: the paper's groups, then registration order; unknown names last, by name;
     a method's random-moves row right after its own."""
-    names = method_names()
-    group_rank = list(GROUPS).index(group) if group in GROUPS else len(GROUPS)
+    names, known = method_names(), known_group(group)
+    group_rank = list(Group).index(known) if known else len(Group)
     return group_rank, names.index(method) if method in names else len(names), method, moves != "policy"
 
 
@@ -276,9 +285,7 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
         rows.append((group, label, cells))
     best = set()
     for j in range(len(columns)):
-        shown = {
-            i: row[2][j].text()[0] for i, row in enumerate(rows) if row[2][j] is not None and row[0] not in UNRANKED
-        }
+        shown = {i: row[2][j].text()[0] for i, row in enumerate(rows) if row[2][j] is not None and ranked(row[0])}
         if shown:
             top = max(better * float(v) for v in shown.values())
             best |= {(i, j) for i, v in shown.items() if better * float(v) == top}
@@ -383,7 +390,7 @@ def to_markdown(table: Table, provenance: bool = True) -> str:
     ]
     previous = None
     for i, (group, label, cells) in enumerate(table.rows):
-        out = [GROUPS.get(group, group) if group != previous else "", label]
+        out = [group_label(group) if group != previous else "", label]
         previous = group
         out += _cell_texts(table, i, cells, "–", "±", lambda v: f"**{v}**")
         lines.append("| " + " | ".join(out) + " |")
@@ -450,7 +457,7 @@ def to_latex(table: Table, provenance: bool = True) -> str:
         lines.append(r"\midrule")
         members = [(i, row) for i, row in enumerate(table.rows) if row[0] == group]
         for k, (i, (_, label, cells)) in enumerate(members):
-            name = latex_escape(GROUPS.get(group, group))
+            name = latex_escape(group_label(group))
             head = rf"\multirow{{{len(members)}}}{{*}}{{{name}}}" if k == 0 else ""
             values = _cell_texts(table, i, cells, "--", r" $\pm$ ", lambda v: rf"\textbf{{{v}}}")
             lines.append(f"{head} & {latex_escape(label)} & " + " & ".join(values) + r" \\")
@@ -483,7 +490,7 @@ def to_csv(tables: Sequence[Table]) -> str:
         names = _heading_names(table)
         for group, label, cells in table.rows:
             values: dict[str, tuple[str, str]] = {h: cell.text() for h, cell in zip(names, cells) if cell is not None}
-            row = [table.task, GROUPS.get(group, group), label]
+            row = [table.task, group_label(group), label]
             writer.writerow(row + [text for h in headings for text in values.get(h, ("", ""))])
     return out.getvalue()
 

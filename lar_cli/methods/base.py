@@ -10,6 +10,7 @@ and the prior information-theoretic methods alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import Enum
 from typing import Any, ClassVar, Protocol
 
 import torch
@@ -46,14 +47,35 @@ class Agent(Protocol):
         ...
 
 
+class Group(str, Enum):
+    """The results table's blocks of rows, in table order: the key a record stores (and ``lar
+    reproduce --methods`` takes), the heading, and whether a row of it can be a column's best."""
+
+    label: str
+    ranked: bool
+
+    def __new__(cls, key: str, label: str, ranked: bool = True) -> Group:
+        member = str.__new__(cls, key)
+        member._value_, member.label, member.ranked = key, label, ranked
+        return member
+
+    PASSIVE = "passive", "Passive"
+    RANDOM = "random", "Random views"
+    HEURISTIC = "heuristic", "Heuristic"
+    PRIOR = "prior", "Prior active"
+    OURS = "ours", "Ours"
+    TRANSFER = "transfer", "Look-around policy (transferred)"
+    # a yardstick that is no method (the built-in benchmark's oracle): shown, never the best
+    REFERENCE = "reference", "Reference (not a method: knows the scene)", False
+    LOOKAROUND = "lookaround", "Look-around"
+
+
 class Method:
     """Base class of a registered method. Subclasses set the class attributes and override."""
 
     name: ClassVar[str]
     label: ClassVar[str]  # the row name in the results table
-    # the table's row groups: "passive", "random", "heuristic", "prior", "ours", or "reference"
-    # (a yardstick that is no method, such as the built-in benchmark's oracle)
-    group: ClassVar[str]
+    group: ClassVar[Group]  # the block of the table its row is in
     readout_of: ClassVar[str | None] = None  # evaluated from another method's trained run
     # What its runs are scored on: "recognition" (accuracy after each step; the agent's
     # rollout) or "completion" (the look-around task's error; the agent's complete)

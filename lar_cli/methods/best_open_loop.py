@@ -14,6 +14,7 @@ model's ``open_loop`` buffer), so evaluation replays exactly the chosen moves. T
 is never read.
 """
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
@@ -24,5 +25,5 @@ from lar_cli.training.loop import Recipe
 class BestOpenLoop(NeuralMethod):
     name = "best-open-loop"
     label = "Best open-loop"
-    group = "heuristic"
+    group = Group.HEURISTIC
     recipe = Recipe(MemoryConfig, moves="open-loop")

@@ -9,7 +9,7 @@ import torch
 
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods.base import Method, Rollout
+from lar_cli.methods.base import Group, Method, Rollout
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import Config
 from lar_cli.training.context import TrainContext
@@ -47,7 +47,7 @@ FREQUENCIES_KEY = "prior"  # the checkpoint's key of the class frequencies, the 
 class Chance(Method):
     name = "chance"
     label = "Chance"
-    group = "passive"
+    group = Group.PASSIVE
     config_class = Config  # no options
     depends_on_T = False  # the training set's class frequencies
 

@@ -10,6 +10,7 @@ classifiers, options and training are random-recurrent's; the classifiers are tr
 large-move episodes they will be asked about.
 """
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
@@ -20,5 +21,5 @@ from lar_cli.training.loop import Recipe
 class LargeMoves(NeuralMethod):
     name = "large-moves"
     label = "Large moves"
-    group = "heuristic"
+    group = Group.HEURISTIC
     recipe = Recipe(MemoryConfig, moves="large-moves")

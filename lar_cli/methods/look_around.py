@@ -17,7 +17,7 @@ import torch
 from lar_cli.core.errors import LarError
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods.base import Method
+from lar_cli.methods.base import Group, Method
 from lar_cli.methods.registry import register
 from lar_cli.models import ActiveRecognizer
 from lar_cli.models.walks import PeekSaliency, Walk
@@ -120,7 +120,7 @@ class LookAroundMethod(Method):
     """A look-around row: the recipe's policy, a decoder trained on its episodes."""
 
     task = "completion"
-    group = "lookaround"
+    group = Group.LOOKAROUND
     recipe: ClassVar[Recipe]
     steps: ClassVar[int | None] = None  # train (and look) for this many steps instead of T
 

@@ -1,5 +1,6 @@
 """Look-ahead active RNN: the active RNN plus LOOKAHEAD's forecast loss weighted by lambda."""
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import LookaheadConfig
@@ -10,5 +11,5 @@ from lar_cli.training.loop import Recipe
 class LookaheadActiveRNN(NeuralMethod):
     name = "lookahead-active-rnn"
     label = "Look-ahead active RNN"
-    group = "ours"
+    group = Group.OURS
     recipe = Recipe(LookaheadConfig)

@@ -1,5 +1,6 @@
 """Look-ahead active RNN + average: the trained look-ahead model, per-step outputs averaged."""
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import LookaheadConfig
@@ -10,6 +11,6 @@ from lar_cli.training.loop import Recipe
 class LookaheadActiveRNNAverage(NeuralMethod):
     name = "lookahead-active-rnn-average"
     label = "Look-ahead active RNN + average"
-    group = "ours"
+    group = Group.OURS
     readout_of = "lookahead-active-rnn"
     recipe = Recipe(LookaheadConfig, readout="average")

@@ -22,6 +22,7 @@ from lar_cli.data.synthetic import has_scene_layouts, oracle_tours, scene_layout
 from lar_cli.data.synthetic.oracle import landing_cells
 from lar_cli.data.viewgrid import ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod, RecognizerAgent
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
@@ -51,7 +52,7 @@ class OracleWalk:
 class OracleMoves(NeuralMethod):
     name = "oracle-moves"
     label = "Oracle moves (random-recurrent's recogniser)"
-    group = "reference"
+    group = Group.REFERENCE
     readout_of = "random-recurrent"
     recipe = Recipe(MemoryConfig, moves="random")
     requires = "the scene layouts only the built-in benchmark (version 2) records"

@@ -32,7 +32,7 @@ import torch
 
 from lar_cli.core.runs import RunDir
 from lar_cli.env import ViewGridEnv
-from lar_cli.methods.base import Method, Rollout
+from lar_cli.methods.base import Group, Method, Rollout
 from lar_cli.methods.chance import class_frequencies
 from lar_cli.methods.perpose import EvidencePool, PerPoseBank, build_pool, choose_pool, shared_bank
 from lar_cli.methods.registry import register
@@ -204,7 +204,7 @@ LOG_FREQ_KEY = "log_prior"  # the checkpoint's key of log p(c), the one every ru
 class PriorActiveMethod(Method):
     """Shared training and loading of the three rows; subclasses only set the two switches."""
 
-    group = "prior"
+    group = Group.PRIOR
     config_class = PriorConfig
     depends_on_T = False  # per-pose classifiers and an evidence pool: no episodes are trained
     fuse_views: ClassVar[bool]

@@ -4,6 +4,7 @@ Nothing of its own is trained: it reads the ``single-view`` run, replacing "stay
 view" by uniformly random moves and averaging the class likelihoods over the views so far.
 """
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import NeuralConfig
@@ -14,7 +15,7 @@ from lar_cli.training.loop import Recipe
 class RandomAverage(NeuralMethod):
     name = "random-average"
     label = "Random views (average)"
-    group = "random"
+    group = Group.RANDOM
     readout_of = "single-view"
     recipe = Recipe(NeuralConfig, moves="random", readout="average")
     policy_override = "random"

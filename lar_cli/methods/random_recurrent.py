@@ -1,5 +1,6 @@
 """Random views (recurrent): the full recurrent system with the ACTOR replaced by random moves."""
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import MemoryConfig
@@ -10,5 +11,5 @@ from lar_cli.training.loop import Recipe
 class RandomRecurrent(NeuralMethod):
     name = "random-recurrent"
     label = "Random views (recurrent)"
-    group = "random"
+    group = Group.RANDOM
     recipe = Recipe(MemoryConfig, moves="random")

@@ -4,6 +4,7 @@ Trained on views from random poses (every view of an episode is a training examp
 time it answers from the starting view alone, so its accuracy is the same at every step.
 """
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import NeuralConfig
@@ -14,7 +15,7 @@ from lar_cli.training.loop import Recipe
 class SingleView(NeuralMethod):
     name = "single-view"
     label = "Single view (neural net)"
-    group = "passive"
+    group = Group.PASSIVE
     recipe = Recipe(NeuralConfig, moves="random", readout="first")
     depends_on_T = (
         False  # learns from single views (T only sets how many an episode gives); kept on the first's accuracy

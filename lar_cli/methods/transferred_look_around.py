@@ -4,6 +4,7 @@ same data file): frozen, the recogniser learns on the views the look-around poli
 fine-tuned, the recogniser starts from the look-around model and the recognition objective
 trains all of it, its policy included."""
 
+from lar_cli.methods.base import Group
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.methods.registry import register
 from lar_cli.training.configs import FineTuneConfig, TransferConfig
@@ -14,7 +15,7 @@ from lar_cli.training.loop import Recipe
 class TransferredLookAround(NeuralMethod):
     name = "transferred-look-around"
     label = "Look-around policy, frozen"
-    group = "transfer"
+    group = Group.TRANSFER
     recipe = Recipe(TransferConfig, moves="transferred")
     needs = "look-around"
 
@@ -23,6 +24,6 @@ class TransferredLookAround(NeuralMethod):
 class FineTunedLookAround(NeuralMethod):
     name = "fine-tuned-look-around"
     label = "Look-around policy, fine-tuned"
-    group = "transfer"
+    group = Group.TRANSFER
     recipe = Recipe(FineTuneConfig)
     needs = "look-around"

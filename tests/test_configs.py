@@ -11,10 +11,9 @@ import pytest
 from lar_cli.app.docs import documents
 from lar_cli.app.train import resolve_config
 from lar_cli.core.errors import LarError
-from lar_cli.methods import get_method, method_names
+from lar_cli.methods import config_families, get_method, method_names
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.training.configs import (
-    FAMILIES,
     LookaheadConfig,
     MemoryConfig,
     NeuralConfig,
@@ -195,20 +194,36 @@ def test_a_bad_config_file_is_named(tmp_path, content, message):
 
 
 def test_every_option_has_a_one_line_meaning():
-    for cls in FAMILIES.values():
+    for cls in config_families().values():
         for f in fields(cls):
             assert f.metadata["help"] and "\n" not in f.metadata["help"], f.name
 
 
 def test_every_config_family_is_documented():
     docs = "".join(path.read_text(encoding="utf-8") for path in documents(REPO))
-    assert all(f"<!-- options: {name} -->" in docs for name in FAMILIES)
+    assert all(f"<!-- options: {name} -->" in docs for name in config_families())
+
+
+def test_the_families_are_the_classes_the_methods_options_are_made_of():
+    """Every class with options of its own in a method's config, and no other (FineTuneConfig
+    adds none: PolicyConfig's and TransferConfig's tables hold its options)."""
+    assert set(config_families()) == {
+        "NeuralConfig",
+        "MemoryConfig",
+        "ActorConfig",
+        "PolicyConfig",
+        "LookaheadConfig",
+        "TransferConfig",
+        "CompletionConfig",
+        "LookAroundConfig",
+        "PriorConfig",
+    }
 
 
 def test_an_out_of_date_options_table_is_rewritten():
-    current = refresh_tables("<!-- options: CompletionConfig -->\n\n")
+    current = refresh_tables("<!-- options: CompletionConfig -->\n\n", config_families())
     stale = current.replace("| 32 |", "| 16 |")
-    assert stale != current and refresh_tables(stale) == current
+    assert stale != current and refresh_tables(stale, config_families()) == current
 
 
 # ---------------------------------------------------------------------------------- through the CLI

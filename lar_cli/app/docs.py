@@ -4,7 +4,8 @@ Two kinds of table are generated, so that no number or default in README.md and 
 by hand:
 
 - **Options tables** follow ``<!-- options: FamilyName -->`` and are written from the config
-  dataclasses (:func:`lar_cli.training.configs.refresh_tables`).
+  dataclasses the registered methods' options are made of (:func:`lar_cli.methods.config_families`,
+  :func:`lar_cli.training.configs.refresh_tables`).
 - **Results tables** sit between ``<!-- results: PATH [task=T] [steps=1,2,3] [methods=a,b] -->``
   and ``<!-- /results -->``, and are written from the records of the ``results.json`` at PATH
   (relative to the repository), which ``lar reproduce`` wrote: the same tables it printed,
@@ -24,6 +25,7 @@ from typing import Any
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.provenance import write_text_atomic
 from lar_cli.evaluation.tables import render_tables
+from lar_cli.methods import config_families
 from lar_cli.training.configs import refresh_tables
 
 DOCUMENTS = ("README.md", "docs/*.md")  # the files whose marked tables are generated
@@ -40,7 +42,7 @@ def documents(root: str | Path = ".") -> list[Path]:
 
 def refresh_text(markdown: str, root: str | Path, where: str | Path = "document") -> str:
     """``markdown`` with its options tables and results tables regenerated."""
-    return RESULTS.sub(lambda m: _results_block(m, Path(root), where), refresh_tables(markdown))
+    return RESULTS.sub(lambda m: _results_block(m, Path(root), where), refresh_tables(markdown, config_families()))
 
 
 def refresh_documents(root: str | Path = ".", check: bool = False) -> list[Path]:

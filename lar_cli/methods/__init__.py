@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from lar_cli.methods.base import Agent, Group, Method, Rollout
-from lar_cli.methods.registry import get_method, method_names, register
+from lar_cli.methods.registry import config_families, get_method, method_names, register
 
 # Importing the modules registers them; the order here is the order of the table's rows.
 # isort: off
@@ -23,4 +23,4 @@ from lar_cli.methods import look_around  # noqa: E402, F401
 
 from lar_cli.methods import oracle_moves  # noqa: E402, F401
 
-__all__ = ["Agent", "Group", "Method", "Rollout", "get_method", "method_names", "register"]
+__all__ = ["Agent", "Group", "Method", "Rollout", "config_families", "get_method", "method_names", "register"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from lar_cli.core.errors import LarError, did_you_mean
 from lar_cli.methods.base import Method
+from lar_cli.training.configs import Config, adds_options
 
 _REGISTRY: dict[str, type[Method]] = {}
 
@@ -33,3 +34,11 @@ def get_method(name: str) -> Method:
             f"unknown method '{name}'{did_you_mean(key, _REGISTRY)} (choose from: {', '.join(method_names())})"
         )
     return _REGISTRY[key]()
+
+
+def config_families() -> dict[str, type[Config]]:
+    """By name, every config class the registered methods' options are made of that adds options
+    of its own: what an ``<!-- options: Name -->`` marker of the docs names (lar docs refresh
+    writes its table), so a method's own config class needs no list of families to join."""
+    classes = (cls for method in _REGISTRY.values() for cls in method.config_class.__mro__)
+    return {cls.__name__: cls for cls in classes if issubclass(cls, Config) and adds_options(cls)}

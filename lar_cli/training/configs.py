@@ -404,22 +404,6 @@ class PriorConfig(Config):
     mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)", bound=POSITIVE)
 
 
-FAMILIES: dict[str, type[Config]] = {
-    cls.__name__: cls
-    for cls in (
-        NeuralConfig,
-        MemoryConfig,
-        ActorConfig,
-        PolicyConfig,
-        LookaheadConfig,
-        TransferConfig,
-        CompletionConfig,
-        LookAroundConfig,
-        PriorConfig,
-    )  # FineTuneConfig adds no option of its own: PolicyConfig's and TransferConfig's tables hold it
-}
-
-
 # --------------------------------------------------------------------------------- describing them
 
 
@@ -457,6 +441,11 @@ def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
     ]
 
 
+def adds_options(cls: type[Config]) -> bool:
+    """Whether ``cls`` adds options to its bases (or declares one anew): whether it has a table."""
+    return bool(_rows(cls, own_only=True))
+
+
 def options_table(cls: type[Config]) -> str:
     """The markdown table of the options ``cls`` adds to its base: key, type, default, meaning."""
     lines = ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
@@ -482,6 +471,7 @@ def options_text(config: Config) -> str:
 _MARKER = re.compile(r"^<!-- options: (\w+) -->\n\n(?:\|.*\n)*", re.M)
 
 
-def refresh_tables(markdown: str) -> str:
-    """``markdown`` with the table after each ``<!-- options: FamilyName -->`` line regenerated."""
-    return _MARKER.sub(lambda m: f"<!-- options: {m.group(1)} -->\n\n{options_table(FAMILIES[m.group(1)])}\n", markdown)
+def refresh_tables(markdown: str, families: Mapping[str, type[Config]]) -> str:
+    """``markdown`` with the table after each ``<!-- options: FamilyName -->`` line regenerated
+    from ``families[FamilyName]`` (the methods' families: lar_cli.methods.config_families)."""
+    return _MARKER.sub(lambda m: f"<!-- options: {m.group(1)} -->\n\n{options_table(families[m.group(1)])}\n", markdown)

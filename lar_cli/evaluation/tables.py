@@ -2,12 +2,13 @@
 
 Records are grouped by data file (its sha256) and method; a cell is the mean over the seeds with
 its standard error (sample standard deviation / sqrt(n), shown when there are two or more seeds).
-Rows come in the registry's order inside the groups the methods declare, in their order
+Rows come in the registry's order inside the groups the methods declare, in the groups' order
 (:class:`~lar_cli.methods.Group`: the paper's four, the content-blind controls, ...); one column
-per data file and T, only for T up to the longest episode trained on that file; the best value of each column is bold. A column is headed by the file's dataset name;
-where two files share that name (``lar prepare sun360`` names every file ``sun360``: other
-features or another test set), by ``name (file name)`` too, so they are neither averaged nor
-mistaken for one another (:func:`data_headings`).
+per data file and T, only for T up to the longest episode trained on that file; the best value
+of each column is bold. A column is headed by the file's dataset name; where two files share
+that name (``lar prepare sun360`` names every file ``sun360``: other features or another test
+set), by ``name (file name)`` too, so they are neither averaged nor mistaken for one another
+(:func:`data_headings`).
 
 The paper's text allows two readings of its T=2 and T=3 columns: read off runs trained for the
 dataset's T, or from runs trained for that T (``lar reproduce --per-T``). A cell here reads the
@@ -198,8 +199,8 @@ def column_headings(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], 
 
 
 def rank(group: str, method: str, moves: str = "policy") -> tuple[int, int, str, bool]:
-    """Table order: the paper's groups, then registration order; unknown names last, by name;
-    a method's random-moves row right after its own."""
+    """Table order: the groups' (:class:`~lar_cli.methods.Group`), then registration order;
+    unknown names last, by name; a method's random-moves row right after its own."""
     names, known = method_names(), known_group(group)
     group_rank = list(Group).index(known) if known else len(Group)
     return group_rank, names.index(method) if method in names else len(names), method, moves != "policy"

@@ -95,6 +95,7 @@ class Method:
     recipe: ClassVar[Recipe | None] = None
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
+        """A class that declares a recipe takes its config_class from it (and may not declare one)."""
         super().__init_subclass__(**kwargs)
         if "recipe" in vars(cls):
             if "config_class" in vars(cls):

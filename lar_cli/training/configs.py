@@ -29,11 +29,11 @@ from typing import Any, ClassVar, TypeVar, get_type_hints
 from lar_cli.core.errors import LarError, did_you_mean
 from lar_cli.data.viewgrid import ViewGridMeta
 from lar_cli.models.parts import ACTOR_HEADS, CELLS
-from lar_cli.training.objective import BASELINES
 from lar_cli.training.space import Choice, LogUniform, Range, Uniform
 
 KINDS = ("sun360", "germs")
 OPTIMIZERS = ("sgd", "adam")
+BASELINES = ("majority", "batch")  # of recognition's 0/1 reward (lar_cli.training.objective)
 LOOK_AROUND_BASELINES = ("batch", "critic")
 COMPLETION_TARGETS = ("auto", "features", "pixels")
 TRUE_WORDS = ("true", "1", "yes", "on")
@@ -248,11 +248,12 @@ class MemoryConfig(NeuralConfig):
 class ActorConfig(MemoryConfig):
     """Neural methods with a learned policy (ACTOR trained by REINFORCE), whatever their task."""
 
+    # actor_head, actor_norm, PolicyConfig.baseline and LookaheadConfig.detach_target stay options
+    # but lar tune does not search them: validation rejected what they change (docs/tune.md)
     actor_head: str = option(
         "softmax",
         "the actor's output: softmax, or clamp (the paper figure's clamp + L1 normalisation)",
         choices=ACTOR_HEADS,
-        space=Choice(ACTOR_HEADS),
     )
     actor_norm: bool = option(False, "LayerNorm on the actor's input (false: the paper's plain linear actor)")
     actor_lr: float = option(
@@ -290,7 +291,6 @@ class PolicyConfig(ActorConfig):
         "majority",
         "REINFORCE baseline: majority (the paper's) or batch (leave-one-out batch mean)",
         choices=BASELINES,
-        space=Choice(BASELINES),
     )
 
 
@@ -383,7 +383,7 @@ class LookaheadConfig(PolicyConfig):
         key="lambda",
         space=Uniform(0.0, 3.0),
     )
-    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}", space=Choice((True, False)))
+    detach_target: bool = option(True, "stop-gradient on the forecast's target a_{t+1}")
 
 
 @dataclass(frozen=True)
@@ -409,22 +409,6 @@ class PriorConfig(Config):
         100, "training instances per class kept for the draws (<= 0: all)", space=Choice((50, 100, 200))
     )
     mc_chunk: int = option(256, "episodes per batched information-gain evaluation (bounds memory)", bound=POSITIVE)
-
-
-FAMILIES: dict[str, type[Config]] = {
-    cls.__name__: cls
-    for cls in (
-        NeuralConfig,
-        MemoryConfig,
-        ActorConfig,
-        PolicyConfig,
-        LookaheadConfig,
-        TransferConfig,
-        CompletionConfig,
-        LookAroundConfig,
-        PriorConfig,
-    )  # FineTuneConfig adds no option of its own: PolicyConfig's and TransferConfig's tables hold it
-}
 
 
 # --------------------------------------------------------------------------------- describing them
@@ -464,6 +448,11 @@ def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
     ]
 
 
+def adds_options(cls: type[Config]) -> bool:
+    """Whether ``cls`` adds options to its bases (or declares one anew): whether it has a table."""
+    return bool(_rows(cls, own_only=True))
+
+
 def options_table(cls: type[Config]) -> str:
     """The markdown table of the options ``cls`` adds to its base: key, type, default, meaning."""
     lines = ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
@@ -489,6 +478,7 @@ def options_text(config: Config) -> str:
 _MARKER = re.compile(r"^<!-- options: (\w+) -->\n\n(?:\|.*\n)*", re.M)
 
 
-def refresh_tables(markdown: str) -> str:
-    """``markdown`` with the table after each ``<!-- options: FamilyName -->`` line regenerated."""
-    return _MARKER.sub(lambda m: f"<!-- options: {m.group(1)} -->\n\n{options_table(FAMILIES[m.group(1)])}\n", markdown)
+def refresh_tables(markdown: str, families: Mapping[str, type[Config]]) -> str:
+    """``markdown`` with the table after each ``<!-- options: FamilyName -->`` line regenerated
+    from ``families[FamilyName]`` (the methods' families: lar_cli.methods.config_families)."""
+    return _MARKER.sub(lambda m: f"<!-- options: {m.group(1)} -->\n\n{options_table(families[m.group(1)])}\n", markdown)

@@ -54,14 +54,41 @@ class NonFiniteLoss(LarError):
 
 @dataclass(frozen=True)
 class Recipe:
-    """What distinguishes one neural method from another; fixed by the method, not by --set."""
+    """What distinguishes one method on the shared network from another; fixed by the method,
+    not by --set.
 
-    # "learned" (ACTOR + REINFORCE), or a content-blind walk (lar_cli.models.walks): "random"
-    # (uniform random moves), "large-moves", "open-loop" (a table chosen on validation)
-    policy: str
-    memory: bool  # a recurrent AGGREGATOR; False is the pose-agnostic single-view net
-    lookahead: bool  # train a LOOKAHEAD module with the look-ahead loss
+    ``config`` is the method's options, and its family says which parts the network has: a
+    MemoryConfig a recurrent AGGREGATOR (without one, the pose-agnostic single-view net), an
+    ActorConfig an ACTOR whose moves REINFORCE learns, a LookaheadConfig a LOOKAHEAD module and
+    its loss. So the options a method offers and the parts it trains are one declaration.
+    """
+
+    config: type[NeuralConfig]
+    # The moves of a network without an ACTOR (None: the ACTOR's): a content-blind walk
+    # (lar_cli.models.walks) "random", "large-moves" or "open-loop" (a table chosen on
+    # validation), or "transferred" (a frozen look-around policy's)
+    moves: str | None = None
     readout: str = "step"  # how the agent reads per-step outputs (see lar_cli.models.answer)
+
+    def __post_init__(self) -> None:
+        if (self.moves is None) != issubclass(self.config, ActorConfig):
+            raise ValueError(
+                f"Recipe({self.config.__name__}, moves={self.moves!r}): a config with an actor's options"
+                " learns its moves, one without names them"
+            )
+
+    @property
+    def policy(self) -> str:
+        """ "learned" (the ACTOR), or the walk the moves follow."""
+        return self.moves or "learned"
+
+    @property
+    def memory(self) -> bool:
+        return issubclass(self.config, MemoryConfig)
+
+    @property
+    def lookahead(self) -> bool:
+        return issubclass(self.config, LookaheadConfig)
 
 
 def build_spec(
@@ -93,19 +120,6 @@ def build_spec(
         open_loop_bins=env.n_proprio_values if recipe.policy == "open-loop" else 0,
         guide=guide,
     )
-
-
-def loss_options(config: NeuralConfig) -> dict[str, Any]:
-    """The options of :func:`hybrid_loss` that ``config`` has; a method without an actor or a
-    LOOKAHEAD has no REINFORCE or look-ahead term, so the loss's own defaults are never used."""
-    options: dict[str, Any] = {}
-    if isinstance(config, PolicyConfig):
-        options.update(
-            reward_scale=config.reward_scale, baseline=config.baseline, entropy=config.entropy, teacher=config.teacher
-        )
-    if isinstance(config, LookaheadConfig):
-        options.update(lam=config.lam, detach_target=config.detach_target)
-    return options
 
 
 def starts_per_instance(n_instances: int, most: int, budget: int) -> int:
@@ -209,7 +223,7 @@ def train_epoch(
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
         labels = env.labels[instances]
         taught = teacher_moves(model, env, instances, traj, recognition_score(model, labels)) if teaching else None
-        losses = hybrid_loss(model, traj, labels, majority, teacher_moves=taught, **loss_options(config))
+        losses = hybrid_loss(model, traj, labels, majority, config, teacher_moves=taught)
         loss = sgd_step(optimizer, losses.total, actor, clip, n_batches + 1)
         n_batches += 1
         sums["loss"] += loss

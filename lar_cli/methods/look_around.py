@@ -162,7 +162,7 @@ class LookAroundBestOpenLoop(LookAroundMethod):
 
     name = "look-around-best-open-loop"
     label = "Best open-loop"
-    recipe = Recipe(policy="open-loop", memory=True, lookahead=False)
+    recipe = Recipe(CompletionConfig, moves="open-loop")
 
 
 @register

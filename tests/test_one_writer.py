@@ -94,15 +94,19 @@ def test_two_lar_train_processes_on_one_run_train_it_once(data, tmp_path):
     """The issue's case: a second ``lar train --resume`` beside a running one trained too, and
     the log held epochs twice. Now it is refused while the first goes on to its own end."""
     out = tmp_path / "live"
-    epochs = 30  # ~0.8 s each: the second process meets the first well before it ends
+    epochs = 30
     args = ["--method", "active-rnn", "--T", "3", "--out", out, "--quiet"]
     args += _sets(*FAST, f"max_epochs={epochs}", "patience=1000", "min_epoch_episodes=512")
     first = lar_subprocess("train", data, *args, start_new_session=True)
     try:
         run = RunDir(out)
         wait_for(lambda: len(run.read_metrics()) >= 1, 120, "the first process's first epoch")
-        second = lar_subprocess("train", data, *args, "--resume")
-        _, stderr = second.communicate(timeout=120)
+        os.killpg(first.pid, signal.SIGSTOP)  # mid-run, holding the run, however slowly the second starts
+        try:
+            second = lar_subprocess("train", data, *args, "--resume")
+            _, stderr = second.communicate(timeout=120)
+        finally:
+            os.killpg(first.pid, signal.SIGCONT)
         assert second.returncode == 2, stderr
         assert stderr.strip().endswith(
             f"is in use by another lar process (pid {first.pid}); wait for it to finish, or pass --wait to wait for it"

@@ -5,6 +5,7 @@ it does not, features, as before."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -137,6 +138,22 @@ def test_auto_completes_the_pixels_of_a_file_with_thumbnails_and_eval_scores_the
         env = ViewGridEnv(grid.load_split(split), grid.meta)
         views = grid.load_split(split, with_views=True).views
         assert torch.equal(agent.targets(env), torch.from_numpy(views).float().reshape(3, 12, 240) / 255)
+
+
+def test_a_pixel_run_whose_data_file_moved_is_scored_on_the_thumbnails_of_the_file_given(toy, tmp_path):
+    data, run = toy
+    scored = tmp_path / "scored"
+    shutil.copytree(run, scored)
+    (scored / "eval.json").unlink(missing_ok=True)
+    run_cli("eval", scored, "--quiet")
+    expected = json.loads((scored / "eval.json").read_text())["per_step"]
+    moved = tmp_path / "moved.h5"
+    shutil.move(shutil.copy(data, tmp_path / "copy.h5"), moved)
+    config = json.loads((scored / "config.json").read_text())
+    (scored / "config.json").write_text(json.dumps({**config, "data": str(tmp_path / "copy.h5")}))
+    (scored / "eval.json").unlink()
+    run_cli("eval", scored, "--data", moved, "--quiet")
+    assert json.loads((scored / "eval.json").read_text())["per_step"] == expected
 
 
 def test_the_decoder_completes_the_pixels_of_a_grid_it_memorised(one_scene, tmp_path):

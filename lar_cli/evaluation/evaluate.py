@@ -40,7 +40,7 @@ from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step, error_per_step
 from lar_cli.methods import Method, get_method, method_names
-from lar_cli.methods.look_around import LookAroundMethod
+from lar_cli.methods.look_around import CompletionAgent, LookAroundMethod
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.models.walks import random_walk
 
@@ -321,6 +321,8 @@ def _evaluate(
     check_applies(method, path, meta)
     env = ViewGridEnv(instances, meta, device=device)
     agent = method.load_agent(run, device=device)
+    if isinstance(agent, CompletionAgent):  # a pixel model reads its targets, the thumbnails, from the file
+        agent.data = path
     if moves == "random":
         agent = with_random_moves(agent, method)
     per_step, n_episodes = score_per_step(method, agent, env, int(config["T"]), protocol, quiet, split)

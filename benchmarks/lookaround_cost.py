@@ -21,19 +21,20 @@ import torch
 from benchmarks._grids import random_panorama_grid
 from benchmarks._timing import alternating_medians, ratio_table, timed
 from lar_cli.env import ViewGridEnv
+from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.completion import completion_epoch, completion_spec, fit_targets, grid_targets
 from lar_cli.training.configs import CompletionConfig, MemoryConfig
-from lar_cli.training.loop import Recipe, build_spec, make_optimizer, train_epoch
+from lar_cli.training.loop import build_spec, make_optimizer, train_epoch
 
-RANDOM = Recipe(policy="random", memory=True, lookahead=False)
+RECOGNITION, LOOK_AROUND = get_method("random-recurrent").recipe, get_method("look-around-random").recipe
 
 
 def recognition(env: ViewGridEnv):
     """One epoch of a fresh random-recurrent recogniser, as a call that returns its seconds."""
     torch.manual_seed(0)
     config = MemoryConfig.for_kind("sun360")
-    model = ActiveRecognizer(build_spec(RANDOM, config, env, 5))
+    model = ActiveRecognizer(build_spec(RECOGNITION, config, env, 5))
     optimizer, generator = make_optimizer(model, config), torch.Generator().manual_seed(0)
 
     return timed(lambda: train_epoch(model, optimizer, env, config, 5, 0, generator))
@@ -44,7 +45,7 @@ def look_around(env: ViewGridEnv, split, **options):
     e.g. a smaller decoder), as a call that returns its seconds."""
     torch.manual_seed(0)
     config = replace(CompletionConfig.for_kind("sun360"), **options)
-    model = ActiveRecognizer(completion_spec(RANDOM, config, env, 5))
+    model = ActiveRecognizer(completion_spec(LOOK_AROUND, config, env, 5))
     fit_targets(model.decoder, split)
     targets = grid_targets(model.decoder, env)
     optimizer, generator = make_optimizer(model, config), torch.Generator().manual_seed(0)

@@ -18,11 +18,12 @@ import torch
 from benchmarks._grids import random_panorama_grid
 from benchmarks._timing import alternating_medians, ratio_table, timed
 from lar_cli.env import ViewGridEnv
+from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer
 from lar_cli.training.configs import PolicyConfig
-from lar_cli.training.loop import Recipe, build_spec, make_optimizer, train_epoch
+from lar_cli.training.loop import build_spec, make_optimizer, train_epoch
 
-RECIPE = Recipe(policy="learned", memory=True, lookahead=False)  # the active RNN
+RECIPE = get_method("active-rnn").recipe
 
 
 def trainer(env: ViewGridEnv, teacher: float):

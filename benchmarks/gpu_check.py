@@ -57,7 +57,8 @@ from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods.registry import get_method
 from lar_cli.models import ActiveRecognizer
-from lar_cli.training.completion import completion_epoch, completion_spec, fit_targets, grid_targets
+from lar_cli.training.completion import completion_epoch, completion_spec
+from lar_cli.training.completion_targets import fit_targets, grid_targets
 from lar_cli.training.loop import build_spec, make_optimizer, train_epoch
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,7 +23,8 @@ from benchmarks._timing import alternating_medians, ratio_table, timed
 from lar_cli.env import ViewGridEnv
 from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer
-from lar_cli.training.completion import completion_epoch, completion_spec, fit_targets, grid_targets
+from lar_cli.training.completion import completion_epoch, completion_spec
+from lar_cli.training.completion_targets import fit_targets, grid_targets
 from lar_cli.training.configs import CompletionConfig, MemoryConfig
 from lar_cli.training.loop import build_spec, make_optimizer, train_epoch
 

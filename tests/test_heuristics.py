@@ -18,7 +18,8 @@ from lar_cli.evaluation.pictures import chosen_views
 from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer, ModelSpec, answer
 from lar_cli.models.walks import OpenLoop, large_moves, nearest_allowed
-from lar_cli.training.completion import completion_error_per_step, completion_judge, grid_targets
+from lar_cli.training.completion import completion_error_per_step, completion_judge
+from lar_cli.training.completion_targets import grid_targets
 from lar_cli.training.open_loop import best_of, choose_open_loop, searches_after
 from tests._train_data import BUDGET, FAST, one_row_benchmark, tiny_benchmark
 from tests.conftest import run_cli

@@ -20,13 +20,12 @@ from lar_cli.training.completion import (
     completion_errors,
     episode_frame,
     episode_truth,
-    fit_targets,
-    grid_targets,
     leave_one_out_mean,
     pasted,
     seen_views,
     view_bonus,
 )
+from lar_cli.training.completion_targets import fit_targets, grid_targets
 from lar_cli.training.loop import load_model
 from lar_cli.training.sidekick import view_informativeness
 from tests._train_data import one_row_scenes, one_scene

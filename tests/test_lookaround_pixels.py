@@ -20,7 +20,8 @@ from lar_cli.evaluation.pictures import chosen_views
 from lar_cli.methods import get_method
 from lar_cli.models import ActiveRecognizer, ModelSpec
 from lar_cli.models.parts import Decoder
-from lar_cli.training.completion import Truth, completion_errors, episode_truth, grid_targets
+from lar_cli.training.completion import Truth, completion_errors, episode_truth
+from lar_cli.training.completion_targets import grid_targets
 from lar_cli.training.loop import load_model
 from tests.conftest import run_cli
 from tests.evalkit import toy_grid

@@ -24,10 +24,9 @@ from lar_cli.models.walks import PeekSaliency, Walk
 from lar_cli.training.completion import (
     completed_grid,
     completion_error_per_step,
-    env_thumbnails,
     fit_completion,
-    grid_targets,
 )
+from lar_cli.training.completion_targets import env_thumbnails, grid_targets
 from lar_cli.training.configs import CompletionConfig, LookAroundConfig
 from lar_cli.training.context import TrainContext
 from lar_cli.training.loop import Recipe, load_model

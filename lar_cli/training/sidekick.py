@@ -19,7 +19,8 @@ import torch
 from lar_cli.core.errors import LarError
 from lar_cli.env import ViewGridEnv
 from lar_cli.models import ActiveRecognizer
-from lar_cli.training.completion import completion_error_per_step, grid_targets
+from lar_cli.training.completion import completion_error_per_step
+from lar_cli.training.completion_targets import grid_targets
 from lar_cli.training.loop import load_model
 from lar_cli.training.transfer import source_run
 

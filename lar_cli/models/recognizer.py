@@ -321,10 +321,11 @@ class ActiveRecognizer(nn.Module):
     @torch.no_grad()
     def branch_states(
         self, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, T: int, walk: Walk
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The aggregate a_T (N, M, H) and the cell of view T (N, M) of the N episodes that follow
         ``walk`` up to view T-1 and then take each of the M moves (where a move is not allowed,
-        the nearest allowed one, as :class:`OpenLoop` does).
+        the nearest allowed one, as :class:`OpenLoop` does), and the cells of their views 1..T-1
+        that all M share (N, T-1).
 
         What M rollouts of T steps give, one per last move, for the cost of one rollout of T-1
         steps and one further step of N x M episodes: the episodes share everything before
@@ -344,7 +345,7 @@ class ActiveRecognizer(nn.Module):
             motion = None if table is None else table.index_select(0, move + 1)
             views = self.sensor.prepare(env.stored_views(env.first_rows(pair_instances) + cells), None)
             a, _ = self.aggregator(self.sensor(views, motion, None), tuple(s[pair] for s in episode.state))
-        return a.view(n, m, -1), cells.view(n, m)
+        return a.view(n, m, -1), cells.view(n, m), episode.cells
 
     @torch.no_grad()
     def branch(

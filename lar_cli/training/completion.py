@@ -287,14 +287,9 @@ def _branched_errors(
     """(N, M): the pasted completion error after view T of the episodes that follow ``walk`` to
     view T-1 and then take each move (:meth:`ActiveRecognizer.branch_states`); the M branches
     stand where a trajectory's steps stand in :func:`completion_errors`."""
-    aggregates, cells = model.branch_states(env, instances, starts, T, walk)  # (N, M, H), (N, M)
-    generator = torch.Generator(env.device).manual_seed(0)  # as branch_states walks: no move is undecided
-    moves = walk(env, instances, env.cell(starts), T - 1, generator)
-    walked = [env.cell(starts)]
-    for t in range(moves.shape[1]):
-        walked.append(env.move_cells(walked[-1], moves[:, t]))
+    aggregates, cells, walked = model.branch_states(env, instances, starts, T, walk)  # (N, M, H), (N, M), (N, T-1)
     truth = episode_truth(env, targets, instances, starts)
-    before = seen_views(torch.stack(walked, dim=1), truth.frame)[:, -1:]  # (N, 1, V)
+    before = seen_views(walked, truth.frame)[:, -1:]  # (N, 1, V)
     seen = before | (truth.frame[:, None, :] == cells[:, :, None])
     proprio = env.proprio_cells(cells)[..., : model.spec.proprio_dim]
     with evaluation_mode(model):

@@ -73,7 +73,7 @@ def teacher_moves(
     starts, walk = trajectory.poses[:, 0], Replay(trajectory.moves)
     choices = []
     for t in range(1, trajectory.moves.shape[1] + 1):
-        aggregates, cells = model.branch_states(env, instances, starts, t + 1, walk)
+        aggregates, cells, _ = model.branch_states(env, instances, starts, t + 1, walk)
         value = score(t + 1, aggregates, cells)
         if env.valid is not None:
             here = env.cell(trajectory.poses[:, t - 1])

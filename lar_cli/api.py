@@ -32,7 +32,7 @@ from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.runs import RunDir
 from lar_cli.data.features import FeatureExtractor, build_extractor
 from lar_cli.data.projection import project_views
-from lar_cli.data.sun360.rendering import ASPECT_TOLERANCE, PanoramaError, load_panorama
+from lar_cli.data.sun360.rendering import PanoramaError, is_two_to_one, load_panorama
 from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGrid, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation import pictures
@@ -388,10 +388,10 @@ def evaluate(run: Run, data: Data, starts: str | int = "all", greedy: bool = Tru
     --seed. On the run's own file (``open_data(run.data_path)``: its test split) these are the
     numbers ``lar eval`` prints for the run, computed afresh (its cache is neither read nor written)."""
     env = run._environment(data)
-    if getattr(run.agent, "pixels", False):
-        run.agent.data = data.path  # a pixel look-around agent's targets: the thumbnails of the split scored
     protocol = Protocol(starts=starts, greedy=greedy, seed=seed)
-    per_step, n_episodes = score_per_step(run.method, run.agent, env, run.T, protocol, quiet=True, split=data.split)
+    per_step, n_episodes = score_per_step(
+        run.method, run.agent, env, data.path, run.T, protocol, quiet=True, split=data.split
+    )
     return Scores(run.method.task, per_step, n_episodes)
 
 
@@ -481,6 +481,6 @@ def _panorama(image: PanoramaImage) -> tuple[str, np.ndarray]:
 
 def _is_equirectangular(pixels: np.ndarray) -> bool:
     """RGB uint8 (H, W, 3) with W = 2H, within the tolerance ``lar prepare sun360`` allows."""
-    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.shape[0] == 0:
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
         return False
-    return abs(pixels.shape[1] / pixels.shape[0] - 2) <= 2 * ASPECT_TOLERANCE
+    return is_two_to_one(*pixels.shape[:2])

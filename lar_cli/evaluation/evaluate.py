@@ -291,14 +291,19 @@ def score_per_step(
     method: Method,
     agent: Any,
     env: ViewGridEnv,
+    data: Path,
     T: int,
     protocol: Protocol,
     quiet: bool = False,
     split: str = "test",
 ) -> tuple[list[float], int]:
-    """``agent``'s score after each step 1..T on the protocol's episodes of ``env``, by its
-    method's task (accuracy in percent, or the look-around task's completion error x 1000), and
-    the episode count: what ``lar eval`` records (and the Python API's ``evaluate`` returns)."""
+    """``agent``'s score after each step 1..T on the protocol's episodes of ``env``, read from the
+    file ``data``, by its method's task (accuracy in percent, or the look-around task's completion
+    error x 1000), and the episode count: what ``lar eval`` records (and the Python API's
+    ``evaluate`` returns). A look-around agent reads its targets from ``data`` (a pixel model's
+    are the thumbnails of the split scored, wherever the file has moved since training)."""
+    if isinstance(agent, CompletionAgent):
+        agent.data = data
     score = error_per_step if method.task == "completion" else accuracy_per_step
     return score(agent, env, T, protocol, method.name, quiet, split)
 
@@ -321,11 +326,9 @@ def _evaluate(
     check_applies(method, path, meta)
     env = ViewGridEnv(instances, meta, device=device)
     agent = method.load_agent(run, device=device)
-    if isinstance(agent, CompletionAgent):  # a pixel model reads its targets, the thumbnails, from the file
-        agent.data = path
     if moves == "random":
         agent = with_random_moves(agent, method)
-    per_step, n_episodes = score_per_step(method, agent, env, int(config["T"]), protocol, quiet, split)
+    per_step, n_episodes = score_per_step(method, agent, env, path, int(config["T"]), protocol, quiet, split)
     return {
         "key": key,
         "task": method.task,

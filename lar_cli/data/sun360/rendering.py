@@ -28,6 +28,11 @@ from lar_cli.data.viewgrid import GridSpec
 ASPECT_TOLERANCE = 0.01  # width / height may be 2 +- 1 %: resized SUN360 files are exactly 2:1
 
 
+def is_two_to_one(height: int, width: int) -> bool:
+    """Whether an image of ``height`` x ``width`` is 2:1 (equirectangular) within the tolerance."""
+    return height > 0 and abs(width / height - 2) <= 2 * ASPECT_TOLERANCE
+
+
 class PanoramaError(Exception):
     """A panorama that cannot be used; the message is the reason listed in the output."""
 
@@ -82,7 +87,7 @@ def load_panorama(path: Path) -> np.ndarray:
     else:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     h, w = img.shape[:2]
-    if abs(w / h - 2) > 2 * ASPECT_TOLERANCE:
+    if not is_two_to_one(h, w):
         raise PanoramaError(f"{w}x{h} is not a 2:1 equirectangular panorama")
     return img
 

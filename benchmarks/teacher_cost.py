@@ -3,10 +3,11 @@
 Builds an in-memory grid of the built-in SUN360-like benchmark's shape (300 training scenes of
 12 x 12 views, 388-d features, 35 moves, T = 5) and trains one active RNN at the defaults
 (steps of 128 episodes, epochs of 2,048) with ``teacher=0`` (the paper's REINFORCE, the
-baseline) and another with ``--teacher`` (default 3), alternating their epochs so both see the
-same load on a shared machine. Prints the median seconds per epoch of each and the ratio.
+baseline) and others with ``--teacher`` (default 3), scoring every move (``teacher_candidates``
+0) or K of them (``--candidates``), alternating their epochs so all see the same load on a
+shared machine. Prints the median seconds per epoch of each and the ratio to the baseline.
 
-    PYTHONPATH=$PWD python benchmarks/teacher_cost.py [--epochs 3] [--teacher 3] [--threads 1]
+    PYTHONPATH=$PWD python benchmarks/teacher_cost.py [--epochs 3] [--teacher 3] [--candidates 0,8] [--threads 1]
 """
 
 from __future__ import annotations
@@ -26,10 +27,11 @@ from lar_cli.training.loop import build_spec, make_optimizer, train_epoch
 RECIPE = get_method("active-rnn").recipe
 
 
-def trainer(env: ViewGridEnv, teacher: float):
-    """One epoch of a fresh active RNN at ``teacher``, as a call that returns its seconds."""
+def trainer(env: ViewGridEnv, teacher: float, candidates: int = 0):
+    """One epoch of a fresh active RNN at ``teacher`` and ``candidates``, as a call that returns its seconds."""
     torch.manual_seed(0)
-    config = PolicyConfig.for_kind("sun360").with_values({"teacher": teacher}, "--teacher")
+    values = {"teacher": teacher, "teacher_candidates": candidates}
+    config = PolicyConfig.for_kind("sun360").with_values(values, "--teacher")
     model = ActiveRecognizer(build_spec(RECIPE, config, env, 5))
     optimizer, generator = make_optimizer(model, config), torch.Generator().manual_seed(0)
     majority = int(torch.bincount(env.labels).argmax())
@@ -42,17 +44,20 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=300)
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--teacher", type=float, default=3.0)
+    parser.add_argument("--candidates", default="0,8", help="comma-separated teacher_candidates (0: every move)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     split, meta = random_panorama_grid(args.scenes, 388, 10, 5)
     env = ViewGridEnv(split, meta)
-    medians = alternating_medians({"plain": trainer(env, 0.0), "taught": trainer(env, args.teacher)}, args.epochs)
+    counts = [int(k) for k in args.candidates.split(",")]
+    trainers = {"plain": trainer(env, 0.0)} | {f"k{k}": trainer(env, args.teacher, k) for k in counts}
+    medians = alternating_medians(trainers, args.epochs)
     print(f"{args.scenes} scenes, {env.n_moves} moves, T = 5, {args.epochs} epochs each, {args.threads} thread(s)\n")
-    rows = {
-        "REINFORCE only, teacher=0 (baseline)": medians["plain"],
-        f"with the teacher, teacher={args.teacher:g}": medians["taught"],
-    }
+    rows = {"REINFORCE only, teacher=0 (baseline)": medians["plain"]}
+    for k in counts:
+        scored = "every move" if not 0 < k < env.n_moves else f"{k} moves"
+        rows[f"teacher={args.teacher:g}, {scored} scored (teacher_candidates={k})"] = medians[f"k{k}"]
     print(ratio_table("training", rows))
 
 

@@ -181,6 +181,20 @@ class Aggregator(nn.Module):
             return h, (h, c)
         return s, state
 
+    def branch(self, s: torch.Tensor, state: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """a (N, K, H): :meth:`forward` from each of N states into each of its K inputs s (N, K, H).
+
+        The ReLU cell's W a_{t-1} is the same for the K branches of a state, so it is computed
+        once per state; the LSTM cell mixes input and state inside, so its state is repeated.
+        """
+        k = s.shape[1]
+        if self.cell == "rnn":
+            return torch.relu(s + self.recur(state[0])[:, None, :])
+        if self.cell == "lstm":
+            h, _ = self.lstm(s.flatten(0, 1), tuple(part.repeat_interleave(k, dim=0) for part in state))
+            return h.view_as(s)
+        return s
+
     def sequence(self, s: torch.Tensor) -> torch.Tensor:
         """a_1..a_T (B, T, H) from s_1..s_T (B, T, H), one step after the other from a_0 = 0.
 

@@ -142,7 +142,7 @@ class _Episode:
     allowed: torch.Tensor | None  # (B, T-1, M): the allowed moves at each choice, where views are masked
     prepared: torch.Tensor | None  # (B, T, F): the sensor's input at each step, where exploring sensed it
     dropout: tuple[torch.Tensor | None, torch.Tensor | None]  # the episode's masks (see Sensor.dropout_masks)
-    state: tuple[torch.Tensor, ...]  # the AGGREGATOR's state after the last view exploring sensed
+    states: tuple[torch.Tensor, ...] | None  # the AGGREGATOR's state (B, T', H) after each view exploring sensed
 
 
 class ActiveRecognizer(nn.Module):
@@ -281,7 +281,7 @@ class ActiveRecognizer(nn.Module):
         cells, first_rows = env.cell(starts), env.first_rows(instances)
         motion = None if table is None else table[0].expand(batch, -1)  # row 0: the first view's "no motion"
         prepared = torch.empty((batch, T, env.feature_dim), device=env.device) if replay and sense else None
-        aggregates, path, moves, proprios, allowed = [], [], [], [], []
+        aggregates, path, moves, proprios, allowed, states = [], [], [], [], [], []
         proprio = env.proprio_cells(cells)[:, : self.spec.proprio_dim]
         walked = None if learned else self.walk(policy)(env, instances, cells, T, generator)
         for t in range(T):
@@ -304,6 +304,7 @@ class ActiveRecognizer(nn.Module):
                 if not replay or t < T - 1:  # a_T chooses no move: a replay computes it anyway
                     a, state = self.aggregator(self.sensor(views, motion, _at(dropout[1], t)), state)
                     aggregates.append(a)
+                    states.append(state)
         taken = _over_time(moves) if moves else torch.zeros((batch, 0), dtype=torch.long, device=env.device)
         cells = _over_time(path)
         trajectory = Trajectory(
@@ -316,7 +317,8 @@ class ActiveRecognizer(nn.Module):
             entropy=None,
         )
         allowed = _over_time(allowed) if learned and masked else None
-        return _Episode(trajectory, learned, cells, allowed, prepared, dropout, state)
+        history = tuple(_over_time(list(parts)) for parts in zip(*states)) if states else None
+        return _Episode(trajectory, learned, cells, allowed, prepared, dropout, history)
 
     @torch.no_grad()
     def branch_states(
@@ -336,16 +338,52 @@ class ActiveRecognizer(nn.Module):
         generator = torch.Generator(env.device).manual_seed(0)  # a walk's undecided moves draw
         with evaluation_mode(self):
             episode = self._explore(env, instances, starts, T - 1, True, generator, walk, replay=False)
-            n, m = len(instances), env.n_moves
-            pair = torch.arange(n, device=env.device).repeat_interleave(m)  # (N*M,): the episode of each pair
-            here, pair_instances = episode.cells[pair, -1], instances[pair]
-            move = nearest_allowed(env, pair_instances, here, torch.arange(m, device=env.device).repeat(n))
-            cells = env.move_cells(here, move)
-            table = self.sensor.motion_table(env.motions)
-            motion = None if table is None else table.index_select(0, move + 1)
-            views = self.sensor.prepare(env.stored_views(env.first_rows(pair_instances) + cells), None)
-            a, _ = self.aggregator(self.sensor(views, motion, None), tuple(s[pair] for s in episode.state))
-        return a.view(n, m, -1), cells.view(n, m), episode.cells
+            every_move = torch.arange(env.n_moves, device=env.device).expand(len(instances), 1, -1)
+            here, state = episode.cells[:, -1:], tuple(s[:, -1:] for s in episode.states)
+            a, cells = self._branch_step(env, instances, here, state, every_move)
+        return a[:, 0], cells[:, 0], episode.cells
+
+    @torch.no_grad()
+    def branch_choices(
+        self, env: ViewGridEnv, instances: torch.Tensor, starts: torch.Tensor, walk: Walk, candidates: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`branch_states` at every choice of one walk at once: the aggregates (N, C, K, H)
+        and cells (N, C, K) of the episodes that follow ``walk`` to view c and then take move
+        ``candidates[:, c-1, k]`` (N, C, K), for each choice c = 1..C.
+
+        The walk is explored once (its states after views 1..C are the branches' common pasts)
+        and the N x C x K branched steps are taken together, where a choice at a time would
+        explore the walk again to each choice (the teacher: lar_cli.training.teacher).
+        """
+        generator = torch.Generator(env.device).manual_seed(0)
+        with evaluation_mode(self):
+            episode = self._explore(env, instances, starts, candidates.shape[1], True, generator, walk, replay=False)
+            return self._branch_step(env, instances, episode.cells, episode.states, candidates)
+
+    def _branch_step(
+        self,
+        env: ViewGridEnv,
+        instances: torch.Tensor,
+        here: torch.Tensor,
+        states: tuple[torch.Tensor, ...],
+        moves: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One further view from each of C points of N episodes, in each of K ``moves`` (N, C, K):
+        the aggregates (N, C, K, H) and the cells reached (N, C, K), from the cells ``here``
+        (N, C) and the aggregator's states there (each (N, C, H)). A move not allowed is
+        replaced by the nearest allowed one; the K branches of a point share its recurrence
+        term (:meth:`Aggregator.branch`)."""
+        n, points, k = moves.shape
+        pair_instances = instances[:, None, None].expand(n, points, k).reshape(-1)
+        from_cells = here[:, :, None].expand(n, points, k).reshape(-1)
+        move = nearest_allowed(env, pair_instances, from_cells, moves.reshape(-1))
+        cells = env.move_cells(from_cells, move)
+        table = self.sensor.motion_table(env.motions)
+        motion = None if table is None else table.index_select(0, move + 1)
+        views = self.sensor.prepare(env.stored_views(env.first_rows(pair_instances) + cells), None)
+        s = self.sensor(views, motion, None).view(n * points, k, -1)
+        a = self.aggregator.branch(s, tuple(part.reshape(n * points, -1) for part in states))
+        return a.view(n, points, k, -1), cells.view(n, points, k)
 
     @torch.no_grad()
     def branch(

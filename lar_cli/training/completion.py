@@ -347,7 +347,10 @@ def completion_epoch(
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
         truth = episode_truth(env, targets, instances, starts)
         views = decoded_views(config, env, generator)
-        taught = teacher_moves(model, env, instances, traj, completion_score(model, env, truth)) if teaching else None
+        taught = None
+        if teaching:
+            judge = completion_score(model, env, truth)
+            taught = teacher_moves(model, env, instances, traj, judge, policy.teacher_candidates, generator)
         bonus = None
         if informativeness is not None and bonus_weight > 0 and T > 1:
             bonus = bonus_weight * view_bonus(informativeness, env, instances, traj.poses)

@@ -281,6 +281,12 @@ class ActorConfig(MemoryConfig):
         bound=NON_NEGATIVE,
         space=Uniform(0.0, 5.0),
     )
+    teacher_candidates: int = option(
+        0,
+        "moves the teacher scores at each choice: the policy's likeliest half and the rest at random "
+        "(0: every move); its cost grows with the number",
+        bound=NON_NEGATIVE,
+    )
 
 
 @dataclass(frozen=True)

@@ -222,7 +222,10 @@ def train_epoch(
     for instances, starts in training_batches(env, config, generator):
         traj = model.rollout(env, instances, starts, T, greedy=False, generator=generator)
         labels = env.labels[instances]
-        taught = teacher_moves(model, env, instances, traj, recognition_score(model, labels)) if teaching else None
+        taught = None
+        if teaching:
+            judge = recognition_score(model, labels)
+            taught = teacher_moves(model, env, instances, traj, judge, config.teacher_candidates, generator)
         losses = hybrid_loss(model, traj, labels, majority, config, teacher_moves=taught)
         loss = sgd_step(optimizer, losses.total, actor, clip, n_batches + 1)
         n_batches += 1

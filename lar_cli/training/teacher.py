@@ -5,8 +5,8 @@ the built-in benchmark that signal settled the recognition policy on one move wi
 epochs, whatever it saw (docs/training.md, "The policy's learning signal"). A training scene,
 though, is a whole view grid: from any point of an explored episode the views every move would
 bring are there to look at. The teacher does that: before each view t+1 of every training
-episode it branches the episode over all M moves (:meth:`ActiveRecognizer.branch_states`) and
-takes the allowed move that scores best under the task's own judge of the branched aggregate:
+episode it branches the episode over the M moves, or K of them (``teacher_candidates``), all
+choices at once (:meth:`ActiveRecognizer.branch_choices`), and takes the allowed move that scores best under the task's own judge of the branched aggregate:
 
 - recognition: the classifier of step t+1 gives the true class the highest log-odds
   (:func:`recognition_score`);

@@ -12,6 +12,8 @@ from lar_cli.data.viewgrid import SPLITS, GridSpec, SplitData, ViewGridMeta, wri
 
 # Enough epochs to see learning and early stopping, few enough for a fast suite.
 FAST = ("max_epochs=4", "hidden=16", "motion_dim=4", "batch_size=8", "val_starts=2", "min_epoch_episodes=1")
+# How lar eval's rows name runs trained with FAST: their options that are not the defaults, by key.
+FAST_OPTIONS = "batch_size=8, hidden=16, max_epochs=4, min_epoch_episodes=1, motion_dim=4, val_starts=2"
 # Enough to learn where to look on the one-row benchmark at the default step size and epoch
 # length (128 episodes a step, 2048 an epoch): about 1.5 s a run on one CPU core.
 BUDGET = ("max_epochs=8", "hidden=32", "motion_dim=8", "val_starts=4")

@@ -95,7 +95,7 @@ def test_a_method_added_as_the_guide_says_trains_evaluates_and_documents_itself(
 
     table = run_cli("eval", run, "--steps", "1", "--quiet").output
     share = 100 * np.mean(open_viewgrid(data).load_split("test").labs == 2)
-    assert f"| {Group.PASSIVE.label} | One class | **{share:.2f}** |" in table  # its group, the only row
+    assert f"| {Group.PASSIVE.label} | One class (answer=2) | **{share:.2f}** |" in table  # its group, the only row
 
     documented = refresh_tables(MARKER, config_families())
     assert "| `answer` | int >= 0 | 0 | the class every episode is answered with (its index) |" in documented

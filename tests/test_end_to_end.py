@@ -14,6 +14,7 @@ pytestmark = pytest.mark.slow  # every test here prepares panoramas and trains f
 
 # Enough training to be well above chance on the benchmark below, a few seconds per run.
 QUICK = ("--set", "max_epochs=10", "--set", "min_epoch_episodes=256", "--set", "hidden=32")
+QUICK_OPTIONS = "hidden=32, max_epochs=10, min_epoch_episodes=256"  # how lar eval's rows name them
 CHANCE = 100.0 / 3  # three balanced categories
 # The paper's own recipe, where the project's defaults differ (docs/training.md says why they do).
 PAPER_RECIPE = {"baseline": "majority", "actor_head": "clamp", "detach_target": False}
@@ -62,9 +63,10 @@ def test_train_eval_show_on_prepared_panoramas(builtin, tmp_path):
         "--quiet",
     ).output
     rows = table_rows(table)
-    assert {"Single view (neural net)", "Random views (average)", "Active RNN"} <= set(rows)
-    single, _ = rows["Single view (neural net)"]
-    active_1, active_3 = rows["Active RNN"]
+    single_view, active = f"Single view (neural net) ({QUICK_OPTIONS})", f"Active RNN ({QUICK_OPTIONS})"
+    assert {single_view, f"Random views (average) ({QUICK_OPTIONS})", active} <= set(rows)  # a readout: its run's
+    single, _ = rows[single_view]
+    active_1, active_3 = rows[active]
     # Measured over 12 training seeds (and 6 more on panoramas of another seed): single view
     # 45-58 %, active RNN after 3 views 52-67 %, 3 views beat 1 by 3-11 points and the single
     # view by 2-18. Chance is 33 %; the bounds leave room for other seeds, and a learner that
@@ -97,7 +99,8 @@ def test_the_papers_literal_recipe_trains_and_beats_chance(builtin, tmp_path):
     assert (run / "finished.json").is_file()
     table = run_cli("eval", run, "--steps", "1,3", "--table", "md", "--quiet").output
     # measured over 8 seeds: 49-72 % after 3 views (chance 33 %)
-    assert table_rows(table)["Look-ahead active RNN"][1] > CHANCE + 7, table
+    label = f"Look-ahead active RNN (actor_head=clamp, detach_target=false, {QUICK_OPTIONS})"
+    assert table_rows(table)[label][1] > CHANCE + 7, table
 
 
 def test_train_a_prior_method_through_the_cli(builtin, tmp_path):

@@ -16,7 +16,7 @@ from lar_cli.evaluation import build_table, evaluate_run, evaluate_runs
 from lar_cli.evaluation.evaluate import with_random_moves
 from lar_cli.evaluation.protocol import Protocol, episodes
 from lar_cli.methods import get_method
-from tests._train_data import FAST, one_row_benchmark, one_row_scenes
+from tests._train_data import FAST, FAST_OPTIONS, one_row_benchmark, one_row_scenes
 from tests.conftest import run_cli
 
 METHODS = {
@@ -84,19 +84,25 @@ def test_a_learned_policy_shown_random_moves_is_a_row_of_its_own_fixed_by_the_se
 
     records = evaluate_runs([run], quiet=True) + evaluate_runs([run], seed=3, moves="random", quiet=True)
     table = build_table(records, (1, 2))
-    assert [label for _, label, _ in table.rows] == ["Active RNN", "Active RNN (random moves)"]
-    assert table.row_keys == [("active-rnn", "policy"), ("active-rnn", "random")]
+    active = f"Active RNN ({FAST_OPTIONS})"  # the run's options that are not the defaults, then the moves
+    assert [label for _, label, _ in table.rows] == [active, f"{active} (random moves)"]
+    assert table.row_keys == [("active-rnn", "policy", FAST_OPTIONS), ("active-rnn", "random", FAST_OPTIONS)]
     assert [c.mean for c in table.rows[1][2]] == pytest.approx(first["per_step"])
 
 
 def test_lar_eval_moves_random_through_the_cli(runs, tmp_path):
     table = run_cli("eval", *runs.values(), "--moves", "random", "--steps", "1,2", "--quiet").output
-    assert "Active RNN (random moves)" in table and "Random moves (random moves)" in table
-    assert "| Active RNN |" not in table and "Chance" not in table  # chance has no recogniser to show moves to
+    assert (
+        f"Active RNN ({FAST_OPTIONS}) (random moves)" in table
+        and f"Random moves ({FAST_OPTIONS}) (random moves)" in table
+    )
+    assert (
+        f"| Active RNN ({FAST_OPTIONS}) |" not in table and "Chance" not in table
+    )  # chance: no recogniser to show moves to
     assert "- (random moves): the run's own recogniser shown seeded random moves" in table
     cells = json.loads(run_cli("eval", runs["active-rnn"], "--moves", "random", "--table", "json", "--quiet").output)
     assert {(c["method"], c["moves"], c["label"]) for c in cells} == {
-        ("active-rnn", "random", "Active RNN (random moves)")
+        ("active-rnn", "random", f"Active RNN ({FAST_OPTIONS}) (random moves)")
     }
 
 

@@ -21,7 +21,7 @@ from lar_cli.models.walks import OpenLoop, large_moves, nearest_allowed
 from lar_cli.training.completion import completion_error_per_step, completion_judge
 from lar_cli.training.completion_targets import grid_targets
 from lar_cli.training.open_loop import best_of, choose_open_loop, searches_after
-from tests._train_data import BUDGET, FAST, one_row_benchmark, tiny_benchmark
+from tests._train_data import BUDGET, FAST, FAST_OPTIONS, one_row_benchmark, tiny_benchmark
 from tests.conftest import run_cli
 from tests.evalkit import toy_grid
 
@@ -305,7 +305,9 @@ def test_lar_eval_shows_the_heuristic_rows_after_the_random_ones(tmp_path):
     table = run_cli("eval", tmp_path / "runs", "--steps", "2,3", "--table", "md").output
     rows = [line for line in table.splitlines() if line.startswith("|")]
     labels = [row.split("|")[2].strip() for row in rows[2:]]
-    assert labels == ["Random views (recurrent)", "Large moves", "Best open-loop"]
+    assert labels == [
+        f"{label} ({FAST_OPTIONS})" for label in ("Random views (recurrent)", "Large moves", "Best open-loop")
+    ]
     assert rows[3].split("|")[1].strip() == "Heuristic" and rows[4].split("|")[1].strip() == ""
     latex = run_cli("eval", tmp_path / "runs", "--steps", "2,3", "--table", "latex").output
     assert "Heuristic" in latex and "Large moves" in latex and "Best open-loop" in latex

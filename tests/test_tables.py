@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lar_cli.core.errors import LarError
-from lar_cli.evaluation.tables import build_table, mean_se, to_latex, to_markdown
+from lar_cli.evaluation.tables import build_table, mean_se, row_label, to_latex, to_markdown
 from lar_cli.methods import Group
 from tests.conftest import run_cli
 from tests.evalkit import expected_template_accuracy, make_run, toy_grid
@@ -98,6 +98,31 @@ def test_columns_stop_at_the_dataset_T_and_duplicates_are_refused():
         build_table([_record("a", 0, [1.0, 2.0]), _record("a", 0, [3.0, 4.0])])
     with pytest.raises(LarError, match="no requested step"):
         build_table([_record("a", 0, [1.0])], steps=(2,))
+
+
+def test_a_variant_is_a_row_of_its_own_after_the_defaults_and_an_old_record_reads_as_the_defaults():
+    def record(seed, value, options="", moves="policy"):
+        row = _record("active-rnn", seed, [1.0, value], label=row_label("Active RNN", options, moves))
+        return {**row, "options": options, "moves": moves, "run": f"{row['run']}/{options}/{moves}"}
+
+    old = [_record("active-rnn", seed, [1.0, 40.0 + seed], label="Active RNN") for seed in (0, 1)]  # no options
+    table = build_table(old, steps=(2,))
+    assert table.row_keys == [("active-rnn", "policy", "")] and table.notes == []
+    assert to_markdown(table, False) == to_markdown(build_table([record(0, 40.0), record(1, 41.0)], (2,)), False)
+    variants = [record(0, 70.0, "teacher=3"), record(0, 30.0, "teacher=3", "random"), record(0, 60.0, "lr=0.1")]
+    table = build_table([*variants, *old, record(0, 20.0, moves="random")], steps=(2,))
+    assert [label for _, label, _ in table.rows] == [
+        "Active RNN",
+        "Active RNN (random moves)",
+        "Active RNN (lr=0.1)",
+        "Active RNN (teacher=3)",
+        "Active RNN (teacher=3) (random moves)",
+    ]
+    assert [cells[0].mean for _, _, cells in table.rows] == [40.5, 20.0, 60.0, 70.0, 30.0]
+    assert table.row_keys[3] == ("active-rnn", "policy", "teacher=3") and table.best == {(3, 0)}
+    assert any(note.startswith("(key=value): runs trained with these options") for note in table.notes)
+    with pytest.raises(LarError, match=r"both active-rnn \(teacher=3\) on sun with seed 0"):
+        build_table([record(0, 70.0, "teacher=3"), {**record(0, 71.0, "teacher=3"), "run": "elsewhere"}])
 
 
 def test_latex_is_booktabs_with_multirow_groups_and_escapes():

@@ -494,7 +494,9 @@ def reproduce(
                 f" are kept, rerun to resume; to see the failure: lar train {job.data} --method {job.method}"
                 f" --seed {job.seed}{'' if job.T is None else f' --T {job.T}'} --out {job.run_dir} --resume"
             )
-        records = evaluate_runs([j.run_dir for j in jobs], steps, options.starts, quiet=quiet, jobs=options.jobs)
+        records = evaluate_runs(
+            [j.run_dir for j in jobs], steps, options.starts, quiet=quiet, jobs=options.jobs, variants=False
+        )
         recorded = asdict(options)
         settings = {
             "data": [str(f) for f in files],

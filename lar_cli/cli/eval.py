@@ -97,8 +97,10 @@ def command(
     """Evaluate RUN_DIRS (run directories, or folders holding them) and print the results table.
 
     Results are cached in each run directory and reused until the protocol or checkpoint changes.
-    Rows of readout methods (e.g. random-average) come with the runs they read. Runs are grouped
-    by data file: runs on two files of one dataset name get a column each, headed by the file name.
+    Rows of readout methods (e.g. random-average) come with the runs they read. Runs trained with
+    other options than their method's defaults make rows of their own, "Active RNN (teacher=3)".
+    Runs are grouped by data file: runs on two files of one dataset name get a column each, headed
+    by the file name.
     A validation table (--split val) heads its columns "name (validation)" and says so under it.
 
     \b

@@ -15,6 +15,13 @@ says which (``split``: "test" or "val"; ``moves``: "policy" or "random").
 A run records the path of its data file; ``data=FILE`` (``--data``) follows a file that has
 moved since, accepted only when its sha256 is the recorded one, so a run is never scored on
 other data than it was trained on.
+
+Every record names the options its run was trained with where they differ from its method's
+defaults (``options``, :func:`run_options`), so that a variant (``lar train --set teacher=3``)
+is a row of its own, labelled "Active RNN (teacher=3)". They are read from the run's
+``config.json`` each time, cached result or not: a finished run's config never changes (a
+resumed run must keep its options), so the cache key need not hold them, and results cached
+before records held them are labelled right.
 """
 
 from __future__ import annotations
@@ -39,16 +46,17 @@ from lar_cli.core.runs import RunDir
 from lar_cli.data.viewgrid import SplitData, ViewGridMeta, open_viewgrid
 from lar_cli.env import ViewGridEnv
 from lar_cli.evaluation.protocol import Protocol, accuracy_per_step, error_per_step
+from lar_cli.evaluation.tables import row_label
 from lar_cli.methods import Method, get_method, method_names
 from lar_cli.methods.look_around import CompletionAgent, LookAroundMethod
 from lar_cli.methods.neural import NeuralMethod
 from lar_cli.models.walks import random_walk
+from lar_cli.training.configs import variant_text
 
 EVAL_FORMAT = 1  # bump when the meaning of a cached result changes
 REQUIRED_CONFIG = ("method", "data", "data_sha256", "dataset", "seed", "T")
 EVAL_SPLITS = ("test", "val")  # what --split scores (the training split never: runs learned it)
 MOVES = ("policy", "random")  # --moves: the run's own policy, or seeded random moves
-RANDOM_MOVES_LABEL = " (random moves)"  # appended to the row label of a --moves random row
 
 
 @functools.lru_cache(maxsize=1)
@@ -218,6 +226,14 @@ def data_for_runs(runs: Sequence[tuple[RunDir, dict[str, Any]]], data: str | Pat
     return chosen
 
 
+def run_options(config: dict[str, Any]) -> str:
+    """The options a run (its ``config.json``) was trained with where they differ from its
+    method's defaults for its dataset kind, ``teacher=3, teacher_candidates=8`` ("" for none):
+    :func:`~lar_cli.training.configs.variant_text`."""
+    method = get_method(config["method"])
+    return variant_text(method.config_class, config.get("kind", ""), config.get("hparams", {}))
+
+
 def method_reading(run: RunDir, config: dict[str, Any], method: str | None) -> Method:
     """The method to read ``run`` as: its own (None), or a readout of its method; else one line."""
     reader = get_method(method or config["method"])
@@ -245,6 +261,7 @@ def evaluate_run(
     data: str | Path | None = None,
     split: str = "test",
     moves: str = "policy",
+    variants: bool = True,
 ) -> dict[str, Any]:
     """Accuracy of a finished run at every step 1..T under the protocol, cached in the run dir.
 
@@ -259,7 +276,9 @@ def evaluate_run(
     protocol, the test split never read); ``moves`` "policy" (the method's own moves) or
     "random" (its recogniser shown seeded random moves, :func:`with_random_moves`; refused for
     a method without one, :func:`shows_random_moves`). The record says both (``split``,
-    ``moves``), and a random-moves record's ``label`` ends in " (random moves)".
+    ``moves``), and a random-moves record's ``label`` ends in " (random moves)". It says the
+    run's ``options`` too (:func:`run_options`), in its label where there are any; with
+    ``variants`` False, "" whatever they are (the run stands for its method).
     """
     check_split(split)
     check_moves(moves)
@@ -284,6 +303,8 @@ def evaluate_run(
     record["data_sha256"] = key["data_sha256"]  # caches written before records held it have it in their key
     record["data_file"] = Path(data or config["data"]).name
     record["split"], record["moves"] = split, moves  # so do caches written before records held these
+    record["options"] = run_options(config) if variants else ""
+    record["label"] = row_label(evaluated.label, record["options"], moves)
     return record
 
 
@@ -333,7 +354,6 @@ def _evaluate(
         "key": key,
         "task": method.task,
         "method": method.name,
-        "label": method.label + (RANDOM_MOVES_LABEL if moves == "random" else ""),
         "group": method.group.value,
         "split": split,
         "moves": moves,
@@ -380,10 +400,12 @@ def rows_of_run(
     data: Path | None = None,
     split: str = "test",
     moves: str = "policy",
+    variants: bool = True,
 ) -> list[dict[str, Any]]:
     """A run's rows of the table: its own method and each readout of it (``threads``: torch's, in a
     worker; ``data``: its moved data file); with ``moves="random"`` only those of them that can
-    be shown random moves (:func:`shows_random_moves`), maybe none."""
+    be shown random moves (:func:`shows_random_moves`), maybe none; ``variants`` as
+    :func:`evaluate_run` says."""
     if threads:
         torch.set_num_threads(threads)
     config = run_config(RunDir(path))
@@ -392,7 +414,20 @@ def rows_of_run(
     if moves == "random":
         names = [name for name in names if shows_random_moves(get_method(name))]
     return [
-        evaluate_run(path, steps, starts, greedy, name, seed, device, quiet=True, data=data, split=split, moves=moves)
+        evaluate_run(
+            path,
+            steps,
+            starts,
+            greedy,
+            name,
+            seed,
+            device,
+            quiet=True,
+            data=data,
+            split=split,
+            moves=moves,
+            variants=variants,
+        )
         for name in names
     ]
 
@@ -409,6 +444,7 @@ def evaluate_runs(
     data: str | Path | None = None,
     split: str = "test",
     moves: str = "policy",
+    variants: bool = True,
 ) -> list[dict[str, Any]]:
     """Evaluate every run as its own method and as each readout of it: one record per row and run.
 
@@ -418,7 +454,10 @@ def evaluate_runs(
     evaluate one after the other. ``data`` is a moved data file, standing in for the recorded
     one of the runs :func:`data_for_runs` says. ``split`` and ``moves`` as :func:`evaluate_run`
     says; with random moves, rows that cannot be shown them are left out (a note names their
-    methods) and none at all is a one-line error.
+    methods) and none at all is a one-line error. ``variants`` True (``lar eval``): runs trained
+    with other options than their method's defaults make rows of their own (:func:`run_options`);
+    False (``lar reproduce``, whose runs of a method share the one config it chose for them,
+    defaults or tuned): a row per method.
     """
     check_split(split)
     check_moves(moves)
@@ -430,13 +469,13 @@ def evaluate_runs(
     args = (steps, starts, greedy, seed, device)
     if jobs <= 1 or len(runs) <= 1:
         rows = [
-            rows_of_run(path, *args, data=file, split=split, moves=moves)
+            rows_of_run(path, *args, data=file, split=split, moves=moves, variants=variants)
             for path, file in progress(zip(runs, moved), total=len(runs), desc="runs", quiet=quiet)
         ]
     else:
         with worker_pool(min(jobs, len(runs))) as pool:
             pending = [
-                pool.submit(rows_of_run, path, *args, job_threads(jobs), file, split, moves)
+                pool.submit(rows_of_run, path, *args, job_threads(jobs), file, split, moves, variants)
                 for path, file in zip(runs, moved)
             ]
             for _ in progress(futures.as_completed(pending), total=len(pending), desc="runs", quiet=quiet):

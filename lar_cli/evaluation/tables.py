@@ -19,7 +19,8 @@ A record scored on the validation split (``lar eval --split val``) is never aver
 the test split: the split is part of a column's key, and a table that is not all test results
 heads its columns ``name (validation)`` (and ``name (test)``) and says so under the table. A row
 of random moves (``lar eval --moves random``) is a row of its own beside the method's, labelled
-"... (random moves)".
+"... (random moves)"; so is a variant, the runs of a method trained with other options than its
+defaults (``lar train --set teacher=3``), labelled "... (teacher=3)" (:func:`row_label`).
 """
 
 from __future__ import annotations
@@ -80,6 +81,7 @@ TASKS = {
 # How a column heading names the split its cells were scored on (only where not all are test).
 SPLIT_WORDS = {"test": "test", "val": "validation"}
 FORMATS = ("md", "latex", "csv", "json")
+RANDOM_MOVES_LABEL = " (random moves)"  # appended to the row label of a --moves random row
 
 
 def task_of(record: dict[str, Any]) -> str:
@@ -95,6 +97,18 @@ def moves_of(record: dict[str, Any]) -> str:
     """Whose moves a record's episodes took: "policy" (the method's own) or "random" (``--moves
     random``); records written before they said took the policy's."""
     return record.get("moves", "policy")
+
+
+def options_of(record: dict[str, Any]) -> str:
+    """The options a record's runs were trained with where not their method's defaults, as
+    ``key=value, key=value`` ("" for the defaults); records written before they said are ""."""
+    return record.get("options", "")
+
+
+def row_label(label: str, options: str = "", moves: str = "policy") -> str:
+    """A row's label: the method's, `` (options)`` for a variant, then `` (random moves)`` for a
+    row of random moves: ``Active RNN (teacher=3) (random moves)``."""
+    return label + (f" ({options})" if options else "") + (RANDOM_MOVES_LABEL if moves == "random" else "")
 
 
 def by_task(records: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
@@ -141,22 +155,24 @@ class Curve:
     runs: list[str] = field(default_factory=list)
     trained_T: list[int] = field(default_factory=list)  # per step: the T its cell's runs were trained for
     moves: str = "policy"  # "random": the method's recogniser shown random moves, a row of its own
+    options: str = ""  # a variant's options (options_of), a row of its own; "": the defaults
 
     @property
-    def row(self) -> tuple[str, str]:
-        """What tells rows apart: the method, and whose moves."""
-        return self.method, self.moves
+    def row(self) -> tuple[str, str, str]:
+        """What tells rows apart: the method, whose moves, and its runs' options."""
+        return self.method, self.moves, self.options
 
 
 def _check_unique(records: Iterable[dict[str, Any]]) -> None:
-    """Two runs of one method, seed and T on the very same data file (and split, and moves)
-    would count one seed twice."""
+    """Two runs of one method, options, seed and T on the very same data file (and split, and
+    moves) would count one seed twice."""
     seen: dict[tuple, str] = {}
     for r in records:
-        key = (r["data_sha256"], split_of(r), r["method"], moves_of(r), r["seed"], r["T"])
+        key = (r["data_sha256"], split_of(r), r["method"], moves_of(r), options_of(r), r["seed"], r["T"])
         if key in seen:
+            method = f"{r['method']} ({options_of(r)})" if options_of(r) else r["method"]
             raise LarError(
-                f"runs {seen[key]} and {r['run']} are both {r['method']} on {r['dataset']} with seed"
+                f"runs {seen[key]} and {r['run']} are both {method} on {r['dataset']} with seed"
                 f" {r['seed']} and T={r['T']} on the same data file ({r['data_file']}); pass only one of them"
             )
         seen[key] = r["run"]
@@ -198,12 +214,14 @@ def column_headings(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], 
     return {(digest, split): f"{files[digest]} ({SPLIT_WORDS.get(split, split)})" for digest, split in keys}
 
 
-def rank(group: str, method: str, moves: str = "policy") -> tuple[int, int, str, bool]:
+def rank(group: str, method: str, moves: str = "policy", options: str = "") -> tuple[int, int, str, bool, str, bool]:
     """Table order: the groups' (:class:`~lar_cli.methods.Group`), then registration order;
-    unknown names last, by name; a method's random-moves row right after its own."""
+    unknown names last, by name; a method's variants after its defaults' row, by their options;
+    a random-moves row right after its own."""
     names, known = method_names(), known_group(group)
     group_rank = list(Group).index(known) if known else len(Group)
-    return group_rank, names.index(method) if method in names else len(names), method, moves != "policy"
+    method_rank = names.index(method) if method in names else len(names)
+    return group_rank, method_rank, method, options != "", options, moves != "policy"
 
 
 def runs_for_step(records: Sequence[dict[str, Any]], t: int) -> list[dict[str, Any]]:
@@ -218,24 +236,25 @@ def runs_for_step(records: Sequence[dict[str, Any]], t: int) -> list[dict[str, A
 
 def curves(records: Sequence[dict[str, Any]]) -> dict[str, list[Curve]]:
     """Per data file and split (keyed by its heading, :func:`column_headings`; in order of first
-    appearance), one curve per method (and per moves: a random-moves row is a curve of its own)
-    in table order."""
+    appearance), one curve per method (and per moves and options: a random-moves row and a
+    variant are curves of their own) in table order."""
     _check_unique(records)
     headings = column_headings(records)
-    grouped: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    grouped: dict[tuple[str, str, str, str], list[dict[str, Any]]] = {}
     for r in records:
         heading = headings[(r["data_sha256"], split_of(r))]
-        grouped.setdefault((heading, r["method"], moves_of(r)), []).append(r)
+        grouped.setdefault((heading, r["method"], moves_of(r), options_of(r)), []).append(r)
     by_dataset: dict[str, list[Curve]] = {}
-    for (dataset, method, moves), rs in grouped.items():
+    for (dataset, method, moves, options), rs in grouped.items():
         steps = [runs_for_step(rs, t) for t in range(1, max(r["T"] for r in rs) + 1)]
         cells = [mean_se([r["per_step"][t] for r in read]) for t, read in enumerate(steps)]
         first = rs[0]
         trained_T = [read[0]["T"] for read in steps]
-        curve = Curve(method, first["label"], first["group"], dataset, cells, [r["run"] for r in rs], trained_T, moves)
+        runs = [r["run"] for r in rs]
+        curve = Curve(method, first["label"], first["group"], dataset, cells, runs, trained_T, moves, options)
         by_dataset.setdefault(dataset, []).append(curve)
     for dataset_curves in by_dataset.values():
-        dataset_curves.sort(key=lambda c: rank(c.group, c.method, c.moves))
+        dataset_curves.sort(key=lambda c: rank(c.group, c.method, c.moves, c.options))
     return by_dataset
 
 
@@ -251,7 +270,7 @@ class Table:
     reading: list[str] = field(default_factory=list)  # per data file: how its T columns were read
     task: str = "recognition"  # what the cells measure (TASKS)
     notes: list[str] = field(default_factory=list)  # under the reading: the split, random moves
-    row_keys: list[tuple[str, str]] = field(default_factory=list)  # per row: (method, moves)
+    row_keys: list[tuple[str, str, str]] = field(default_factory=list)  # per row: (method, moves, options)
     headings: dict[str, dict[str, str]] = field(default_factory=dict)  # heading -> its data file and split
 
 
@@ -274,14 +293,14 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
     ]
     if not columns:
         raise LarError(f"no requested step ({', '.join(map(str, steps))}) is within the runs' T")
-    keys = [(c.group, c.label, c.method, c.moves) for cs in per_dataset.values() for c in cs]
-    row_keys = sorted(dict.fromkeys(keys), key=lambda k: rank(k[0], k[2], k[3]))
+    keys = [(c.group, c.label, c.row) for cs in per_dataset.values() for c in cs]
+    row_keys = sorted(dict.fromkeys(keys), key=lambda k: rank(k[0], *k[2]))
     lookup = {(c.dataset, c.row): c for cs in per_dataset.values() for c in cs}
     rows = []
-    for group, label, method, moves in row_keys:
+    for group, label, row in row_keys:
         cells = []
         for dataset, t in columns:
-            curve = lookup.get((dataset, (method, moves)))
+            curve = lookup.get((dataset, row))
             cells.append(curve.cells[t - 1] if curve and t <= len(curve.cells) else None)
         rows.append((group, label, cells))
     best = set()
@@ -311,14 +330,15 @@ def build_table(records: Sequence[dict[str, Any]], steps: Sequence[int] = (2, 3,
         reading_lines,
         tasks[0],
         table_notes(records),
-        [(method, moves) for _, _, method, moves in row_keys],
+        [row for _, _, row in row_keys],
         heading_info,
     )
 
 
 def table_notes(records: Sequence[dict[str, Any]]) -> list[str]:
     """The lines under a table that say what is not the default: which split its columns were
-    scored on (none where all are of the test split) and what a random-moves row is."""
+    scored on (none where all are of the test split), what a variant's row and a random-moves
+    row are."""
     splits = set(map(split_of, records))
     lines = []
     if splits == {"val"}:
@@ -331,6 +351,11 @@ def table_notes(records: Sequence[dict[str, Any]]) -> list[str]:
             f"those headed ({SPLIT_WORDS.get(s, s)}) the {SPLIT_WORDS.get(s, s)} split" for s in sorted(splits)
         )
         lines.append(f"splits: {named}; no cell averages the two")
+    if any(options_of(r) for r in records):
+        lines.append(
+            "(key=value): runs trained with these options in place of their method's defaults (lar train"
+            " --set key=value)"
+        )
     if any(moves_of(r) == "random" for r in records):
         lines.append(
             "(random moves): the run's own recogniser shown seeded random moves (lar eval --moves random,"
@@ -497,11 +522,12 @@ def to_csv(tables: Sequence[Table]) -> str:
 
 
 def table_cells(table: Table) -> list[dict[str, Any]]:
-    """Every cell of ``table`` as an object: task, group, method (its name), label, moves, the
-    column's heading, dataset, data file and split, step (the column's T), mean, sem (None for
-    one seed), n_seeds and best (bold in the md table). Missing cells are left out."""
+    """Every cell of ``table`` as an object: task, group, method (its name), label, moves,
+    options ("" for the defaults), the column's heading, dataset, data file and split, step (the
+    column's T), mean, sem (None for one seed), n_seeds and best (bold in the md table). Missing
+    cells are left out."""
     out = []
-    for i, ((group, label, cells), (method, moves)) in enumerate(zip(table.rows, table.row_keys)):
+    for i, ((group, label, cells), (method, moves, options)) in enumerate(zip(table.rows, table.row_keys)):
         for j, ((heading, t), cell) in enumerate(zip(table.columns, cells)):
             if cell is None:
                 continue
@@ -513,6 +539,7 @@ def table_cells(table: Table) -> list[dict[str, Any]]:
                     "method": method,
                     "label": label,
                     "moves": moves,
+                    "options": options,
                     "heading": heading,
                     "dataset": info.get("dataset", heading),
                     "data_file": info.get("data_file"),

@@ -436,9 +436,13 @@ def _type_text(f: Field, wanted: type) -> str:
 
 
 def _value_text(value: Any) -> str:
+    """A value as ``--set`` takes it back: true/false, a float in its shortest exact form (3, 0.014)."""
     if isinstance(value, bool):
         return "true" if value else "false"
-    return f"{value:g}" if isinstance(value, float) else str(value)
+    if isinstance(value, float):
+        short = f"{value:g}"
+        return short if float(short) == value else repr(value)
+    return str(value)
 
 
 def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
@@ -460,6 +464,26 @@ def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
         for f in fields(cls)
         if f.name not in inherited or inherited[f.name] != f.default
     ]
+
+
+# Options that tell no variant of a method from another: how many threads trained a run (not what
+# it learned), and those naming another run (their value differs from seed to seed).
+NOT_VARIANTS = frozenset({"threads", "policy_from", "sidekick_from"})
+
+
+def variant_text(cls: type[Config], kind: str, hparams: Mapping[str, Any]) -> str:
+    """The options of a run's ``hparams`` that differ from ``cls``'s defaults for its dataset
+    ``kind``, as ``key=value, key=value`` (sorted by key, values as ``--set`` takes them), "" for
+    none: what tells the table row of a variant (``--set teacher=3``) from the default's. Keys
+    ``cls`` does not know (an older run's) are ignored; a key an older run lacks counts as its
+    default. Leaves out :data:`NOT_VARIANTS`."""
+    defaults = cls.for_kind(kind).to_dict()
+    changed = {
+        key: value
+        for key, value in hparams.items()
+        if key in defaults and key not in NOT_VARIANTS and value != defaults[key]
+    }
+    return ", ".join(f"{key}={_value_text(value)}" for key, value in sorted(changed.items()))
 
 
 def adds_options(cls: type[Config]) -> bool:

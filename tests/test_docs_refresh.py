@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 
+from lar_cli import __version__
 from lar_cli.app.docs import refresh_documents
 from tests.conftest import REPO, run_cli
+from tests.evalkit import make_run, toy_grid
 
 
 def test_every_generated_table_of_readme_and_docs_is_up_to_date():
@@ -68,3 +70,43 @@ def test_a_bad_marker_or_a_missing_results_file_is_one_line(tmp_path):
     assert result.output.strip().splitlines() == [
         f"Error: {tmp_path / 'docs' / 'none.json'}: not found (a results marker names it)"
     ]
+
+
+def test_lar_eval_results_refreshes_to_the_table_lar_eval_printed_naming_its_command(
+    tmp_path, monkeypatch, toy_methods
+):
+    monkeypatch.chdir(tmp_path)  # paths as typed: relative ones
+    data = toy_grid(tmp_path / "toy.h5")
+    for seed in (0, 1):
+        make_run(tmp_path / "study" / f"seed{seed}", data, "template", seed)
+    printed = run_cli("eval", "study", "--split", "val", "--results", "docs/val.json", "--quiet").output
+    results = json.loads((tmp_path / "docs" / "val.json").read_text())
+    command = "lar eval study --split val --results docs/val.json --quiet"
+    assert results["settings"] == {
+        "steps": [2, 3, 5],
+        "seeds": 2,
+        "split": "val",
+        "moves": "policy",
+        "command": command,
+    }
+    assert {r["split"] for r in results["records"]} == {"val"} and results["lar_version"] == __version__
+    doc = tmp_path / "docs" / "x.md"
+    doc.write_text("<!-- results: docs/val.json -->\n<!-- /results -->\n")
+    run_cli("docs", "refresh", "--root", ".")
+    table = printed.split("\n", 1)[1]  # after the comment saying when lar eval made it
+    assert "| toy (validation) T=2 |" in table and "- validation split: every column scores" in table
+    commit = f" at commit {results['lar_commit']}" if results["lar_commit"] else ""
+    made_by = (
+        f"*Written by `lar docs refresh` from `docs/val.json`: `{command}` (lar {__version__}{commit},"
+        f" {results['created'][:10]}), 2 seeds.*\n"
+    )
+    assert doc.read_text() == f"<!-- results: docs/val.json -->\n{table}\n{made_by}\n<!-- /results -->\n"
+
+
+def test_lar_eval_results_that_cannot_be_written_is_one_line_naming_it(tmp_path, toy_methods):
+    run = make_run(tmp_path / "run", toy_grid(tmp_path / "toy.h5"), "template")
+    (tmp_path / "a-file").write_text("x")
+    target = tmp_path / "a-file" / "results.json"
+    result = run_cli("eval", run, "--results", target, "--quiet", expect=2)
+    assert result.output.splitlines()[-1].startswith(f"Error: {target}: cannot be written (")
+    assert "Traceback" not in result.output

@@ -8,9 +8,10 @@ by hand:
   :func:`lar_cli.training.configs.refresh_tables`).
 - **Results tables** sit between ``<!-- results: PATH [task=T] [steps=1,2,3] [methods=a,b] -->``
   and ``<!-- /results -->``, and are written from the records of the ``results.json`` at PATH
-  (relative to the repository), which ``lar reproduce`` wrote: the same tables it printed,
-  restricted to one task or some methods where the marker says so, with a line under them naming
-  the file and how it was made.
+  (relative to the repository), which ``lar reproduce`` or ``lar eval --results`` wrote
+  (lar_cli.evaluation.results): the same tables it printed, restricted to one task or some
+  methods where the marker says so, with a line under them naming the file and the command that
+  made it.
 
 A test refreshes every document in memory and fails when one differs from what is committed.
 """
@@ -92,14 +93,18 @@ def _read_results(path: Path) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise file_error(path, f"not JSON ({exc.msg}, line {exc.lineno})") from None
     if not isinstance(results, dict) or not {"records", "settings"} <= set(results):
-        raise file_error(path, "not a results.json of lar reproduce (no records and settings)")
+        raise file_error(path, "not a results.json of lar reproduce or lar eval --results (no records and settings)")
     return results
 
 
 def _made_by(path: str, results: dict[str, Any]) -> str:
+    """The line under a results table: its file, the command that wrote it (``lar reproduce``, or
+    the ``lar eval --results`` command line its settings record), the lar version, commit and day,
+    and the seeds."""
     settings = results["settings"]
+    command, seeds = settings.get("command", "lar reproduce"), settings.get("seeds", "?")
     commit = f" at commit {results['lar_commit']}" if results.get("lar_commit") else ""
     return (
-        f"*Written by `lar docs refresh` from `{path}`: `lar reproduce` (lar {results.get('lar_version', '?')}{commit},"
-        f" {str(results.get('created', '?'))[:10]}), {settings.get('seeds', '?')} seeds.*\n"
+        f"*Written by `lar docs refresh` from `{path}`: `{command}` (lar {results.get('lar_version', '?')}{commit},"
+        f" {str(results.get('created', '?'))[:10]}), {seeds} seed{'' if seeds == 1 else 's'}.*\n"
     )

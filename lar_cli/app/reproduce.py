@@ -21,7 +21,6 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from lar_cli import __version__
 from lar_cli.app.jobs import check_launcher, job_cpus, launch
 from lar_cli.app.slurm import SlurmOptions
 from lar_cli.app.train import resolve_config, train_run
@@ -40,9 +39,6 @@ from lar_cli.core.progress import note, progress
 from lar_cli.core.provenance import (
     make_folder,
     sha256_file_cached,
-    source_commit,
-    utc_now,
-    write_json_atomic,
     write_text_atomic,
 )
 from lar_cli.core.runs import LOCK_NAME, RunDir
@@ -50,6 +46,7 @@ from lar_cli.core.tensorboard import require_tensorboard
 from lar_cli.data.synthetic import BUILTIN_SCALES, LATEST, builtin_datasets
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.evaluation import evaluate_runs, render_tables
+from lar_cli.evaluation.results import write_results_file
 from lar_cli.methods import get_method, method_names
 from lar_cli.training.configs import dataset_kind
 
@@ -303,16 +300,7 @@ def write_results(
     write_text_atomic(tables[0], (f"<!-- {note} -->\n" if note else "") + render_tables(records, steps, "md"))
     write_text_atomic(tables[1], (f"% {note}\n" if note else "") + render_tables(records, steps, "latex"))
     plots = plot_accuracy(records, out_dir / "accuracy.png")
-    write_json_atomic(
-        out_dir / "results.json",
-        {
-            "lar_version": __version__,
-            "lar_commit": source_commit(),
-            "created": utc_now(),
-            "settings": settings,
-            "records": records,
-        },
-    )
+    write_results_file(out_dir / "results.json", records, settings)
     return [*tables, *plots, out_dir / "results.json"]
 
 

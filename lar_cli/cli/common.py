@@ -1,10 +1,13 @@
 """What every command shares: the error handling that turns every error a user can meet into
-one line (ours, click's usage errors, a file that cannot be written, an interruption)."""
+one line (ours, click's usage errors, a file that cannot be written, an interruption), and the
+command line as it was typed, for a file to name the command that wrote it."""
 
 from __future__ import annotations
 
+import shlex
 import signal
 import sys
+from collections.abc import Sequence
 from typing import Any
 
 import click
@@ -23,11 +26,22 @@ ON_INTERRUPT = {
     "lar reproduce": KEPT_ON_INTERRUPT,
 }
 NOTHING_KEPT = "nothing half-written is left; rerun the same command to start again"
+TYPED = "lar.typed"  # where the top group keeps the words of the command line (Context.meta)
 
 
 class LarGroup(click.Group):
     """A click group whose commands report :class:`LarError`, an unwritable file and an
     interruption in one line each, and (as the top group) click's usage errors too."""
+
+    def make_context(
+        self, info_name: str | None, args: Sequence[str], parent: click.Context | None = None, **extra: Any
+    ) -> click.Context:
+        """Click's, keeping the words after the program's name as typed (:func:`command_line`);
+        parsing consumes them."""
+        typed = list(args)
+        ctx = super().make_context(info_name, args, parent, **extra)
+        ctx.meta.setdefault(TYPED, typed)  # the top group's: meta is shared by every context below
+        return ctx
 
     def invoke(self, ctx: click.Context):  # noqa: D102 - click's own contract
         try:
@@ -72,6 +86,12 @@ def command_name(ctx: click.Context) -> str:
         names.insert(0, ctx.command.name or "")
         ctx = ctx.parent
     return " ".join(names).strip()
+
+
+def command_line(ctx: click.Context) -> str:
+    """The command line ``ctx`` runs, as typed (paths as given, options in their order), after
+    the program's name: ``lar eval runs/ --split val``, however the program was started."""
+    return shlex.join([ctx.find_root().command.name or "lar", *ctx.meta[TYPED]])
 
 
 def interrupted(exc: KeyboardInterrupt, command: str) -> UserError:

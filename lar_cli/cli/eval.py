@@ -1,11 +1,11 @@
 """``lar eval RUN_DIR...``: score finished runs on their test split (or, ``--split val``, their
-validation split) and print Table 1."""
+validation split) and print Table 1; ``--results FILE`` keeps the records for ``lar docs refresh``."""
 
 from __future__ import annotations
 
 import click
 
-from lar_cli.cli.common import device_option, quiet_option
+from lar_cli.cli.common import command_line, device_option, quiet_option
 from lar_cli.core.errors import LarError
 from lar_cli.core.provenance import write_text_atomic
 
@@ -62,6 +62,13 @@ def parse_steps(text: str) -> tuple[int, ...]:
     metavar="FILE",
     help="A file: write the table (as --table says) there instead of printing it.",
 )
+@click.option(
+    "--results",
+    type=click.Path(dir_okay=False),
+    metavar="FILE",
+    help="Also write the records and this command line to this results.json, which a document's"
+    " results marker names for lar docs refresh to render the table from.",
+)
 @device_option("the rollouts")
 @click.option(
     "--data",
@@ -89,6 +96,7 @@ def command(
     fmt: str,
     plot: str | None,
     out: str | None,
+    results: str | None,
     device: str,
     data: str | None,
     n_jobs: int,
@@ -113,6 +121,7 @@ def command(
       lar eval runs/ --split val                         # scored on validation, not test
       lar eval runs/ --moves random                      # each recogniser shown random moves
       lar eval runs/ --table csv --out table1.csv        # for a spreadsheet
+      lar eval runs/ --results docs/results/mine.json    # for a results marker of a document
     """
     from lar_cli.evaluation import evaluate_runs, parse_starts, render_tables  # torch: only when run
 
@@ -135,6 +144,11 @@ def command(
         write_text_atomic(out, text)
     else:
         click.echo(text, nl=False)
+    if results:
+        from lar_cli.evaluation.results import eval_settings, write_results_file
+
+        settings = eval_settings(records, columns, split, moves, command_line(click.get_current_context()))
+        write_results_file(results, records, settings)
     if plot:
         from lar_cli.evaluation.plots import plot_accuracy
 

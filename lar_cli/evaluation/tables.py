@@ -269,7 +269,7 @@ class Table:
     protocols: list[dict[str, Any]]
     reading: list[str] = field(default_factory=list)  # per data file: how its T columns were read
     task: str = "recognition"  # what the cells measure (TASKS)
-    notes: list[str] = field(default_factory=list)  # under the reading: the split, random moves
+    notes: list[str] = field(default_factory=list)  # under the reading: the split, variants, random moves
     row_keys: list[tuple[str, str, str]] = field(default_factory=list)  # per row: (method, moves, options)
     headings: dict[str, dict[str, str]] = field(default_factory=dict)  # heading -> its data file and split
 

@@ -51,7 +51,7 @@ POLICY = {
     "reward_scale": 1.0,
     "entropy": 0.0,
     "teacher": 0.0,
-    "teacher_candidates": 0,
+    "teacher_candidates": 12,
     "baseline": "majority",
 }
 

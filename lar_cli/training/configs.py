@@ -277,7 +277,8 @@ class ActorConfig(MemoryConfig):
         0.0,
         "weight of the one-step teacher: the actor's cross-entropy toward the move whose next view "
         "helps most (recognition: the true class's log-odds; look-around: the completion's error); 0: "
-        "the paper's objective; 3 was best on validation of benchmark v2; an epoch takes about 14x as long",
+        "the paper's objective; 3 was best on validation of benchmark v2; an epoch takes several times as "
+        "long (benchmarks/teacher_cost.py)",
         bound=NON_NEGATIVE,
         space=Uniform(0.0, 5.0),
     )
@@ -291,7 +292,17 @@ class ActorConfig(MemoryConfig):
 
 @dataclass(frozen=True)
 class PolicyConfig(ActorConfig):
-    """Recognition with a learned policy: the baseline of its 0/1 reward."""
+    """Recognition with a learned policy: the baseline of its 0/1 reward, and the teacher's 12
+    candidate moves: the fewest of 4, 8, 12 and 16 whose validation accuracy at T was within one
+    standard error of the every-move teacher's on both built-in sets (docs/training.md, "A
+    one-step teacher"), at about a third of its cost."""
+
+    teacher_candidates: int = option(
+        12,
+        "moves the teacher scores at each choice: the policy's likeliest half and the rest at random "
+        "(0: every move); its cost grows with the number",
+        bound=NON_NEGATIVE,
+    )
 
     baseline: str = option(
         "majority",
@@ -358,7 +369,8 @@ class LookAroundConfig(CompletionConfig, ActorConfig):
     longer patience. On validation of both built-in sets (docs/lookaround.md, "Choices") the
     error plateaus for some 20 epochs while the policy is still undecided, then falls by 50 on
     the SUN360-like set once it commits to its moves; a patience of 6 stopped runs inside the
-    plateau (a GERMS-like seed at epoch 8, a SUN360-like one at 14 on another CPU)."""
+    plateau (a GERMS-like seed at epoch 8, a SUN360-like one at 14 on another CPU). Its teacher
+(the demo sidekick) scores every move: fewer candidates were measured for recognition only."""
 
     patience: int = option(
         20, "stop after this many epochs without a better validation error at step T", bound=NON_NEGATIVE

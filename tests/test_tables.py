@@ -125,6 +125,15 @@ def test_a_variant_is_a_row_of_its_own_after_the_defaults_and_an_old_record_read
         build_table([record(0, 70.0, "teacher=3"), {**record(0, 71.0, "teacher=3"), "run": "elsewhere"}])
 
 
+def test_variants_that_differ_in_a_number_sort_by_its_value():
+    runs = [
+        {**_record("active-rnn", 0, [1.0, 50.0], label=f"Active RNN (k={k})"), "options": f"k={k}", "run": f"r{k}"}
+        for k in (16, 4, 12, 8, 0.5)
+    ]
+    table = build_table(runs, steps=(2,))
+    assert [label for _, label, _ in table.rows] == [f"Active RNN (k={k})" for k in (0.5, 4, 8, 12, 16)]
+
+
 def test_latex_is_booktabs_with_multirow_groups_and_escapes():
     records = [_record("template", s, [10.0 + s, 20.0 + s], dataset="toy_set") for s in range(3)]
     records += [_record("chance", 0, [5.0, 5.0], dataset="toy_set", group="passive", label="Chance & co")]

@@ -30,6 +30,7 @@ import io
 import json
 import math
 import os
+import re
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -214,14 +215,21 @@ def column_headings(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], 
     return {(digest, split): f"{files[digest]} ({SPLIT_WORDS.get(split, split)})" for digest, split in keys}
 
 
-def rank(group: str, method: str, moves: str = "policy", options: str = "") -> tuple[int, int, str, bool, str, bool]:
+def rank(group: str, method: str, moves: str = "policy", options: str = "") -> tuple:
     """Table order: the groups' (:class:`~lar_cli.methods.Group`), then registration order;
-    unknown names last, by name; a method's variants after its defaults' row, by their options;
-    a random-moves row right after its own."""
+    unknown names last, by name; a method's variants after its defaults' row, by their options
+    with numbers in numeric order (``k=4`` before ``k=12``); a random-moves row right after its own."""
     names, known = method_names(), known_group(group)
     group_rank = list(Group).index(known) if known else len(Group)
     method_rank = names.index(method) if method in names else len(names)
-    return group_rank, method_rank, method, options != "", options, moves != "policy"
+    return group_rank, method_rank, method, options != "", natural_order(options), moves != "policy"
+
+
+def natural_order(text: str) -> tuple[tuple[int, float | str], ...]:
+    """A sort key of ``text`` that orders its numbers by value: its runs of digits (with a
+    fraction) as numbers, the rest as text."""
+    parts = re.split(r"(\d+(?:\.\d+)?)", text)
+    return tuple((1, float(part)) if i % 2 else (0, part) for i, part in enumerate(parts))
 
 
 def runs_for_step(records: Sequence[dict[str, Any]], t: int) -> list[dict[str, Any]]:

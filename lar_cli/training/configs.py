@@ -366,11 +366,11 @@ class CompletionConfig(MemoryConfig):
 @dataclass(frozen=True)
 class LookAroundConfig(CompletionConfig, ActorConfig):
     """The look-around task with a learned policy: the baseline of its REINFORCE reward, and a
-    longer patience. On validation of both built-in sets (docs/lookaround.md, "Choices") the
-    error plateaus for some 20 epochs while the policy is still undecided, then falls by 50 on
-    the SUN360-like set once it commits to its moves; a patience of 6 stopped runs inside the
-    plateau (a GERMS-like seed at epoch 8, a SUN360-like one at 14 on another CPU). Its teacher
-(the demo sidekick) scores every move: fewer candidates were measured for recognition only."""
+        longer patience. On validation of both built-in sets (docs/lookaround.md, "Choices") the
+        error plateaus for some 20 epochs while the policy is still undecided, then falls by 50 on
+        the SUN360-like set once it commits to its moves; a patience of 6 stopped runs inside the
+        plateau (a GERMS-like seed at epoch 8, a SUN360-like one at 14 on another CPU). Its teacher
+    (the demo sidekick) scores every move: fewer candidates were measured for recognition only."""
 
     patience: int = option(
         20, "stop after this many epochs without a better validation error at step T", bound=NON_NEGATIVE

@@ -88,6 +88,11 @@ def test_the_options_that_differ_from_the_kinds_defaults_by_key_as_set_takes_the
     assert variant_text(NeuralConfig, "sun360", {"hidden": 64, "retired": 1}) == "hidden=64"
     assert variant_text(LookAroundConfig, "sun360", {"threads": 4, "sidekick_from": "runs/one/seed0"}) == ""
     assert variant_text(TransferConfig, "sun360", {"policy_from": "runs/look-around/seed3"}) == ""
+    # an option that changes nothing without another: the teacher's candidates without a teacher
+    assert variant_text(PolicyConfig, "sun360", {**defaults, "teacher_candidates": 0}) == ""
+    taught = {**defaults, "teacher": 3.0, "teacher_candidates": 0}
+    assert variant_text(PolicyConfig, "sun360", taught) == "teacher=3, teacher_candidates=0"
+    assert variant_text(LookAroundConfig, "sun360", {"sidekick": 2.0}) == ""
 
 
 def test_run_options_reads_the_method_and_kind_of_a_runs_config():

@@ -77,12 +77,13 @@ def option(
     choices: tuple[str, ...] = (),
     key: str | None = None,
     space: Range | None = None,
+    needs: str | None = None,
 ) -> Any:
     """A config field: ``key`` is the user-facing name when the field's own cannot be it;
-    ``space`` is where ``lar tune`` searches for it (no space: it keeps its value)."""
-    return field(
-        default=default, metadata={"help": help, "bound": bound, "choices": choices, "key": key, "space": space}
-    )
+    ``space`` is where ``lar tune`` searches for it (no space: it keeps its value); ``needs``
+    the field that must be set (non-zero, non-empty) for this one to change anything."""
+    metadata = {"help": help, "bound": bound, "choices": choices, "key": key, "space": space, "needs": needs}
+    return field(default=default, metadata=metadata)
 
 
 def user_key(f: Field) -> str:
@@ -287,6 +288,7 @@ class ActorConfig(MemoryConfig):
         "moves the teacher scores at each choice: the policy's likeliest half and the rest at random "
         "(0: every move); its cost grows with the number",
         bound=NON_NEGATIVE,
+        needs="teacher",
     )
 
 
@@ -302,6 +304,7 @@ class PolicyConfig(ActorConfig):
         "moves the teacher scores at each choice: the policy's likeliest half and the rest at random "
         "(0: every move); its cost grows with the number",
         bound=NON_NEGATIVE,
+        needs="teacher",
     )
 
     baseline: str = option(
@@ -389,9 +392,14 @@ class LookAroundConfig(CompletionConfig, ActorConfig):
         "training view by how well it alone completes its scene ('': none)",
     )
     sidekick: float = option(
-        1.0, "weight of the sidekick's bonus for a new view (with sidekick_from)", bound=NON_NEGATIVE
+        1.0,
+        "weight of the sidekick's bonus for a new view (with sidekick_from)",
+        bound=NON_NEGATIVE,
+        needs="sidekick_from",
     )
-    sidekick_epochs: int = option(10, "the sidekick's weight falls linearly to 0 over these epochs", bound=POSITIVE)
+    sidekick_epochs: int = option(
+        10, "the sidekick's weight falls linearly to 0 over these epochs", bound=POSITIVE, needs="sidekick_from"
+    )
 
 
 @dataclass(frozen=True)
@@ -488,12 +496,17 @@ def variant_text(cls: type[Config], kind: str, hparams: Mapping[str, Any]) -> st
     ``kind``, as ``key=value, key=value`` (sorted by key, values as ``--set`` takes them), "" for
     none: what tells the table row of a variant (``--set teacher=3``) from the default's. Keys
     ``cls`` does not know (an older run's) are ignored; a key an older run lacks counts as its
-    default. Leaves out :data:`NOT_VARIANTS`."""
+    default. Leaves out :data:`NOT_VARIANTS`, and an option whose ``needs`` is unset (the
+    teacher's candidates without a teacher change nothing)."""
     defaults = cls.for_kind(kind).to_dict()
+    needs = {user_key(f): f.metadata.get("needs") for f in fields(cls)}
     changed = {
         key: value
         for key, value in hparams.items()
-        if key in defaults and key not in NOT_VARIANTS and value != defaults[key]
+        if key in defaults
+        and key not in NOT_VARIANTS
+        and value != defaults[key]
+        and (needs[key] is None or hparams.get(needs[key], defaults[needs[key]]))
     }
     return ", ".join(f"{key}={_value_text(value)}" for key, value in sorted(changed.items()))
 

@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 import torch
 
+from lar_cli.core.errors import LarError
 from lar_cli.core.runs import RunDir
 from lar_cli.data.synthetic import oracle_tours, scene_layouts, write_synthetic_panoramas, write_synthetic_viewgrid
 from lar_cli.data.viewgrid import open_viewgrid
 from lar_cli.env import ViewGridEnv
+from lar_cli.evaluation import evaluate_run
 from lar_cli.methods import get_method
 from tests.conftest import run_cli
 
@@ -92,3 +94,15 @@ def test_panoramas_record_their_scenes_and_lar_show_draws_the_oracle(tmp_path, f
         "prepare", "sun360", real_root, real, "--backbone", "pixels", "--view-size", "16", "--grid", "2x3", "--quiet"
     )
     assert open_viewgrid(real).meta.scenes == {}
+
+
+def test_random_moves_give_the_oracle_no_row_of_its_own(v2_run):
+    """Shown random moves, the oracle's row would be random-recurrent's again under the oracle's
+    name: `lar eval --moves random` leaves it out and keeps the run's own row."""
+    data, run = v2_run
+    table = run_cli("eval", run, "--moves", "random", "--split", "val", "--quiet").stdout
+    rows = [row for row in table.splitlines() if row.startswith("|")]
+    assert any("Random views (recurrent)" in row and "(random moves)" in row for row in rows)
+    assert "Oracle" not in table
+    with pytest.raises(LarError, match="'oracle-moves' has no recogniser that can be shown random moves"):
+        evaluate_run(run, method="oracle-moves", moves="random")

@@ -94,9 +94,10 @@ def load_test(path: Path) -> tuple[ViewGridMeta, SplitData]:
 def shows_random_moves(method: Method) -> bool:
     """Whether ``method``'s agent can be shown random moves in place of its own (``--moves
     random``): the neural rows and the look-around rows, whose recogniser (sensor, aggregator,
-    classifiers or decoder) takes its moves from a walk. Chance reads no view, and the prior
-    active methods' belief is their move rule's own; they have no such row."""
-    return isinstance(method, (NeuralMethod, LookAroundMethod))
+    classifiers or decoder) takes its moves from a walk. Chance reads no view, the prior
+    active methods' belief is their move rule's own, and a row that is its moves (the oracle's,
+    ``row_is_its_moves``) would be its run's row again; they have no such row."""
+    return isinstance(method, (NeuralMethod, LookAroundMethod)) and not method.row_is_its_moves
 
 
 def with_random_moves(agent: Any, method: Method) -> Any:

@@ -87,6 +87,10 @@ class Method:
     # Whether training uses the episode length T (a reward at T, a memory of T steps). False: one
     # run serves every column, so ``lar reproduce --per-T`` does not train it again for each T.
     depends_on_T: ClassVar[bool] = True
+    # Whether the row is its moves: a readout that only swaps in a walk of its own (the oracle's)
+    # shown random moves would be its run's row again under its own name, so ``lar eval --moves
+    # random`` gives it no row.
+    row_is_its_moves: ClassVar[bool] = False
     # Its options: ``config_class.for_kind(kind)`` are the defaults, and building one validates
     # it, so a bad --set is refused before the driver writes anything.
     config_class: ClassVar[type[Config]]

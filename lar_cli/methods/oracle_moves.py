@@ -54,6 +54,7 @@ class OracleMoves(NeuralMethod):
     label = "Oracle moves (random-recurrent's recogniser)"
     group = Group.REFERENCE
     readout_of = "random-recurrent"
+    row_is_its_moves = True
     recipe = Recipe(MemoryConfig, moves="random")
     requires = "the scene layouts only the built-in benchmark (version 2) records"
 

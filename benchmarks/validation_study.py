@@ -3,7 +3,9 @@
 For every data file, seed and variant (a name and the ``--set`` options it changes), trains the
 method with the real command and reads its ``metrics.jsonl``: the validation score at step T of
 the run's best epoch (accuracy, or the look-around completion error), the epoch it came at, the
-epochs run and the seconds spent. Nothing here opens the test split, so whatever is chosen by
+epochs run and the seconds spent, and at that epoch the training score at T (how well it knows
+its training scenes) and the share of the greedy validation moves its most frequent move takes
+(a learned policy that has settled on one move: 100 %). Nothing here opens the test split, so whatever is chosen by
 looking at its table is chosen on validation. ``--link KEY=DIR/VARIANT`` sets the option KEY of
 every run to the same seed's run of an earlier study (DIR/<data stem>/VARIANT/seed<S>): the
 look-around run a transferred policy comes from (``policy_from``), or a sidekick's run.
@@ -50,16 +52,22 @@ def linked(link: str, data: Path, seed: int) -> str:
 
 
 def summary(out: Path) -> dict[str, float]:
-    """The run's best validation score at step T (by its own rule), the epochs and seconds."""
+    """The run's best validation score at step T (by its own rule), the epochs and seconds, and at
+    that epoch the training score at T and, for a learned policy, the share of the greedy
+    validation moves its most frequent move takes (near 1: the policy has settled on one move)."""
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
     key = "val_error" if "val_error" in records[0] else "val_acc"
-    scores = [r[key][-1] if isinstance(r[key], list) else r[key] for r in records]
-    best = min(range(len(scores)), key=scores.__getitem__) if key == "val_error" else scores.index(max(scores))
+    at_T = [r[key][-1] if isinstance(r[key], list) else r[key] for r in records]
+    best = min(range(len(at_T)), key=at_T.__getitem__) if key == "val_error" else at_T.index(max(at_T))
+    train = records[best].get(key.replace("val_", "train_"), [float("nan")])
+    moves = records[best].get("val_move_hist") or []
     return {
-        "score": scores[best],
+        "score": at_T[best],
         "best_epoch": best + 1,
         "epochs": len(records),
         "seconds": sum(r["seconds"] for r in records),
+        "train_score": train[-1] if isinstance(train, list) else train,
+        "top_move": max(moves) / sum(moves) if sum(moves) else float("nan"),
     }
 
 
@@ -83,17 +91,22 @@ def main() -> None:
                 runs.append((data, seed, sets + links, out))
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(lambda r: train(r[0], args.method, r[1], r[2], r[3]), runs))
-    print(f"| data | variant | {args.method}: validation score at T (mean ± s.e.) | best epoch | epochs | seconds |")
-    print("|---|---|---|---|---|---|")
+    print(
+        f"| data | variant | {args.method}: validation score at T (mean ± s.e.) | training score at T | best epoch "
+        "| epochs | seconds | top validation move |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for data in args.data:
         for name, _ in variants:
             rows = [summary(args.out / data.stem / name / f"seed{s}") for s in range(args.seeds)]
             scores = [r["score"] for r in rows]
             sem = statistics.stdev(scores) / len(scores) ** 0.5 if len(scores) > 1 else 0.0
-            mean = {k: statistics.mean(r[k] for r in rows) for k in ("best_epoch", "epochs", "seconds")}
+            mean = {k: statistics.mean(r[k] for r in rows) for k in ("best_epoch", "epochs", "seconds", "train_score")}
+            top = [r["top_move"] for r in rows]
             print(
-                f"| {data.stem} | {name} | {statistics.mean(scores):.2f} ± {sem:.2f} | {mean['best_epoch']:.1f} "
-                f"| {mean['epochs']:.1f} | {mean['seconds']:.0f} |"
+                f"| {data.stem} | {name} | {statistics.mean(scores):.2f} ± {sem:.2f} | {mean['train_score']:.2f} "
+                f"| {mean['best_epoch']:.1f} | {mean['epochs']:.1f} | {mean['seconds']:.0f} "
+                f"| {100 * min(top):.0f}-{100 * max(top):.0f} % |"
             )
 
 

@@ -102,11 +102,11 @@ def main() -> None:
             scores = [r["score"] for r in rows]
             sem = statistics.stdev(scores) / len(scores) ** 0.5 if len(scores) > 1 else 0.0
             mean = {k: statistics.mean(r[k] for r in rows) for k in ("best_epoch", "epochs", "seconds", "train_score")}
-            top = [r["top_move"] for r in rows]
+            top = [r["top_move"] for r in rows if r["top_move"] == r["top_move"]]  # nan: no policy
             print(
                 f"| {data.stem} | {name} | {statistics.mean(scores):.2f} ± {sem:.2f} | {mean['train_score']:.2f} "
                 f"| {mean['best_epoch']:.1f} | {mean['epochs']:.1f} | {mean['seconds']:.0f} "
-                f"| {100 * min(top):.0f}-{100 * max(top):.0f} % |"
+                f"| {f'{100 * min(top):.0f}-{100 * max(top):.0f} %' if top else '–'} |"
             )
 
 

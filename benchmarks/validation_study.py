@@ -5,8 +5,8 @@ method with the real command and reads its ``metrics.jsonl``: the validation sco
 the run's best epoch (accuracy, or the look-around completion error), the epoch it came at, the
 epochs run and the seconds spent, and at that epoch the training score at T (how well it knows
 its training scenes) and the share of the greedy validation moves its most frequent move takes
-(a learned policy that has settled on one move: 100 %). Nothing here opens the test split, so whatever is chosen by
-looking at its table is chosen on validation. ``--link KEY=DIR/VARIANT`` sets the option KEY of
+(a learned policy that has settled on one move: 100 %). Nothing here opens the test split, so
+whatever is chosen by looking at its table is chosen on validation. ``--link KEY=DIR/VARIANT`` sets the option KEY of
 every run to the same seed's run of an earlier study (DIR/<data stem>/VARIANT/seed<S>): the
 look-around run a transferred policy comes from (``policy_from``), or a sidekick's run.
 
@@ -51,7 +51,7 @@ def linked(link: str, data: Path, seed: int) -> str:
     return f"{key}={(study / data.stem / variant / f'seed{seed}').resolve()}"
 
 
-def summary(out: Path) -> dict[str, float]:
+def summary(out: Path) -> dict[str, float | None]:
     """The run's best validation score at step T (by its own rule), the epochs and seconds, and at
     that epoch the training score at T and, for a learned policy, the share of the greedy
     validation moves its most frequent move takes (near 1: the policy has settled on one move)."""
@@ -67,7 +67,7 @@ def summary(out: Path) -> dict[str, float]:
         "epochs": len(records),
         "seconds": sum(r["seconds"] for r in records),
         "train_score": train[-1] if isinstance(train, list) else train,
-        "top_move": max(moves) / sum(moves) if sum(moves) else float("nan"),
+        "top_move": max(moves) / sum(moves) if sum(moves) else None,  # None: no learned policy
     }
 
 
@@ -102,7 +102,7 @@ def main() -> None:
             scores = [r["score"] for r in rows]
             sem = statistics.stdev(scores) / len(scores) ** 0.5 if len(scores) > 1 else 0.0
             mean = {k: statistics.mean(r[k] for r in rows) for k in ("best_epoch", "epochs", "seconds", "train_score")}
-            top = [r["top_move"] for r in rows if r["top_move"] == r["top_move"]]  # nan: no policy
+            top = [r["top_move"] for r in rows if r["top_move"] is not None]
             print(
                 f"| {data.stem} | {name} | {statistics.mean(scores):.2f} ± {sem:.2f} | {mean['train_score']:.2f} "
                 f"| {mean['best_epoch']:.1f} | {mean['epochs']:.1f} | {mean['seconds']:.0f} "

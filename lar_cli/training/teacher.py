@@ -3,8 +3,8 @@
 REINFORCE on one reward per episode tells the actor only whether a whole episode went well. On
 the built-in benchmark that signal settled the recognition policy on one move within a few
 epochs, whatever it saw (docs/training.md, "Why REINFORCE's policies do not beat the sweep").
-A training scene, though, is a whole view grid: from any point of an explored episode the views every move would
-bring are there to look at. The teacher does that: before each view t+1 of every training
+A training scene, though, is a whole view grid: from any point of an explored episode the views
+every move would bring are there to look at. The teacher does that: before each view t+1 of every training
 episode it branches the episode over the M moves, or K of them (``teacher_candidates``), all
 choices at once (:meth:`ActiveRecognizer.branch_choices`), and takes the allowed move that scores best under the task's own judge of the branched aggregate:
 

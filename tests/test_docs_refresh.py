@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 from lar_cli import __version__
 from lar_cli.app.docs import refresh_documents
@@ -68,7 +71,7 @@ def test_a_bad_marker_or_a_missing_results_file_is_one_line(tmp_path):
     doc.write_text("<!-- results: docs/none.json -->\n<!-- /results -->\n")
     result = run_cli("docs", "refresh", "--root", tmp_path, expect=2)
     assert result.output.strip().splitlines() == [
-        f"Error: {tmp_path / 'docs' / 'none.json'}: not found (a results marker names it)"
+        f"Error: {tmp_path / 'docs' / 'none.json'}: not found (a marker names it)"
     ]
 
 
@@ -110,3 +113,29 @@ def test_lar_eval_results_that_cannot_be_written_is_one_line_naming_it(tmp_path,
     result = run_cli("eval", run, "--results", target, "--quiet", expect=2)
     assert result.output.splitlines()[-1].startswith(f"Error: {target}: cannot be written (")
     assert "Traceback" not in result.output
+
+
+def test_a_measures_table_is_what_the_design_check_script_printed_and_a_stale_one_is_caught(tmp_path):
+    """benchmarks/design_check.py on a small file writes the figures it prints; the document's
+    marked table shows them (in per cent, with their mean) and names the script's command."""
+    (tmp_path / "docs").mkdir()
+    args = ["--seeds", "3", "--instances", "300", "--classes", "6", "--dim", "32", "--results", "docs/dc.json"]
+    printed = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "design_check.py"), *args],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    doc = tmp_path / "docs" / "x.md"
+    doc.write_text("before\n\n<!-- measures: docs/dc.json -->\n<!-- /measures -->\n")
+    run_cli("docs", "refresh", "--root", tmp_path)
+    text = doc.read_text()
+    printed_rows = [line.split(" | ") for line in printed.splitlines() if line.startswith("| ") and "seed" not in line]
+    assert len(printed_rows) == 8  # every measure of the design check
+    for name, seed3, mean in printed_rows:
+        assert f"{name} | {seed3} % | **{mean.rstrip(' |')} %** |" in text
+    assert f"`python benchmarks/design_check.py {' '.join(args)}` (lar {__version__}" in text and "1 seed." in text
+    doc.write_text(text.replace(f"{printed_rows[0][1]} %", "0.0 %", 1))  # a hand edit
+    assert refresh_documents(tmp_path, check=True) == [doc]

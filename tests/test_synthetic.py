@@ -1,20 +1,19 @@
 """The built-in benchmark: deterministic, valid, and shaped so that looking well matters.
 
-Version 2's properties are measured the way the issue that asked for them put them: with one
-simple classifier (ridge regression to one-hot labels on the mean of the views an episode saw),
-trained on the training split's episodes of a policy and scored on the test split's.
+Version 2's properties are measured as the issue that asked for them put them, with one simple
+classifier (ridge regression to one-hot labels on the mean of the views an episode saw), trained
+on the training split's episodes of a policy and scored on the test split's
+(lar_cli.data.synthetic.design_check; benchmarks/design_check.py prints the figures).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import pytest
 import scipy.io
-import torch
 
 from lar_cli.core.errors import LarError
 from lar_cli.data.projection import sun360_grid
@@ -26,84 +25,35 @@ from lar_cli.data.synthetic import (
     write_synthetic_panoramas,
     write_synthetic_viewgrid,
 )
-from lar_cli.data.synthetic.oracle import landing_cells
+from lar_cli.data.synthetic.design_check import (
+    all_views,
+    best_open_loop,
+    elevation_row,
+    load_bench,
+    oracle,
+    random_views,
+    ridge,
+)
 from lar_cli.data.synthetic.panoramas import DISTRACTOR_BGR
 from lar_cli.data.synthetic.v2 import DIRECTIONS_DEG, CueDesign, CueLayout
 from lar_cli.data.viewgrid import open_viewgrid
 from tests.conftest import run_cli
 
 N_CLASSES = 10
-# One start per elevation row, at azimuths spread over the circle (scenes have no preferred azimuth).
-STARTS = np.arange(12) * 12 + (np.arange(12) * 5) % 12
-
-
-@dataclass
-class Bench:
-    """A features-only file loaded for measuring: (N, cells, F) views and labels per split."""
-
-    meta: object
-    views: dict[str, np.ndarray]
-    labels: dict[str, np.ndarray]
-
-    def score(self, tours: dict[str, np.ndarray]) -> float:
-        """Test accuracy of the ridge classifier on pooled views, trained on the train tours;
-        ``tours[split]`` is (N, S, T) cells: S episodes of T views per instance."""
-        train = self.pooled("train", tours["train"])
-        weights = _ridge(train.reshape(-1, train.shape[-1]), np.repeat(self.labels["train"], train.shape[1]))
-        return float((self.predict(weights, "test", tours["test"]) == self.labels["test"][:, None]).mean())
-
-    def pooled(self, split: str, cells: np.ndarray) -> np.ndarray:
-        return self.views[split][np.arange(len(cells))[:, None, None], cells].mean(axis=2)
-
-    def predict(self, weights: np.ndarray, split: str, cells: np.ndarray) -> np.ndarray:
-        x = self.pooled(split, cells)
-        return (
-            (np.c_[x.reshape(-1, x.shape[-1]), np.ones(x.shape[0] * x.shape[1])] @ weights)
-            .argmax(1)
-            .reshape(x.shape[:2])
-        )
-
-    def fixed(self, cells: np.ndarray) -> dict[str, np.ndarray]:
-        """The same (S, T) cells for every instance of every split."""
-        return {s: np.broadcast_to(cells, (len(y), *cells.shape)) for s, y in self.labels.items()}
-
-
-def _ridge(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Ridge regression (lambda 1, with a bias) to one-hot labels. The products go through
-    torch: numpy's OpenBLAS threads, fighting over a busy machine's cores, were 25x slower."""
-    x = torch.from_numpy(np.c_[x.astype(np.float32), np.ones(len(x), dtype=np.float32)])
-    one_hot = torch.nn.functional.one_hot(torch.from_numpy(y), int(y.max()) + 1).float()
-    gram = (x.T @ x).double() + torch.eye(x.shape[1], dtype=torch.float64)
-    return torch.linalg.solve(gram, (x.T @ one_hot).double()).numpy()
-
-
-def _load(path) -> Bench:
-    grid = open_viewgrid(path)
-    splits = {s: grid.load_split(s) for s in ("train", "val", "test")}
-    views = {s: d.feats.reshape(len(d.labs), -1, d.feats.shape[-1]).astype(np.float32) for s, d in splits.items()}
-    return Bench(grid.meta, views, {s: d.labs for s, d in splits.items()})
 
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     path = tmp_path_factory.mktemp("syn") / "bench.h5"
     write_synthetic_viewgrid(path, instances=1300, classes=N_CLASSES, dim=64, seed=0, quiet=True)
-    return _load(path)
+    return load_bench(path)
 
 
 @pytest.fixture(scope="module")
 def bench_v1(tmp_path_factory):
     path = tmp_path_factory.mktemp("syn1") / "bench.h5"
     write_synthetic_viewgrid(path, instances=1300, classes=N_CLASSES, dim=64, seed=0, quiet=True, version=1)
-    return _load(path)
-
-
-def _all_views(bench: Bench) -> float:
-    return bench.score(bench.fixed(np.arange(144)[None, :]))
-
-
-def _random_views(bench: Bench, rng: np.random.Generator, episodes: int) -> float:
-    return bench.score({s: rng.integers(0, 144, size=(len(y), episodes, 1)) for s, y in bench.labels.items()})
+    return load_bench(path)
 
 
 # ------------------------------------------------------------------------------ what views tell
@@ -112,8 +62,8 @@ def _random_views(bench: Bench, rng: np.random.Generator, episodes: int) -> floa
 @pytest.mark.parametrize("version", [1, 2])
 def test_every_view_together_identifies_the_class_but_one_random_view_does_not(bench, bench_v1, version):
     chosen = bench if version == 2 else bench_v1
-    acc_all = _all_views(chosen)
-    acc_one = _random_views(chosen, np.random.default_rng(0), 10)
+    acc_all = all_views(chosen)
+    acc_one = random_views(chosen, np.random.default_rng(0), 10)
     assert acc_all > 0.9
     assert acc_one < 0.5
     assert acc_all > acc_one + 0.4
@@ -122,73 +72,24 @@ def test_every_view_together_identifies_the_class_but_one_random_view_does_not(b
 def test_no_single_view_or_elevation_row_gives_the_class(bench, bench_v1):
     """Version 1 put every object on the horizon, so one sweep of that row was as good as every
     view; in version 2 no row is, and no single view comes near."""
-    acc_all = _all_views(bench)
+    acc_all = all_views(bench)
     for row in range(12):
         row_cells = row * 12 + np.arange(12)
         one_view = bench.score(bench.fixed(row_cells[:, None]))  # each cell of the row, one at a time
         assert one_view < acc_all - 0.5, f"row {row}: one view {one_view:.2f}, all views {acc_all:.2f}"
-        whole_row = bench.score(bench.fixed(row_cells[None, :]))
+        whole_row = elevation_row(bench, row)
         assert whole_row < acc_all - 0.1, f"row {row}: its 12 views {whole_row:.2f}, all views {acc_all:.2f}"
     horizon = bench_v1.meta.grid.elevations_deg.index(0.0)
-    v1_row = bench_v1.score(bench_v1.fixed(horizon * 12 + np.arange(12)[None, :]))
-    assert v1_row > _all_views(bench_v1) - 0.05  # the shortcut this test is there to catch
+    assert elevation_row(bench_v1, horizon) > all_views(bench_v1) - 0.05  # the shortcut this test is there to catch
 
 
 def test_a_policy_that_reads_its_views_beats_every_fixed_sweep(bench):
     """The oracle follows what it sees (where the partners of a seen object are); the best
     open-loop policy is the best fixed move per step and start elevation, chosen on validation.
     Both are scored with the same classifier, on the same test episodes."""
-    design, layouts = synthetic_scenes(bench.meta)
     for steps in (3, 5):
-        oracle = {
-            split: oracle_tours(
-                layouts[split],
-                bench.meta.grid,
-                bench.meta.motions,
-                np.repeat(np.arange(len(y)), len(STARTS)),
-                np.tile(STARTS, len(y)),
-                steps,
-            ).reshape(len(y), len(STARTS), steps)
-            for split, y in bench.labels.items()
-        }
-        acc_oracle = bench.score(oracle)
-        plan = _best_open_loop(bench, steps)
-        acc_open_loop = bench.score({s: _open_loop_tours(bench, plan, len(y)) for s, y in bench.labels.items()})
+        acc_oracle, acc_open_loop = oracle(bench, steps), best_open_loop(bench, steps)
         assert acc_oracle > acc_open_loop + 0.10, f"T={steps}: oracle {acc_oracle:.3f}, open loop {acc_open_loop:.3f}"
-
-
-def _open_loop_tours(bench: Bench, plan: np.ndarray, n: int) -> np.ndarray:
-    """(n, S, T) cells of every start of :data:`STARTS` under ``plan`` (start row, step) -> move."""
-    landing = landing_cells(bench.meta.grid, bench.meta.motions)
-    cells = [np.tile(STARTS, (n, 1))]
-    for step in range(plan.shape[1]):
-        cells.append(landing[cells[-1], plan[STARTS // 12, step][None, :]])
-    return np.stack(cells, axis=2)
-
-
-def _best_open_loop(bench: Bench, steps: int) -> np.ndarray:
-    """(rows, steps - 1) moves chosen greedily step by step: at each step, for each start row,
-    the move whose episodes the classifier (trained on the train split's) gets most often right
-    on validation."""
-    landing = landing_cells(bench.meta.grid, bench.meta.motions)
-    rows = STARTS // 12
-    plan = np.zeros((12, steps - 1), dtype=np.int64)
-    at = {s: np.tile(STARTS, (len(bench.labels[s]), 1)) for s in ("train", "val")}
-    seen = {s: bench.views[s][np.arange(len(c))[:, None], c] for s, c in at.items()}  # sums of views so far
-    for step in range(steps - 1):
-        right = np.zeros((len(bench.meta.motions), 12))
-        for move in range(len(bench.meta.motions)):
-            pooled = {s: seen[s] + bench.views[s][np.arange(len(c))[:, None], landing[c, move]] for s, c in at.items()}
-            flat = {s: x.reshape(-1, x.shape[-1]) for s, x in pooled.items()}
-            weights = _ridge(flat["train"], np.repeat(bench.labels["train"], len(STARTS)))
-            guess = (np.c_[flat["val"], np.ones(len(flat["val"]))] @ weights).argmax(1).reshape(-1, len(STARTS))
-            ok = (guess == bench.labels["val"][:, None]).mean(axis=0)
-            right[move] = np.bincount(rows, ok, 12) / np.bincount(rows, minlength=12)
-        plan[:, step] = right.argmax(axis=0)
-        for s, c in at.items():
-            at[s] = landing[c, plan[rows, step][None, :]]
-            seen[s] = seen[s] + bench.views[s][np.arange(len(c))[:, None], at[s]]
-    return plan
 
 
 # ------------------------------------------------------------------------------ how scenes are made
@@ -423,7 +324,7 @@ def test_in_version_2_a_turntable_view_tells_which_way_to_turn():
         frames = synthetic_turntable(objects=12, seed=0, version=version)
         facet = _facet_angles(frames["train"])
         side = {s: (facet[f["labels"][:, 0] - 1] > f["joints"][:, 0]).astype(int) for s, f in frames.items()}
-        weights = _ridge(frames["train"]["data"], side["train"])
+        weights = ridge(frames["train"]["data"], side["train"])
         test = frames["test"]["data"]
         accuracy[version] = float(((np.c_[test, np.ones(len(test))] @ weights).argmax(1) == side["test"]).mean())
     assert accuracy[2] > 0.8 and accuracy[2] > accuracy[1] + 0.1, accuracy
@@ -476,8 +377,8 @@ def test_turntable_prepares_into_a_grid_where_some_angles_are_missing(tmp_path):
         return split.feats[np.arange(len(split)), 0, idx].astype(np.float32)
 
     rng = np.random.default_rng(0)
-    acc_all = acc(_ridge(masked_mean(train), train.labs), masked_mean(test), test.labs)
-    single = _ridge(np.concatenate([one_valid_view(train, rng) for _ in range(10)]), np.tile(train.labs, 10))
+    acc_all = acc(ridge(masked_mean(train), train.labs), masked_mean(test), test.labs)
+    single = ridge(np.concatenate([one_valid_view(train, rng) for _ in range(10)]), np.tile(train.labs, 10))
     acc_one = acc(single, one_valid_view(test, rng), test.labs)
     assert acc_all > acc_one + 0.15
 

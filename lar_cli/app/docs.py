@@ -12,6 +12,10 @@ by hand:
   (lar_cli.evaluation.results): the same tables it printed, restricted to one task or some
   methods where the marker says so, with a line under them naming the file and the command that
   made it.
+- **Measures tables** sit between ``<!-- measures: PATH -->`` and ``<!-- /measures -->``, and are
+  written from a JSON file of named figures over seeds (``measures``: a name and one value a seed each)
+  that a script of benchmarks/ wrote with its command line in its settings
+  (``benchmarks/design_check.py``: the built-in benchmark's design check).
 
 A test refreshes every document in memory and fails when one differs from what is committed.
 """
@@ -34,6 +38,7 @@ RESULTS = re.compile(
     r"^<!-- results: (?P<path>\S+)(?P<options>[^>]*?) -->\n(?P<body>.*?)^<!-- /results -->$", re.M | re.S
 )
 OPTIONS = ("task", "steps", "methods")
+MEASURES = re.compile(r"^<!-- measures: (?P<path>\S+) -->\n(?P<body>.*?)^<!-- /measures -->$", re.M | re.S)
 
 
 def documents(root: str | Path = ".") -> list[Path]:
@@ -43,7 +48,8 @@ def documents(root: str | Path = ".") -> list[Path]:
 
 def refresh_text(markdown: str, root: str | Path, where: str | Path = "document") -> str:
     """``markdown`` with its options tables and results tables regenerated."""
-    return RESULTS.sub(lambda m: _results_block(m, Path(root), where), refresh_tables(markdown, config_families()))
+    markdown = RESULTS.sub(lambda m: _results_block(m, Path(root), where), refresh_tables(markdown, config_families()))
+    return MEASURES.sub(lambda m: _measures_block(m, Path(root)), markdown)
 
 
 def refresh_documents(root: str | Path = ".", check: bool = False) -> list[Path]:
@@ -77,6 +83,28 @@ def _results_block(match: re.Match[str], root: Path, where: str | Path) -> str:
     return f"<!-- results: {match['path']}{match['options']} -->\n{table}\n{_made_by(match['path'], results)}\n<!-- /results -->"
 
 
+def _measures_block(match: re.Match[str], root: Path) -> str:
+    """A measures table: a row a figure, a column a seed and their mean, in per cent."""
+    source = root / match["path"]
+    results = _read_json(source)
+    if not isinstance(results, dict) or not isinstance(results.get("measures"), list) or "settings" not in results:
+        raise file_error(source, "not a measures file of a benchmarks/ script (no measures and settings)")
+    seeds = results["settings"]["seeds"]
+    lines = [
+        "| measure | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |",
+        "|---|" + "---:|" * (len(seeds) + 1),
+    ]
+    for measure in results["measures"]:
+        values = measure["values"]
+        cells = [f"{100 * v:.1f} %" for v in values] + [f"**{100 * sum(values) / len(values):.1f} %**"]
+        lines.append(f"| {measure['measure']} | " + " | ".join(cells) + " |")
+    return (
+        f"<!-- measures: {match['path']} -->\n"
+        + "\n".join(lines)
+        + f"\n\n{_made_by(match['path'], results)}\n<!-- /measures -->"
+    )
+
+
 def _marker_options(text: str, where: str | Path) -> dict[str, str]:
     options = dict(part.split("=", 1) for part in text.split() if "=" in part)
     unknown = sorted(set(options) - set(OPTIONS)) + [p for p in text.split() if "=" not in p]
@@ -85,13 +113,17 @@ def _marker_options(text: str, where: str | Path) -> dict[str, str]:
     return options
 
 
-def _read_results(path: Path) -> dict[str, Any]:
+def _read_json(path: Path) -> Any:
     try:
-        results = json.loads(path.read_text(encoding="utf-8"))
+        return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise file_error(path, "not found (a results marker names it)") from None
+        raise file_error(path, "not found (a marker names it)") from None
     except json.JSONDecodeError as exc:
         raise file_error(path, f"not JSON ({exc.msg}, line {exc.lineno})") from None
+
+
+def _read_results(path: Path) -> dict[str, Any]:
+    results = _read_json(path)
     if not isinstance(results, dict) or not {"records", "settings"} <= set(results):
         raise file_error(path, "not a results.json of lar reproduce or lar eval --results (no records and settings)")
     return results
@@ -103,6 +135,7 @@ def _made_by(path: str, results: dict[str, Any]) -> str:
     and the seeds."""
     settings = results["settings"]
     command, seeds = settings.get("command", "lar reproduce"), settings.get("seeds", "?")
+    seeds = len(seeds) if isinstance(seeds, list) else seeds  # a measures file lists its seeds
     commit = f" at commit {results['lar_commit']}" if results.get("lar_commit") else ""
     return (
         f"*Written by `lar docs refresh` from `{path}`: `{command}` (lar {results.get('lar_version', '?')}{commit},"

@@ -20,16 +20,12 @@ from lar_cli.core.provenance import source_commit, utc_now, write_json_atomic
 def write_results_file(path: str | os.PathLike, records: list[dict[str, Any]], settings: dict[str, Any]) -> None:
     """Write ``records`` and the ``settings`` that made them to ``path`` (atomically), with the lar
     version and commit and the time they were written."""
-    write_json_atomic(
-        path,
-        {
-            "lar_version": __version__,
-            "lar_commit": source_commit(),
-            "created": utc_now(),
-            "settings": settings,
-            "records": records,
-        },
-    )
+    write_json_atomic(path, {**made_now(), "settings": settings, "records": records})
+
+
+def made_now() -> dict[str, Any]:
+    """What every results file records of its making: the lar version and commit, and when."""
+    return {"lar_version": __version__, "lar_commit": source_commit(), "created": utc_now()}
 
 
 def eval_settings(

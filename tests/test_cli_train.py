@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from lar_cli.core.provenance import sha256_file
+from lar_cli.core.provenance import sha256_file, source_commit
 from lar_cli.core.runs import RunDir
 from tests._train_data import FAST, tiny_benchmark
 from tests.conftest import lar_subprocess, run_cli
@@ -34,6 +34,7 @@ def test_train_writes_a_complete_run_directory(data, tmp_path):
     assert config["method"] == "random-recurrent" and config["T"] == 3 and config["seed"] == 0
     assert config["data_sha256"] == sha256_file(data) and config["dataset"] == "synthetic-sun360"
     assert config["hparams"]["max_epochs"] == 4 and config["lar_version"]
+    assert config["lar_commit"] == source_commit()  # the training code, which results tables name
     assert len(run.read_metrics()) == 4 and run.has_checkpoint("best") and run.has_checkpoint("last")
     assert run.is_finished()
     # a finished run is not overwritten by accident ...

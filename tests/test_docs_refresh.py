@@ -62,6 +62,21 @@ def test_a_results_table_is_written_from_its_results_json_and_a_stale_one_is_cau
     assert refresh_documents(tmp_path, check=True) == [doc]
 
 
+def test_the_line_under_a_table_names_the_commits_its_runs_were_trained_at_when_not_the_evaluating_one(tmp_path):
+    doc = _repository(tmp_path, " task=recognition")
+    results_path = tmp_path / "docs" / "r.json"
+    results = json.loads(results_path.read_text())
+    for record, commit in zip(results["records"], ("abc1234", "abc1234", "abc1234", "def5678")):
+        record["trained_commit"] = commit
+    results_path.write_text(json.dumps(results))
+    run_cli("docs", "refresh", "--root", tmp_path)
+    assert "2 seeds; runs trained at abc1234, def5678.*" in doc.read_text()
+    results["records"][-1]["trained_commit"] = "abc1234"  # trained and evaluated at one commit
+    results_path.write_text(json.dumps(results))
+    run_cli("docs", "refresh", "--root", tmp_path)
+    assert "2 seeds.*" in doc.read_text() and "trained at" not in doc.read_text()
+
+
 def test_a_bad_marker_or_a_missing_results_file_is_one_line(tmp_path):
     doc = _repository(tmp_path, " colour=red")
     result = run_cli("docs", "refresh", "--root", tmp_path, expect=2)

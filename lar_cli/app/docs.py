@@ -80,7 +80,8 @@ def _results_block(match: re.Match[str], root: Path, where: str | Path) -> str:
         raise file_error(source, f"has no records for the table that {where} asks for ({match['options'].strip()})")
     steps = [int(s) for s in options.get("steps", ",".join(map(str, results["settings"]["steps"]))).split(",")]
     table = render_tables(records, steps, "md", provenance=False)  # the line under it names the source
-    return f"<!-- results: {match['path']}{match['options']} -->\n{table}\n{_made_by(match['path'], results)}\n<!-- /results -->"
+    made_by = _made_by(match["path"], results, _trained_commits(records))
+    return f"<!-- results: {match['path']}{match['options']} -->\n{table}\n{made_by}\n<!-- /results -->"
 
 
 def _measures_block(match: re.Match[str], root: Path) -> str:
@@ -103,6 +104,12 @@ def _measures_block(match: re.Match[str], root: Path) -> str:
         + "\n".join(lines)
         + f"\n\n{_made_by(match['path'], results)}\n<!-- /measures -->"
     )
+
+
+def _trained_at(trained: list[str], evaluated: str | None) -> str:
+    if not trained or trained == [evaluated]:
+        return ""
+    return f"; runs trained at {', '.join(trained)}"
 
 
 def _marker_options(text: str, where: str | Path) -> dict[str, str]:
@@ -129,15 +136,22 @@ def _read_results(path: Path) -> dict[str, Any]:
     return results
 
 
-def _made_by(path: str, results: dict[str, Any]) -> str:
+def _trained_commits(records: list[dict[str, Any]]) -> list[str]:
+    """The commits the records' runs were trained at, where their runs recorded one."""
+    return sorted({str(r["trained_commit"]) for r in records if r.get("trained_commit")})
+
+
+def _made_by(path: str, results: dict[str, Any], trained: list[str] | None = None) -> str:
     """The line under a results table: its file, the command that wrote it (``lar reproduce``, or
     the ``lar eval --results`` command line its settings record), the lar version, commit and day,
-    and the seeds."""
+    the seeds, and the commits its runs were ``trained`` at when that is not the commit that
+    evaluated them (a study's runs are trained first and evaluated later)."""
     settings = results["settings"]
     command, seeds = settings.get("command", "lar reproduce"), settings.get("seeds", "?")
     seeds = len(seeds) if isinstance(seeds, list) else seeds  # a measures file lists its seeds
     commit = f" at commit {results['lar_commit']}" if results.get("lar_commit") else ""
     return (
         f"*Written by `lar docs refresh` from `{path}`: `{command}` (lar {results.get('lar_version', '?')}{commit},"
-        f" {str(results.get('created', '?'))[:10]}), {seeds} seed{'' if seeds == 1 else 's'}.*\n"
+        f" {str(results.get('created', '?'))[:10]}), {seeds} seed{'' if seeds == 1 else 's'}"
+        f"{_trained_at(trained or [], results.get('lar_commit'))}.*\n"
     )

@@ -17,7 +17,7 @@ from lar_cli import __version__
 from lar_cli.core.devices import resolve_device
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.progress import note
-from lar_cli.core.provenance import read_json, sha256_file_cached, utc_now
+from lar_cli.core.provenance import read_json, sha256_file_cached, source_commit, utc_now
 from lar_cli.core.runs import RunDir
 from lar_cli.core.tensorboard import require_tensorboard
 from lar_cli.data.viewgrid import open_viewgrid
@@ -173,6 +173,7 @@ def train_run(
         "T": T,
         "hparams": config.to_dict(),  # the key predates the word config: kept for old runs
         "lar_version": __version__,
+        "lar_commit": source_commit(),  # the training code, which a results table names
         "created": utc_now(),
     }
     run = RunDir(out if out is not None else default_out(data_path, method, T, seed))

@@ -367,6 +367,7 @@ def _evaluate(
         "n_episodes": n_episodes,
         "n_instances": len(instances),
         "lar_version": __version__,
+        "trained_commit": config.get("lar_commit"),  # None for runs of a wheel or of older lar
         "created": utc_now(),
         "seconds": round(time.perf_counter() - began, 3),
     }

@@ -66,17 +66,16 @@ def fused_entropies(log_belief: torch.Tensor, terms: torch.Tensor) -> torch.Tens
     """Entropy of ``fuse(belief, e)`` for K pieces of evidence per episode: (B, C), (B, K, 2C) -> (B, K).
 
     With u = b · r the fused posterior is u / Σu, so H = log Σu − Σ u log u / Σu, and
-    Σ u log u = r · (b log b) + (r log r) · b. That is three contractions over the classes,
-    one batched matrix product, instead of a log-softmax and an entropy per piece of evidence:
-    the Monte Carlo estimate reads its samples once.
+    Σ u log u = r · (b log b) + (r log r) · b. That is three contractions over the classes, two
+    batched matrix products (r with b and b log b, r log r with b), instead of a log-softmax and
+    an entropy per piece of evidence: the Monte Carlo estimate reads its samples once. The
+    products are taken with the evidence as the right-hand operand (K columns, not K rows): BLAS
+    runs a product with three long rows far faster than one with three short columns.
     """
     belief = log_belief.exp()
-    zero = torch.zeros_like(belief)
-    project = torch.stack(
-        [torch.cat([belief, zero], 1), torch.cat([belief * log_belief, zero], 1), torch.cat([zero, belief], 1)],
-        dim=2,
-    )  # (B, 2C, 3)
-    total, cross, self_info = torch.bmm(terms, project).unbind(-1)
+    ratio, ratio_log_ratio = terms.split(belief.shape[1], dim=-1)
+    total, cross = torch.bmm(torch.stack([belief, belief * log_belief], dim=1), ratio.transpose(1, 2)).unbind(1)
+    self_info = torch.bmm(belief[:, None, :], ratio_log_ratio.transpose(1, 2)).squeeze(1)
     return torch.log(total) - (cross + self_info) / total
 
 

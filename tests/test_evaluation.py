@@ -177,3 +177,19 @@ def test_sampling_reaches_the_agent_and_the_seed_fixes_random_draws(tmp_path):
     assert seen == [False]
     assert accuracy_per_step(Guesser(), env, 3, Protocol("all", greedy=False, seed=5))[0] == a
     assert accuracy_per_step(Guesser(), env, 3, Protocol("all", greedy=False, seed=6))[0] != a
+
+
+def test_runs_linked_into_a_study_folder_are_found_each_once_and_a_link_loop_ends(tmp_path, toy_methods):
+    """A study links runs made elsewhere (docs/training.md's commands do); skipping the links
+    would drop rows from the table without a word."""
+    data = toy_grid(tmp_path / "g.h5")
+    made = [make_run(tmp_path / "elsewhere" / f"seed{s}", data, "template", s) for s in (0, 1)]
+    study = tmp_path / "study" / "variant"
+    study.mkdir(parents=True)
+    (study / "seed0").symlink_to(made[0], target_is_directory=True)
+    (study / "seed1").symlink_to(made[1], target_is_directory=True)
+    (study / "again").symlink_to(made[1], target_is_directory=True)  # one run under two names
+    (study / "loop").symlink_to(tmp_path / "study", target_is_directory=True)
+    found = find_runs([tmp_path / "study"])
+    assert sorted(p.resolve() for p in found) == sorted(p.resolve() for p in made)
+    assert find_runs([tmp_path / "study", made[0]]) == found  # a run given twice is one run

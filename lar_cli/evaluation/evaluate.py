@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import time
 from collections.abc import Iterable, Sequence
 from concurrent import futures
@@ -374,7 +375,8 @@ def _evaluate(
 
 
 def find_runs(paths: Iterable[str | Path]) -> list[Path]:
-    """Run directories given directly, or found below a folder (any folder holding config.json)."""
+    """Run directories given directly, or found below a folder (any folder holding config.json),
+    each once however many names lead to it."""
     found: list[Path] = []
     for given in map(Path, paths):
         if (given / "config.json").is_file():
@@ -384,11 +386,30 @@ def find_runs(paths: Iterable[str | Path]) -> list[Path]:
             raise file_error(given, "no such run directory")
         if not given.is_dir():
             raise file_error(given, "not a run directory (a file; give the folder holding config.json)")
-        below = sorted(p.parent for p in given.rglob("config.json"))
+        below = runs_below(given)
         if not below:
             raise file_error(given, "not a run directory and holds none (no config.json below it)")
         found.extend(below)
-    return list(dict.fromkeys(found))
+    unique: dict[str, Path] = {}
+    for path in found:
+        unique.setdefault(os.path.realpath(path), path)
+    return list(unique.values())
+
+
+def runs_below(folder: Path) -> list[Path]:
+    """The folders holding config.json below ``folder``, sorted. Symbolic links are followed (a
+    study links runs made elsewhere, and skipping them would drop rows from its table without a
+    word), each real folder once, so a link back up the tree ends."""
+    found, visited = [], set()
+    for root, folders, files in os.walk(folder, followlinks=True):
+        real = os.path.realpath(root)
+        if real in visited:
+            folders.clear()
+            continue
+        visited.add(real)
+        if "config.json" in files:
+            found.append(Path(root))
+    return sorted(found)
 
 
 def rows_of_run(

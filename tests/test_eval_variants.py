@@ -86,7 +86,11 @@ def test_the_options_that_differ_from_the_kinds_defaults_by_key_as_set_takes_the
     assert variant_text(NeuralConfig, "sun360", germs) == "dropout=0.5, view_dropout=0.2"
     # an older run: a key no config has any more is ignored, a key it lacks counts as the default
     assert variant_text(NeuralConfig, "sun360", {"hidden": 64, "retired": 1}) == "hidden=64"
-    assert variant_text(LookAroundConfig, "sun360", {"threads": 4, "sidekick_from": "runs/one/seed0"}) == ""
+    assert variant_text(LookAroundConfig, "sun360", {"threads": 4}) == ""
+    # a reward sidekick is a variant (whichever seed's run it names), and then its weight counts
+    assert variant_text(LookAroundConfig, "sun360", {"sidekick_from": "runs/one/seed0"}) == "sidekick_from=RUN"
+    with_weight = {"sidekick_from": "runs/one/seed1", "sidekick": 2.0}
+    assert variant_text(LookAroundConfig, "sun360", with_weight) == "sidekick=2, sidekick_from=RUN"
     assert variant_text(TransferConfig, "sun360", {"policy_from": "runs/look-around/seed3"}) == ""
     # an option that changes nothing without another: the teacher's candidates without a teacher
     assert variant_text(PolicyConfig, "sun360", {**defaults, "teacher_candidates": 0}) == ""

@@ -487,8 +487,12 @@ def _rows(cls: type[Config], own_only: bool) -> list[tuple[Field, str]]:
 
 
 # Options that tell no variant of a method from another: how many threads trained a run (not what
-# it learned), and those naming another run (their value differs from seed to seed).
-NOT_VARIANTS = frozenset({"threads", "policy_from", "sidekick_from"})
+# it learned), and the run a transferred policy comes from (every such run names one, a
+# different one each seed).
+NOT_VARIANTS = frozenset({"threads", "policy_from"})
+# Options naming another run that a method may go without: whether one is named tells a variant
+# (a look-around run with a reward sidekick), which run (one per seed) does not.
+RUN_NAMES = frozenset({"sidekick_from"})
 
 
 def variant_text(cls: type[Config], kind: str, hparams: Mapping[str, Any]) -> str:
@@ -497,7 +501,8 @@ def variant_text(cls: type[Config], kind: str, hparams: Mapping[str, Any]) -> st
     none: what tells the table row of a variant (``--set teacher=3``) from the default's. Keys
     ``cls`` does not know (an older run's) are ignored; a key an older run lacks counts as its
     default. Leaves out :data:`NOT_VARIANTS`, and an option whose ``needs`` is unset (the
-    teacher's candidates without a teacher change nothing)."""
+    teacher's candidates without a teacher change nothing); an option of :data:`RUN_NAMES` that
+    is set reads ``key=RUN``."""
     defaults = cls.for_kind(kind).to_dict()
     needs = {user_key(f): f.metadata.get("needs") for f in fields(cls)}
     changed = {
@@ -508,7 +513,9 @@ def variant_text(cls: type[Config], kind: str, hparams: Mapping[str, Any]) -> st
         and value != defaults[key]
         and (needs[key] is None or hparams.get(needs[key], defaults[needs[key]]))
     }
-    return ", ".join(f"{key}={_value_text(value)}" for key, value in sorted(changed.items()))
+    return ", ".join(
+        f"{key}={'RUN' if key in RUN_NAMES else _value_text(value)}" for key, value in sorted(changed.items())
+    )
 
 
 def adds_options(cls: type[Config]) -> bool:

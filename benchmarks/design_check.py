@@ -14,7 +14,6 @@ the table; ``--results FILE`` writes the figures for docs/benchmark.md's marked 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 from lar_cli.core.provenance import write_json_atomic
 from lar_cli.data.synthetic import write_synthetic_viewgrid
 from lar_cli.data.synthetic.design_check import design_measures, load_bench
-from lar_cli.evaluation.results import made_now
+from lar_cli.evaluation.results import made_now, measures_table
 
 
 def measure(seed: int, instances: int, classes: int, dim: int, folder: Path) -> dict[str, float]:
@@ -47,11 +46,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         per_seed = [measure(seed, args.instances, args.classes, args.dim, Path(folder)) for seed in seeds]
     measures = [{"measure": name, "values": [m[name] for m in per_seed]} for name in per_seed[0]]
-    print("| measure | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |\n|---|" + "---:|" * (len(seeds) + 1))
-    for name, values in ((m["measure"], m["values"]) for m in measures):
-        print(
-            f"| {name} | " + " | ".join(f"{100 * v:.1f}" for v in values) + f" | {100 * statistics.mean(values):.1f} |"
-        )
+    print(measures_table(measures, seeds))
     if args.results:
         command = "python benchmarks/design_check.py " + " ".join(sys.argv[1:])
         settings = {"command": command, "seeds": seeds, "instances": args.instances, "classes": args.classes}

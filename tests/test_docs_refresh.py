@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -132,7 +133,7 @@ def test_lar_eval_results_that_cannot_be_written_is_one_line_naming_it(tmp_path,
 
 def test_a_measures_table_is_what_the_design_check_script_printed_and_a_stale_one_is_caught(tmp_path):
     """benchmarks/design_check.py on a small file writes the figures it prints; the document's
-    marked table shows them (in per cent, with their mean) and names the script's command."""
+    marked table is the table it printed (in per cent, with their mean) and names its command."""
     (tmp_path / "docs").mkdir()
     args = ["--seeds", "3", "--instances", "300", "--classes", "6", "--dim", "32", "--results", "docs/dc.json"]
     printed = subprocess.run(
@@ -147,10 +148,12 @@ def test_a_measures_table_is_what_the_design_check_script_printed_and_a_stale_on
     doc.write_text("before\n\n<!-- measures: docs/dc.json -->\n<!-- /measures -->\n")
     run_cli("docs", "refresh", "--root", tmp_path)
     text = doc.read_text()
-    printed_rows = [line.split(" | ") for line in printed.splitlines() if line.startswith("| ") and "seed" not in line]
-    assert len(printed_rows) == 8  # every measure of the design check
-    for name, seed3, mean in printed_rows:
-        assert f"{name} | {seed3} % | **{mean.rstrip(' |')} %** |" in text
+    printed_table = printed.strip()
+    assert printed_table in text  # the table the script printed, to the digit
+    rows = printed_table.splitlines()[2:]
+    row_shape = re.compile(r"^\| [^|]+ \| \d+\.\d % \| \*\*\d+\.\d %\*\* \|$")  # a measure, its seed, the mean
+    assert len(rows) == 8 and all(row_shape.match(row) for row in rows), rows
     assert f"`python benchmarks/design_check.py {' '.join(args)}` (lar {__version__}" in text and "1 seed." in text
-    doc.write_text(text.replace(f"{printed_rows[0][1]} %", "0.0 %", 1))  # a hand edit
+    first_value = rows[0].split(" | ")[1]
+    doc.write_text(text.replace(first_value, "0.0 %", 1))  # a hand edit
     assert refresh_documents(tmp_path, check=True) == [doc]

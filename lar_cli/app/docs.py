@@ -29,6 +29,7 @@ from typing import Any
 
 from lar_cli.core.errors import LarError, file_error
 from lar_cli.core.provenance import write_text_atomic
+from lar_cli.evaluation.results import measures_table
 from lar_cli.evaluation.tables import render_tables
 from lar_cli.methods import config_families
 from lar_cli.training.configs import refresh_tables
@@ -90,20 +91,8 @@ def _measures_block(match: re.Match[str], root: Path) -> str:
     results = _read_json(source)
     if not isinstance(results, dict) or not isinstance(results.get("measures"), list) or "settings" not in results:
         raise file_error(source, "not a measures file of a benchmarks/ script (no measures and settings)")
-    seeds = results["settings"]["seeds"]
-    lines = [
-        "| measure | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |",
-        "|---|" + "---:|" * (len(seeds) + 1),
-    ]
-    for measure in results["measures"]:
-        values = measure["values"]
-        cells = [f"{100 * v:.1f} %" for v in values] + [f"**{100 * sum(values) / len(values):.1f} %**"]
-        lines.append(f"| {measure['measure']} | " + " | ".join(cells) + " |")
-    return (
-        f"<!-- measures: {match['path']} -->\n"
-        + "\n".join(lines)
-        + f"\n\n{_made_by(match['path'], results)}\n<!-- /measures -->"
-    )
+    table = measures_table(results["measures"], results["settings"]["seeds"])
+    return f"<!-- measures: {match['path']} -->\n{table}\n\n{_made_by(match['path'], results)}\n<!-- /measures -->"
 
 
 def _trained_at(trained: list[str], evaluated: str | None) -> str:

@@ -23,6 +23,21 @@ def write_results_file(path: str | os.PathLike, records: list[dict[str, Any]], s
     write_json_atomic(path, {**made_now(), "settings": settings, "records": records})
 
 
+def measures_table(measures: Sequence[dict[str, Any]], seeds: Sequence[int]) -> str:
+    """The Markdown table of a measures file's figures (a script of benchmarks/ writes one, and
+    prints this table): a row a measure (``{"measure": name, "values": [one a seed]}``), a column
+    a seed and their mean, in per cent."""
+    lines = [
+        "| measure | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |",
+        "|---|" + "---:|" * (len(seeds) + 1),
+    ]
+    for measure in measures:
+        values = measure["values"]
+        cells = [f"{100 * v:.1f} %" for v in values] + [f"**{100 * sum(values) / len(values):.1f} %**"]
+        lines.append(f"| {measure['measure']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def made_now() -> dict[str, Any]:
     """What every results file records of its making: the lar version and commit, and when."""
     return {"lar_version": __version__, "lar_commit": source_commit(), "created": utc_now()}
